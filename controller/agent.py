@@ -139,6 +139,7 @@ class RobotAgent:
         self._cleaning = False
         self.cells_done: list[Cell] = []
         self.cells_skipped: list[Cell] = []
+        self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
         self._visit: tuple[Cell, float, float] | None = None  # cell, entered t, dirt sum
         self._dwell: dict[Cell, float] = {}
         self.crashed: BaseException | None = None
@@ -184,6 +185,7 @@ class RobotAgent:
             "link": self.supervisor.state.value,
             "battery_frac": None if latest is None else latest.battery_frac,
             "cells_done": len(self.cells_done),
+            "dirt_observations": self.dirt_observations,
             "cells_remaining": len(self.remaining),
             "hazards": str(self._hazards),
             "stats": self.supervisor.stats.as_dict(),
@@ -253,9 +255,19 @@ class RobotAgent:
 
     def _end_visit(self) -> None:
         # One observation per cell visit: the sum of the dirt detector over the visit.
-        if self._visit is not None and self.store is not None and self.state in DRIVING_STATES:
+        # Only a pass with the vacuum running reads the floor: not Seek Dock, not a transit
+        # with the motors off.
+        if (
+            self._visit is not None
+            and self.store is not None
+            and self._cleaning
+            and self.state in (State.SURVEY, State.CLEAN)
+        ):
             cell, t, total = self._visit
-            self.store.add_dirt(self.name, cell, t, total, self.mission_id)
+            # The store keeps calendar time; the visit began at loop time t.
+            wall_t = t + (self.clock.wall() - self.clock.now())
+            self.store.add_dirt(self.name, cell, wall_t, total, self.mission_id)
+            self.dirt_observations += 1
         self._visit = None
 
     def _on_link(self, event: LinkEvent, detail: dict[str, Any]) -> None:
@@ -288,7 +300,7 @@ class RobotAgent:
         if self.store is not None and t.changed:
             self.store.add_robot_event(
                 self.name,
-                self.clock.now(),
+                self.clock.wall(),
                 event.value,
                 {"from": t.source.value, "to": t.target.value},
             )
@@ -340,6 +352,7 @@ class RobotAgent:
                 self._assigned = self.follower.remaining
                 self.follower.release()
                 self.follower = None
+            self._set_cleaning(False)  # brushes and vacuum off before the robot takes over
             sup.expect_mode(OIMode.PASSIVE)
             sup.send(commands.seek_dock())
         elif action is Action.REPORT:
@@ -420,14 +433,14 @@ class RobotAgent:
             self.cells_done.append(cell)
             if self.store is not None and self.state is State.CLEAN:
                 self.store.add_cleaning(
-                    self.name, cell, now, self._dwell.get(cell, 0.0), self.mission_id
+                    self.name, cell, self.clock.wall(), self._dwell.get(cell, 0.0), self.mission_id
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)
             self._report("skipped", {"cells": list(out.cells_skipped)})
         if out.phase is Phase.DONE:
-            self._set_cleaning(False)
             self._end_visit()
+            self._set_cleaning(False)
             done = Event.SURVEY_DONE if self.state is State.SURVEY else Event.CLEAN_DONE
             dock = self._dock_after_cell
             self._assigned = self.follower.remaining

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import selectors
 import threading
+import time
 from collections.abc import Awaitable, Callable, Coroutine
 from concurrent.futures import Executor
 from concurrent.futures import Future as ConcurrentFuture
@@ -23,9 +24,15 @@ Ts = TypeVarTuple("Ts")
 
 
 class Clock(Protocol):
-    """Monotonic seconds and sleeping, in the clock's own time base."""
+    """Monotonic seconds and sleeping, in the clock's own time base.
+
+    ``wall()`` is calendar time (Unix seconds) on the same time base: what the store keeps,
+    so that a history written before a reboot lines up with one written after it.
+    """
 
     def now(self) -> float: ...
+
+    def wall(self) -> float: ...
 
     async def sleep(self, seconds: float) -> None: ...
 
@@ -34,13 +41,50 @@ class Clock(Protocol):
         ...
 
 
+class WallAnchor:
+    """Calendar time as ``t + offset`` for a clock's monotonic ``t``: anchored to
+    ``time.time()`` at the first call (or given), then advancing with the monotonic clock, so
+    a step of the system clock (NTP) never reorders what is written; :meth:`skip` moves it on
+    (the simulated night)."""
+
+    def __init__(self, offset: float | None = None) -> None:
+        self.offset = offset
+
+    def at(self, t: float) -> float:
+        if self.offset is None:
+            self.offset = time.time() - t
+        return t + self.offset
+
+    def skip(self, t: float, seconds: float) -> None:
+        if not (seconds >= 0 and seconds < float("inf")):
+            raise ValueError(f"seconds must be in [0, inf), got {seconds!r}")
+        self.at(t)
+        assert self.offset is not None
+        self.offset += seconds
+
+
 class LoopClock:
-    """The running loop's clock: wall-monotonic on a normal loop, virtual on a VirtualTimeLoop."""
+    """The running loop's clock: wall-monotonic on a normal loop, virtual on a VirtualTimeLoop.
+
+    ``wall_offset`` fixes calendar time as ``now() + wall_offset`` (deterministic replays in
+    virtual time); by default it is anchored to the system clock at the first call.
+    """
 
     speed = 1.0
 
+    def __init__(self, wall_offset: float | None = None) -> None:
+        self._wall = WallAnchor(wall_offset)
+
     def now(self) -> float:
         return asyncio.get_running_loop().time()
+
+    def wall(self) -> float:
+        return self._wall.at(self.now())
+
+    def skip_wall(self, seconds: float) -> None:
+        """Advance calendar time by ``seconds``, monotonic time untouched: the simulator lets a
+        night pass this way while every timer and watchdog keeps its rhythm."""
+        self._wall.skip(self.now(), seconds)
 
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds))
@@ -61,6 +105,7 @@ class ScaledClock:
             raise ValueError(f"speed must be > 0, got {speed!r}")
         self.speed = float(speed)
         self._origin: float | None = None
+        self._wall = WallAnchor()
 
     def now(self) -> float:
         t = asyncio.get_running_loop().time()
@@ -70,6 +115,13 @@ class ScaledClock:
 
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds) / self.speed)
+
+    def wall(self) -> float:
+        return self._wall.at(self.now())
+
+    def skip_wall(self, seconds: float) -> None:
+        """See :meth:`LoopClock.skip_wall`."""
+        self._wall.skip(self.now(), seconds)
 
     def to_loop(self, seconds: float) -> float:
         return seconds / self.speed

@@ -82,6 +82,13 @@ class FleetOptions:
     #: Seconds of dirt build-up to plan for: the clean starts this long after the survey
     #: (robots charge meanwhile).  0 plans for the dirt present now.
     wait_before_clean_s: float = 0.0
+    #: Seconds between survey passes: 0 drives them back to back (one cleaning session, so
+    #: the readings only start each cell's clock unless the store already knew the cell);
+    #: a dirt cycle apart, each pass reads what fell since the last one.
+    survey_interval_s: float = 0.0
+    #: Passes of one cell this close together are one cleaning session in the dirt model:
+    #: the second pass reads what the first left behind, not new dirt.
+    dirt_session_gap_s: float = 900.0
     match_every_m: float = 0.10  # scan-match whenever the robot moved this far ...
     match_every_rad: float = math.radians(5.0)  # ... or turned this much
     fail_after_s: float = 8.0  # a robot silent (stale link) this long mid-task has failed
@@ -108,6 +115,8 @@ class FleetOptions:
             ("clean_speed_m_s", self.clean_speed_m_s, 0.01, 0.5),
             ("dock_below_frac", self.dock_below_frac, 0.0, 1.0),
             ("wait_before_clean_s", self.wait_before_clean_s, 0.0, 86_400.0),
+            ("survey_interval_s", self.survey_interval_s, 0.0, 86_400.0),
+            ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),
             ("match_every_m", self.match_every_m, 0.0, 10.0),
             ("match_every_rad", self.match_every_rad, 0.0, math.pi),
             ("fail_after_s", self.fail_after_s, 0.1, 3600.0),
@@ -480,7 +489,9 @@ class RobotUnit:
             await clock.sleep(backoff.next())
 
     def _on_scan(self, scan: Scan) -> None:
-        od = self.odom()
+        # The odometry of the moment the scan was taken (its front beam), not of its arrival:
+        # at 1.5 rad/s every 10 ms of delay would be almost a degree of error.
+        od = self.agent.supervisor.odom_history.at(scan.t)
         if od is None:
             return
         self.tracker.stats.scans += 1
@@ -491,7 +502,7 @@ class RobotUnit:
                 self.log.exception("scan_listener_failed")
         if self.tracker.wants(od):
             self.fleet._spawn(
-                self.tracker.match(scan, od, self.fleet.clock.now(), self.fleet.executor),
+                self.tracker.match(scan, od, scan.t, self.fleet.executor),
                 f"{self.name}:match",
             )
 
@@ -540,6 +551,10 @@ class Fleet:
         self._running = asyncio.Event()
         self._stop = asyncio.Event()
         self.events: list[dict[str, Any]] = []
+        #: In a simulation, lets ``seconds`` of dirt fall at once and moves the clock's
+        #: calendar time on (the night between survey and clean); None on real robots,
+        #: where the fleet waits those seconds on its docks.
+        self.skip_time: Callable[[float], Awaitable[None]] | None = None
 
     # -- events ---------------------------------------------------------------------------
     def publish(self, event: dict[str, Any]) -> None:

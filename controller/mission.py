@@ -6,8 +6,9 @@
   its share ``survey_passes`` times, back and forth, with the vacuum on: every visit of a cell
   is a dirt reading (packet 15 summed over the visit) in the store.
 * **plan** — the dirt model is rebuilt from the store (so a restarted controller keeps what
-  the fleet learned), its expected dirt at the cleaning time goes to ``planner.plan`` on a
-  worker thread (the event loop keeps its rhythm; the stall is measured and reported).
+  the fleet learned), its expected dirt at the cleaning time goes to ``planner.plan`` in a
+  worker process (:mod:`controller.planwork`: the event loop keeps its rhythm; the stall is
+  measured and reported).
 * **clean** — every robot drives its tour with dwell.  When a robot fails (fault, e-stop,
   crash, a link that stays dead), the others stop and what is left is re-planned among the
   survivors with ``planner.plan_remaining``; cells skipped because the way was blocked are
@@ -34,8 +35,10 @@ import structlog
 from controller.explore import SurveyMapper, cleaning_grid, next_frontier
 from controller.lagprobe import LagProbe
 from controller.motion import Cell, PathStep, steps_from
+from controller.planwork import off_loop
 from controller.robot_state import Event, State
 from planner.dirt import DirtModel
+from planner.dwell import PAPER_DWELL
 from planner.grid import Grid
 from planner.plan import Plan, RobotPlan, plan_remaining
 
@@ -137,7 +140,11 @@ class Mission:
         if prev is not None and prev.end is None:
             prev.end = now
         self.phase = phase
-        self.stats.phases[phase] = PhaseTimes(now)
+        again = self.stats.phases.get(phase)
+        if again is not None:
+            again.end = None  # back after a night: the phase spans both stretches
+        else:
+            self.stats.phases[phase] = PhaseTimes(now)
         log.info("mission_phase", mission=self.name, phase=phase)
         self.fleet.publish({"event": "phase", "mission": self.name, "phase": phase})
 
@@ -146,7 +153,7 @@ class Mission:
         f = self.fleet
         self.started_t = f.clock.now()
         self.mission_id = await f.store.start_mission(
-            self.started_t, {"phases": list(self.phases), "robots": sorted(f.units)}
+            f.clock.wall(), {"phases": list(self.phases), "robots": sorted(f.units)}
         )
         for u in f.units.values():
             u.agent.mission_id = self.mission_id
@@ -179,7 +186,7 @@ class Mission:
             self._enter("finished")
             assert self.mission_id is not None
             with contextlib.suppress(Exception):
-                f.store.end_mission(self.mission_id, self.ended_t, self.status)
+                f.store.end_mission(self.mission_id, f.clock.wall(), self.status)
             f.publish({"event": "mission_end", "mission": self.name, "status": self.status})
         return self.summary()
 
@@ -361,20 +368,38 @@ class Mission:
             grid, flat, grid.free & ~_mask(grid, f.grid.nogo), units, tag="survey"
         )
         paths = {r.name: list(r.path) for r in self.survey_plan.robots}
+        going = {u.name for u in units}
 
-        async def passes(unit: RobotUnit) -> None:
+        async def one_pass(unit: RobotUnit, k: int) -> None:
             path = paths.get(unit.name, [])
-            for k in range(f.options.survey_passes):
-                if not path:
-                    return
-                # Back and forth: pass k+1 starts where pass k ended.
-                cells = path if k % 2 == 0 else path[::-1]
-                outcome = await self.drive(unit, steps_from(cells), Event.SURVEY)
-                if outcome != "done":
-                    return
+            if not path:
+                return
+            # Back and forth: pass k+1 starts where pass k ended.
+            cells = path if k % 2 == 0 else path[::-1]
+            if await self.drive(unit, steps_from(cells), Event.SURVEY) != "done":
+                going.discard(unit.name)
 
-        await asyncio.gather(*(passes(u) for u in units))
+        for k in range(f.options.survey_passes):
+            if k > 0 and f.options.survey_interval_s > 0:
+                # Each pass reads what fell since the last: a dirt cycle between them.
+                await self.wait_for_dirt(f.options.survey_interval_s, dock=False)
+            await asyncio.gather(*(one_pass(u, k) for u in units if u.name in going))
         await f.store.flush()
+
+    async def wait_for_dirt(self, seconds: float, *, dock: bool = True) -> None:
+        """Let ``seconds`` of dirt build up: on real robots the fleet charges on its docks
+        that long; a simulation skips them (:attr:`Fleet.skip_time`)."""
+        f = self.fleet
+        back = self.phase
+        if f.skip_time is not None:
+            self._enter("night")
+            await f.skip_time(seconds)
+        else:
+            if dock:
+                await self.dock()
+            self._enter("waiting")
+            await f.clock.sleep(seconds)
+        self._enter(back)
 
     # -- plan ---------------------------------------------------------------------------------
     async def dirt_model(self) -> DirtModel:
@@ -393,7 +418,11 @@ class Mission:
             else np.zeros(0, dtype=bool)
         )
         return DirtModel.from_events(
-            (grid.rows, grid.cols), cells[ok], series.times[ok], series.values[ok]
+            (grid.rows, grid.cols),
+            cells[ok],
+            series.times[ok],
+            series.values[ok],
+            session_gap=self.fleet.options.dirt_session_gap_s,
         )
 
     async def expected_dirt(self, at: float) -> F64:
@@ -428,7 +457,7 @@ class Mission:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         try:
-            result = await asyncio.to_thread(
+            result = await off_loop(
                 plan_remaining,
                 grid,
                 dirt,
@@ -436,6 +465,8 @@ class Mission:
                 starts,
                 names=names,
                 method=f.options.plan_method,
+                # The paper's dwell per 0.4 m cell, for cells of this grid's size.
+                dwell_table=PAPER_DWELL.for_cell(grid.cell_size),
                 speed_m_s=f.options.clean_speed_m_s,
                 seed=f.options.seed,
             )
@@ -465,11 +496,9 @@ class Mission:
         grid = f.grid.require()
         if f.options.wait_before_clean_s > 0:
             # The fleet charges while dirt builds up; the plan is for the dirt at clean time.
-            await self.dock()
-            self._enter("waiting")
-            await f.clock.sleep(f.options.wait_before_clean_s)
-            self._enter("plan")
-        self.expected = await self.expected_dirt(f.clock.now())
+            await self.wait_for_dirt(f.options.wait_before_clean_s)
+        # The store keeps calendar time: the expectation is for the calendar time of the clean.
+        self.expected = await self.expected_dirt(f.clock.wall())
         units = [u for u in f.active_units() if u.state in (State.IDLE, State.CHARGING)]
         if not units:
             raise RuntimeError("no robot available to plan for")
@@ -524,7 +553,7 @@ class Mission:
             else:
                 self.stats.sweep_rounds += 1
             # The dirt model learned from this round's passes too.
-            self.expected = await self.expected_dirt(f.clock.now())
+            self.expected = await self.expected_dirt(f.clock.wall())
             usable = grid
             if self.blocked:
                 usable = Grid(grid.free & ~_mask(grid, self.blocked), grid.cell_size, grid.origin)
@@ -722,7 +751,7 @@ async def save_map(fleet: Fleet, path: str | None) -> dict[str, Any]:
     # map_server images have row 0 at the top; the fleet keeps ROS grids with row 0 at the bottom.
     pgm = await asyncio.to_thread(save_ros_map, target, occ[::-1], res, origin)
     await fleet.store.save_map(
-        "map", fleet.clock.now(), yaml=target.read_text(), image=pgm.read_bytes(), path=target
+        "map", fleet.clock.wall(), yaml=target.read_text(), image=pgm.read_bytes(), path=target
     )
     return {"yaml": str(target), "pgm": str(pgm)}
 
@@ -760,7 +789,7 @@ async def dry_run_plan(fleet: Fleet) -> dict[str, Any]:
     """The plan the fleet would follow now, without moving a wheel (the ``plan`` command)."""
     m = Mission(fleet, ("plan",))
     grid = fleet.grid.require()
-    m.expected = await m.expected_dirt(fleet.clock.now())
+    m.expected = await m.expected_dirt(fleet.clock.wall())
     units = [u for u in fleet.active_units() if u.state in (State.IDLE, State.CHARGING)]
     if not units:
         raise ValueError("no robot available to plan for")

@@ -347,7 +347,18 @@ def _score_dirt(
     report["dirt_remaining"] = float(d1["remaining"])
     report["dirt_removed"] = float(d1["picked"]) - float(d0["picked"])
     report["dirt_removed_total"] = float(d1["picked"])
-    report["dirt_remaining_frac"] = float(d1["remaining"]) / on_floor if on_floor > 0 else 0.0
+    all_floor = float(d1["remaining"]) / on_floor if on_floor > 0 else 0.0
+    report["dirt_remaining_frac_all_floor"] = all_floor
+    report["dirt_remaining_frac"] = all_floor
+    c0, c1 = at_clean.get("cleanable"), last.get("cleanable")
+    if c0 is not None and c1 is not None:
+        # The headline: what is left of the dirt on the floor a Create 2's head can pass over
+        # (the dirt on it when the clean began plus its share of what fell since).  Under the
+        # machines and hard against the walls no robot of this kind reaches at all.
+        there = float(c0["remaining"]) + fell * float(c1["rate_share"])
+        report["dirt_on_cleanable_at_clean"] = there
+        report["dirt_remaining_cleanable"] = float(c1["remaining"])
+        report["dirt_remaining_frac"] = float(c1["remaining"]) / there if there > 0 else 0.0
     # Most floor the robots cannot reach (against walls, under machines) keeps its dirt:
     # the share left on the cells the plan covered says how well the cleaning went.
     grid_line = next((x for x in reversed(truth) if "dirt_grid" in x), None)

@@ -31,6 +31,7 @@ from typing import Any
 import structlog
 
 from controller.clock import Clock, LoopClock
+from controller.timesync import PoseHistory
 from oi import commands
 from oi.commands import Opcode
 from oi.link import Link, LinkError, open_link
@@ -234,6 +235,8 @@ class LinkSupervisor:
         self.stats = SupervisorStats()
         self.firmware: FirmwareVersion | None = None
         self.latest: SensorFrame | None = None
+        # A few seconds of odometry, so that a laser scan pairs with its own moment's pose.
+        self.odom_history = PoseHistory(span_s=3.0)
         self.odometry = config.odometry()
         #: The mode the robot should be in; Safe while driving, Passive on the dock.
         self.desired_mode: OIMode = OIMode.SAFE
@@ -489,6 +492,7 @@ class LinkSupervisor:
             pose = self.odometry.pose
         sf = SensorFrame(self.stats.frames, now, frame, pose)
         self.latest = sf
+        self.odom_history.add(now, pose)
         if self.state is not LinkState.STREAMING:
             self._backoff.reset()
             self._set_state(LinkState.STREAMING)

@@ -8,6 +8,13 @@ reads arrived over an unknown time). With passes at t_0 < t_1 < … reading k_1,
     λ̂_c = Σ_{i≥1} k_i / Σ_{i≥1} (t_i − t_{i−1}),   expected dirt at t = λ̂_c · (t − t_last).
 
 Times are in any consistent unit (seconds in the controller); rates are per that unit.
+
+Real vacuums leave some dirt behind (the Create 2's head takes ~80 % in one pass), so a cell
+driven over twice within minutes reads the leftover on the second pass.  Read as a fresh
+cleaning event, that leftover over a gap of seconds looks like a huge rate.  With
+``session_gap`` > 0, a pass within ``session_gap`` of the cell's previous pass continues that
+cleaning *session*: its reading adds to the session's, and the session counts (or, if it was
+the cell's first, only starts the clock) as one event.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ class DirtModel:
     """Per-cell sufficient statistics of a Poisson dirt process on a grid of ``shape``."""
 
     shape: tuple[int, int]
+    session_gap: float = 0.0
     sum_k: FloatArray = field(init=False, repr=False)
     sum_dt: FloatArray = field(init=False, repr=False)
     last_t: FloatArray = field(init=False, repr=False)
@@ -54,6 +62,10 @@ class DirtModel:
         if len(self.shape) != 2 or min(self.shape) < 1:
             raise ValueError(f"shape must be (rows >= 1, cols >= 1), got {self.shape}")
         self.shape = (int(self.shape[0]), int(self.shape[1]))
+        if not (math.isfinite(self.session_gap) and self.session_gap >= 0):
+            raise ValueError(f"session_gap must be in [0, inf), got {self.session_gap!r}")
+        # Whether each cell's current session is exposed (its start had a previous pass).
+        self._exposed = np.zeros(self.shape, dtype=np.bool_)
         self.sum_k = np.zeros(self.shape)
         self.sum_dt = np.zeros(self.shape)
         self.last_t = np.full(self.shape, np.nan)
@@ -96,13 +108,30 @@ class DirtModel:
             raise ValueError(
                 f"t {ts[bad]} for cell {(r_, c_)} is before its last pass at {prev_t[bad]}"
             )
-        exposed = np.isfinite(prev_t)  # a first pass only starts the clock
+        seen = np.isfinite(prev_t)
+        if self.session_gap > 0:
+            cont = seen & (ts - prev_t <= self.session_gap)
+        else:
+            cont = np.zeros(k, dtype=np.bool_)
+        # A session's first pass is exposed if the cell was passed before (a cell's very first
+        # pass only starts the clock); a continuation inherits its session start's status,
+        # which is an earlier pass of this batch or, failing that, the stored session.
+        exposed = seen & ~cont
+        if cont.any():
+            idx = np.arange(k)
+            start_at = np.maximum.accumulate(np.where(~cont, idx, -1))
+            in_batch = (start_at >= 0) & (f[np.maximum(start_at, 0)] == f)
+            inherited = np.where(
+                in_batch, exposed[np.maximum(start_at, 0)], self._exposed.reshape(-1)[f]
+            )
+            exposed = np.where(cont, inherited, exposed)
         np.add.at(self.sum_k.reshape(-1), f[exposed], ks[exposed])
         np.add.at(self.sum_dt.reshape(-1), f[exposed], (ts - prev_t)[exposed])
         np.add.at(self.passes.reshape(-1), f, 1)
         last_of_cell = np.ones(k, dtype=np.bool_)
         last_of_cell[:-1] = f[1:] != f[:-1]
         last[f[last_of_cell]] = ts[last_of_cell]
+        self._exposed.reshape(-1)[f[last_of_cell]] = exposed[last_of_cell]
         self._history.append((c.copy(), times, reads.copy()))
 
     @classmethod
@@ -112,9 +141,10 @@ class DirtModel:
         cells: npt.ArrayLike,
         times: npt.ArrayLike,
         readings: npt.ArrayLike,
+        session_gap: float = 0.0,
     ) -> DirtModel:
         """Rebuild a model from a stored history of passes (any order)."""
-        model = cls(shape)
+        model = cls(shape, session_gap=session_gap)
         model.observe(cells, times, readings)
         return model
 

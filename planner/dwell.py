@@ -21,6 +21,10 @@ MAX_SPEED_M_S = 0.5
 """The Create 2's top speed (Open Interface: 500 mm/s)."""
 
 
+PAPER_CELL_M = 0.4
+"""The paper's cell (the table's dirt classes are counts per 0.4 m x 0.4 m cell)."""
+
+
 @dataclass(frozen=True)
 class DwellTable:
     """Piecewise-constant dwell seconds over half-open dirt bins.
@@ -62,6 +66,19 @@ class DwellTable:
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"edges": list(self.edges), "seconds": list(self.seconds)}
+
+    def for_cell(self, cell_size: float, table_cell: float = PAPER_CELL_M) -> DwellTable:
+        """The same table for cells of ``cell_size`` metres instead of ``table_cell``.
+
+        Dirt counts and dwell both scale with a cell's area: a cell a quarter the size reads a
+        quarter of the dirt at the same density and needs a quarter of the time, so the time
+        per square metre at each dirt density stays the paper's.
+        """
+        for name, v in (("cell_size", cell_size), ("table_cell", table_cell)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be in (0, inf) m, got {v!r}")
+        k = (cell_size / table_cell) ** 2
+        return DwellTable(tuple(e * k for e in self.edges), tuple(t * k for t in self.seconds))
 
 
 PAPER_DWELL = DwellTable()

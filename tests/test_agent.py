@@ -189,3 +189,28 @@ def test_docking_goes_passive() -> None:
         await agent.clock.sleep(TICK)
 
     run_agent(scenario)
+
+
+def test_dirt_is_read_only_with_the_vacuum_on(tmp_path: Path) -> None:
+    # A clean of the row reads one observation per cell left behind; driving the same row
+    # under Seek Dock (vacuum off) reads nothing: the dirt sensor only hears what it sucks.
+    async def scenario(agent: RobotAgent, pump: DevicePump, body: OpenFloorBody) -> None:
+        agent.assign(steps_from(ROW))
+        agent.command(Event.CLEAN)
+        await until(lambda: agent.state is State.IDLE, agent.clock, timeout=60.0)
+        seen = agent.dirt_observations
+        assert seen >= len(ROW) - 1
+        agent.command(Event.DOCK)
+        assert agent.state is State.DOCKING
+        x, y = GRID.center_of(*ROW[-1])
+        for k in range(40):  # back along the row, as if Seek Dock drove it there
+            agent.pose_source = lambda k=k: Pose2D(x - 0.07 * k, y, np.pi)
+            await agent.clock.sleep(0.05)
+        assert agent.dirt_observations == seen
+
+    agent = run_agent(scenario, tmp_path)
+    with Store(tmp_path) as s:
+        dirt = s.dirt_history_blocking()
+    assert len(dirt) == agent.dirt_observations
+    # Calendar time: the store's stamps are Unix seconds, comparable across restarts.
+    assert dirt.times.min() > 1.7e9

@@ -75,3 +75,33 @@ def test_scaled_clock_divides_sleeps() -> None:
 
     sim, loop_s = run_virtual(main)
     assert abs(sim - 10.0) < 1e-9 and abs(loop_s - 0.5) < 1e-9
+
+
+def test_wall_is_calendar_time_on_the_monotonic_base_and_skips_forward() -> None:
+    async def main() -> tuple[float, float, float, float]:
+        clock = LoopClock()
+        w0, n0 = clock.wall(), clock.now()
+        await clock.sleep(100.0)
+        w1 = clock.wall()
+        clock.skip_wall(3600.0)
+        return w0, w1 - w0, clock.wall() - w1, clock.now() - n0
+
+    before = time.time()
+    w0, dw, skipped, dn = run_virtual(main)
+    assert before - 1.0 <= w0 <= time.time() + 1.0  # anchored to the calendar
+    assert dw == 100.0 and dn == 100.0  # then it runs with the monotonic clock
+    assert skipped == 3600.0  # a skip moves calendar time only
+
+
+def test_fixed_wall_offset_and_bad_skip() -> None:
+    async def main() -> float:
+        clock = ScaledClock(5.0)
+        try:
+            clock.skip_wall(-1.0)
+        except ValueError as exc:
+            assert "seconds" in str(exc)
+        else:
+            raise AssertionError("a negative skip was accepted")
+        return LoopClock(wall_offset=0.0).wall() - asyncio.get_running_loop().time()
+
+    assert run_virtual(main) == 0.0

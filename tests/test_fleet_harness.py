@@ -25,6 +25,9 @@ RES = 0.05
 W_M, H_M = 4.4, 3.2  # a small hall: 11 x 8 cleaning cells inside a 0.1 m wall
 
 
+NIGHT_S = 3600.0  # the small world's dirt cycle
+
+
 def write_small_world(
     d: Path, *, box: bool = True, hotspots: bool = True, cliff: list[float] | None = None
 ) -> Path:
@@ -100,7 +103,9 @@ def run_fleet(
     async def main() -> Any:
         world, dirt = load_world(world_json)
         sim = SimWorld(world, robots, seed=seed, dirt=dirt)
-        clock = LoopClock()
+        # Calendar time = virtual time: a second run started later (``start``) continues the
+        # first one's history, as a real restart does.
+        clock = LoopClock(wall_offset=0.0)
         oi = {f"memory://{r.name}/oi": r.oi for r in sim.robots}
         if wrap_oi is not None:
             oi = {k: wrap_oi(k, v) for k, v in oi.items()}
@@ -120,10 +125,26 @@ def run_fleet(
             specs,
             store,
             clock=clock,
-            options=options or FleetOptions(survey_passes=2, seed=seed, localization_workers=1),
+            options=options
+            or FleetOptions(
+                survey_passes=2,
+                seed=seed,
+                localization_workers=1,
+                # A night of dirt between the survey passes and before the clean, as
+                # ``cleanfleet sim`` runs it: each pass reads what fell since the last.
+                survey_interval_s=NIGHT_S,
+                wait_before_clean_s=NIGHT_S,
+            ),
             oi_opener=open_oi,
             laser_opener=open_laser,
         )
+        night_rng = np.random.default_rng([seed, 7])
+
+        async def night(seconds: float) -> None:
+            sim.world.dirt.deposit(seconds, night_rng)
+            clock.skip_wall(seconds)
+
+        fleet.skip_time = night
         world_task = asyncio.create_task(sim.run(clock))
         fleet_task = asyncio.create_task(fleet.run())
         h = Harness(sim, fleet, clock, oi)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from planner.dirt import DirtModel, GammaPrior
 
@@ -98,3 +100,54 @@ def test_bad_input() -> None:
         m.posterior()
     with pytest.raises(ValueError, match="q must be"):
         m.rate_upper(1.0, prior=GammaPrior(1, 1))
+
+
+# --- cleaning sessions: passes minutes apart are one cleaning, not a burst of new dirt --------
+
+
+def test_leftover_read_on_a_second_pass_is_not_a_rate() -> None:
+    # The vacuum takes 80 % on the first pass; the second pass 100 s later reads the rest.
+    # Without sessions that leftover (20) over 100 s reads as a rate 36x the truth.
+    naive = DirtModel((1, 1))
+    merged = DirtModel((1, 1), session_gap=600.0)
+    for m in (naive, merged):
+        m.observe([[0, 0], [0, 0]], [0.0, 100.0], [80, 20])
+    assert naive.rate()[0, 0] == pytest.approx(0.2)
+    assert np.isnan(merged.rate()[0, 0])  # one session, and the cell's first: clock only
+    # A night later (3600 s) the next session reads the night's 100 units over two passes.
+    merged.observe([[0, 0], [0, 0]], [3700.0, 3800.0], [80, 20])
+    assert merged.rate()[0, 0] == pytest.approx(100.0 / 3700.0)
+    assert merged.expected(7400.0)[0, 0] == pytest.approx(100.0 / 3700.0 * 3600.0)
+
+
+def test_session_gap_validated() -> None:
+    with pytest.raises(ValueError, match="session_gap"):
+        DirtModel((1, 1), session_gap=-1.0)
+
+
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 2), st.floats(0.0, 5000.0), st.integers(0, 50)),
+        min_size=1,
+        max_size=40,
+    ),
+    st.sampled_from([0.0, 50.0, 600.0]),
+)
+def test_sessions_same_in_one_batch_or_one_by_one(
+    passes: list[tuple[int, float, int]], gap: float
+) -> None:
+    passes = sorted(passes, key=lambda p: p[1])
+    cells = [[0, c] for c, _, _ in passes]
+    times = [t for _, t, _ in passes]
+    reads = [k for _, _, k in passes]
+    batch = DirtModel((1, 3), session_gap=gap)
+    batch.observe(cells, times, reads)
+    single = DirtModel((1, 3), session_gap=gap)
+    for c, t, k in zip(cells, times, reads, strict=True):
+        single.observe([c], t, [k])
+    np.testing.assert_allclose(batch.sum_k, single.sum_k)
+    np.testing.assert_allclose(batch.sum_dt, single.sum_dt)
+    np.testing.assert_array_equal(batch.passes, single.passes)
+    # Pooled totals never exceed what was read, and exposure never exceeds the time span.
+    assert batch.sum_k.sum() <= sum(reads) + 1e-9
+    assert batch.sum_dt.sum() <= 3 * (max(times) - min(times)) + 1e-9

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from planner.dwell import DEFAULT_SPEED_M_S, MAX_SPEED_M_S, DwellTable
+from planner.dwell import DEFAULT_SPEED_M_S, MAX_SPEED_M_S, PAPER_DWELL, DwellTable
 
 
 def test_paper_bins_at_edges() -> None:
@@ -39,3 +39,18 @@ def test_monotone_in_dirt(values: list[float]) -> None:
     v = np.sort(np.array(values))
     d = DwellTable().dwell_seconds(v)
     assert np.all(np.diff(d) >= 0) and d.min() >= 0 and d.max() <= 3
+
+
+@given(st.floats(0.1, 1.0), st.floats(0.0, 200.0))
+def test_table_for_another_cell_keeps_time_per_area(cell: float, density: float) -> None:
+    # ``density`` is dirt per 0.4 m cell; a cell of ``cell`` metres holds (cell/0.4)^2 of it.
+    k = (cell / 0.4) ** 2
+    scaled = PAPER_DWELL.for_cell(cell)
+    here = float(scaled.dwell_seconds(density * k))
+    paper = float(PAPER_DWELL.dwell_seconds(density))
+    assert here == pytest.approx(paper * k, abs=1e-9)
+
+
+def test_table_for_cell_validates() -> None:
+    with pytest.raises(ValueError, match="cell_size"):
+        PAPER_DWELL.for_cell(0.0)

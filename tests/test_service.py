@@ -17,6 +17,7 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -71,23 +72,47 @@ def _notifications(sock: socket.socket) -> list[str]:
             return out
 
 
+class _Notifications:
+    """Drains the notify socket on a thread, as systemd does: a datagram queue nobody reads
+    fills after ~10 messages, and the service (rightly) drops what does not fit."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.got: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.got += _notifications(self.sock)
+            time.sleep(0.02)
+
+    def stop(self) -> list[str]:
+        self._stop.set()
+        self._thread.join()
+        self.got += _notifications(self.sock)
+        return self.got
+
+
 async def _wait_cells(path: Path, want: int, timeout: float) -> tuple[int, bool]:
-    """Start a survey; wait until ``want`` cells are done (or ``timeout``). Returns the cells
-    done and whether any robot was seen surveying."""
+    """Start a survey; wait until the fleet reports ``want`` dirt observations (or
+    ``timeout``). Returns the observations reported and whether any robot was surveying."""
     client = await ControlClient.connect(path)
     try:
         reply = await client.call("survey")
         assert "result" in reply, reply
         end = time.monotonic() + timeout
-        done, surveying = 0, False
+        seen, surveying = 0, False
         while time.monotonic() < end:
             status = (await client.call("status"))["result"]
-            done = sum(int(r.get("cells_done", 0)) for r in status["robots"])
+            # Observations (cell visits with the vacuum on) the fleet has handed to its store.
+            seen = sum(int(r.get("dirt_observations", 0)) for r in status["robots"])
             surveying = surveying or any(r.get("state") == "survey" for r in status["robots"])
-            if done >= want and surveying:
+            if seen >= want and surveying:
                 break
             await asyncio.sleep(0.5)
-        return done, surveying
+        return seen, surveying
     finally:
         await client.close()
 
@@ -111,24 +136,24 @@ def test_sigterm_mid_mission_stops_robots_and_loses_nothing() -> None:
         [sys.executable, "-m", "controller", "run", "--config", str(cfg)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )  # fmt: skip
+    drain = _Notifications(notify)
     try:
-        got: list[str] = []
+        got = drain.got
         end = time.monotonic() + 90
         while not any(m.startswith("READY=1") for m in got):
             assert service.poll() is None, f"service exited early with {service.returncode}"
             assert time.monotonic() < end, f"no READY=1 within 90 s; got {got}"
             time.sleep(0.2)
-            got += _notifications(notify)
         ready_text = next(m for m in got if m.startswith("READY=1"))
         assert "unreachable" not in ready_text, ready_text
         sock_path = tmp / "run" / "control.sock"
         assert (os.stat(sock_path).st_mode & 0o777) == 0o660
-        cells, surveying = asyncio.run(_wait_cells(sock_path, want=2, timeout=30))
+        cells, surveying = asyncio.run(_wait_cells(sock_path, want=2, timeout=75))
         assert surveying, "no robot ever started the survey"
         service.send_signal(signal.SIGTERM)
         rc = service.wait(timeout=15)  # the unit's TimeoutStopSec
         assert rc == 0
-        got += _notifications(notify)
+        got = drain.stop()
         kinds = [m.split("=", 1)[0] for m in got]
         assert "WATCHDOG" in kinds
         assert kinds.index("READY") < kinds.index("STOPPING")
@@ -137,6 +162,7 @@ def test_sigterm_mid_mission_stops_robots_and_loses_nothing() -> None:
         con = sqlite3.connect(tmp / "state" / DB_NAME)
         stored = con.execute("SELECT COUNT(*) FROM dirt_observations").fetchone()[0]
         con.close()
+        assert cells >= 2, "fewer than 2 dirt observations within 75 s"
         assert stored >= cells
         # Robots are stopped and out of Safe/Full (Passive, then Off after Stop): they charge
         # on a dock and no longer move.
@@ -154,4 +180,5 @@ def test_sigterm_mid_mission_stops_robots_and_loses_nothing() -> None:
             world_proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             world_proc.kill()
+        drain.stop()
         notify.close()

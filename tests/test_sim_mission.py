@@ -193,7 +193,11 @@ def test_restart_mid_mission_rebuilds_the_dirt_model_from_the_store(
     assert loaded
     cells = [c for c, _, _ in observed]
     expect = DirtModel.from_events(
-        rebuilt.shape, cells, [t for _, t, _ in observed], [k for _, _, k in observed]
+        rebuilt.shape,
+        cells,
+        [t for _, t, _ in observed],
+        [k for _, _, k in observed],
+        session_gap=FleetOptions().dirt_session_gap_s,
     )
     assert (rebuilt.passes == expect.passes).all()
     assert rebuilt.sum_k == pytest.approx(expect.sum_k)

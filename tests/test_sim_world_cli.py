@@ -131,3 +131,49 @@ def test_sim_world_serves_ptys(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.timeout(60)
+def test_sim_world_night_command_on_stdin_and_eof_stops_it(tmp_path: Path) -> None:
+    truth = tmp_path / "t.jsonl"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller", "sim-world", "--robots", "1", "--seed", "4",
+         "--truth", str(truth), "--truth-period", "0.1", "--control-stdin"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdin is not None and proc.stdout is not None
+        json.loads(proc.stdout.readline())
+
+        def ask(cmd: dict[str, object]) -> dict[str, object]:
+            assert proc.stdin is not None and proc.stdout is not None
+            proc.stdin.write(json.dumps(cmd) + "\n")
+            proc.stdin.flush()
+            reply: dict[str, object] = json.loads(proc.stdout.readline())
+            return reply
+
+        def deposited() -> float:
+            lines = [json.loads(x) for x in truth.read_text().splitlines() if x.strip()]
+            return float(lines[-1]["dirt"]["deposited"])
+
+        time.sleep(0.5)
+        before = deposited()
+        night = ask({"cmd": "night", "seconds": 3600})
+        assert night["ok"] is True and night["seconds"] == 3600.0
+        # The factory's floor gathers thousands of units an hour; the truth shows them at once.
+        assert float(night["deposited"]) > 1000  # type: ignore[arg-type]
+        assert deposited() >= before + float(night["deposited"])  # type: ignore[arg-type]
+        last = json.loads(truth.read_text().splitlines()[-1])
+        assert 0 < last["cleanable"]["rate_share"] < 1
+        assert 0 < last["cleanable"]["remaining"] < last["dirt"]["remaining"]
+        bad = ask({"cmd": "night", "seconds": -5})
+        assert bad["ok"] is False and "seconds" in str(bad["error"])
+        assert ask({"cmd": "fly"})["ok"] is False
+        proc.stdin.close()  # the controller went away: the world must not linger
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

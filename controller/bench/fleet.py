@@ -11,8 +11,9 @@ robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.
 * localization throughput: every robot's tracker matching every scan on the thread pool
   (its worst case), scans matched per second in total and per robot, against the rate
   needed to match a robot at top speed (0.5 m/s) every 10 cm;
-* the loop lag while ``planner.plan`` computes a 10,000-cell plan on a worker thread, with
-  the baseline of the same plan computed on the loop (the stall the thread avoids).
+* the loop lag while ``planner.plan`` computes a 10,000-cell plan in the worker process
+  (:mod:`controller.planwork`, as the mission does), with two baselines: the same plan on
+  the loop (the stall it avoids) and on a thread (which shares the loop's GIL).
 
 Baseline for the lag figures: the same probe on an idle loop, measured first.
 """
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from controller.lagprobe import LagProbe
+from controller.planwork import off_loop
 
 TARGET_LAG_P99_MS = 5.0
 TARGET_CPU_PCT_PER_ROBOT = 2.0
@@ -152,13 +154,22 @@ async def _plan_phase(cells: int) -> dict[str, Any]:
     from planner.plan import plan
 
     grid, dirt, starts = _plan_inputs(cells)
+    await off_loop(len, ())  # start the worker process outside the measurement
+    probe = LagProbe(interval=0.002, window=100_000)
+    probe.start()
+    t0 = time.perf_counter()
+    await off_loop(plan, grid, dirt, starts)
+    threaded = time.perf_counter() - t0
+    await probe.stop()
+    lag = probe.stats()
+    # A second baseline: the same plan on a thread, which shares the loop's GIL.
     probe = LagProbe(interval=0.002, window=100_000)
     probe.start()
     t0 = time.perf_counter()
     await asyncio.to_thread(plan, grid, dirt, starts)
-    threaded = time.perf_counter() - t0
+    on_thread = time.perf_counter() - t0
     await probe.stop()
-    lag = probe.stats()
+    thread_lag = probe.stats()
     probe = LagProbe(interval=0.002, window=100_000)
     probe.start()
     await asyncio.sleep(0.01)
@@ -174,6 +185,7 @@ async def _plan_phase(cells: int) -> dict[str, Any]:
         "loop_lag_ms_while_planning": lag,
         "stall_under_20ms": lag["max_ms"] <= 20.0,
         "baseline_on_loop": {"plan_s": blocking, "loop_stall_ms": probe.stats()["max_ms"]},
+        "baseline_on_thread": {"plan_s": on_thread, "loop_lag_ms": thread_lag},
     }
 
 

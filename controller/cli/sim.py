@@ -50,10 +50,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--explore-max", type=float, default=900.0, help="time box of the mapping survey (sim s)"
     )
     parser.add_argument(
-        "--wait-before-clean",
+        "--night",
         type=float,
-        default=0.0,
-        help="sim seconds the fleet charges between survey and clean while dirt builds up",
+        default=None,
+        help="seconds of dirt that fall between survey passes and before the clean, skipped "
+        "at once (default: the world's dirt cycle; 0 = passes back to back, clean at once)",
     )
     parser.add_argument(
         "--no-keepout",
@@ -72,6 +73,8 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--survey-passes must be in 1..20, got {args.survey_passes}")
     if not args.world.is_file():
         raise SystemExit(f"--world: no such file {args.world}")
+    if args.night is not None and not (math.isfinite(args.night) and 0 <= args.night <= 86_400):
+        raise SystemExit(f"--night must be in [0, 86400] s, got {args.night}")
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise SystemExit(f"--timeout must be > 0 s, got {args.timeout}")
 
@@ -94,11 +97,13 @@ def start_world(
         sys.executable, "-m", "controller", "sim-world",
         "--world", str(args.world), "--robots", str(args.robots),
         "--speed", str(args.speed), "--seed", str(args.seed),
-        "--truth", str(truth), "--truth-period", "0.25",
+        "--truth", str(truth), "--truth-period", "0.25", "--control-stdin",
     ]  # fmt: skip
     # Its own session: a Ctrl-C reaches this process only, which stops the robots first and
     # then the world.
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, start_new_session=True
+    )
     assert proc.stdout is not None
     ready, _, _ = select.select([proc.stdout], [], [], 30.0)
     line = proc.stdout.readline() if ready else b""
@@ -106,6 +111,29 @@ def start_world(
         stop_world(proc)
         raise RuntimeError(f"sim-world printed nothing (exit code {proc.poll()}); see {log.name}")
     return proc, json.loads(line)
+
+
+def world_night(args: argparse.Namespace) -> float:
+    """Seconds of dirt per night: ``--night``, else the world file's dirt cycle."""
+    if args.night is not None:
+        return float(args.night)
+    spec = json.loads(args.world.read_text())
+    return float(spec.get("dirt", {}).get("cycle_s", 0.0))
+
+
+async def night_in_world(
+    proc: subprocess.Popen[bytes], clock: ScaledClock, seconds: float, timeout_s: float = 30.0
+) -> None:
+    """Let ``seconds`` of dirt fall in the world at once, and move the controller's calendar
+    time on by as much: the night between two cleanings, without waiting it out."""
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.write((json.dumps({"cmd": "night", "seconds": seconds}) + "\n").encode())
+    proc.stdin.flush()
+    line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), timeout_s)
+    reply = json.loads(line) if line else {"ok": False, "error": "sim-world closed its stdout"}
+    if not reply.get("ok"):
+        raise RuntimeError(f"sim-world refused the night: {reply.get('error')}")
+    clock.skip_wall(seconds)
 
 
 def stop_world(proc: subprocess.Popen[bytes]) -> None:
@@ -197,7 +225,9 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
     return None
 
 
-async def _control(args: argparse.Namespace, world: dict[str, Any], out: Path) -> dict[str, Any]:
+async def _control(
+    args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
+) -> dict[str, Any]:
     from controller.runreport import read_truth, write_run_dir
 
     clock = ScaledClock(args.speed)
@@ -208,6 +238,7 @@ async def _control(args: argparse.Namespace, world: dict[str, Any], out: Path) -
     # The watchdogs count clock (simulated) seconds; at N x real time a few ms of wall-clock
     # jitter would look like a dead link, so they get JITTER_S of wall time at least.
     stale = max(3, math.ceil(JITTER_S * args.speed / STREAM_PERIOD_S))
+    night = world_night(args)
     options = FleetOptions(
         stale_periods=stale,
         laser_timeout_s=max(1.0, 10 * JITTER_S * args.speed),
@@ -215,11 +246,17 @@ async def _control(args: argparse.Namespace, world: dict[str, Any], out: Path) -
         survey_passes=args.survey_passes,
         seed=args.seed,
         explore_max_s=args.explore_max,
-        wait_before_clean_s=args.wait_before_clean,
+        survey_interval_s=night,
+        wait_before_clean_s=night,
         keepout=() if args.no_keepout else keepout_of(args.world),
     )
     store = Store(out / "state")
     fleet = Fleet(specs, store, clock=clock, options=options)
+
+    async def skip(seconds: float) -> None:
+        await night_in_world(proc, clock, seconds)
+
+    fleet.skip_time = skip
     progress = Progress(fleet, sys.stdout)
     truth_path = Path(world["truth"])
     wall0 = time.perf_counter()
@@ -269,6 +306,7 @@ async def _control(args: argparse.Namespace, world: dict[str, Any], out: Path) -
             "seed": args.seed,
             "world": str(args.world),
             "survey_passes": args.survey_passes,
+            "night_s": night,
             "summary": summary,
         },
     )
@@ -294,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
     proc, world = start_world(args, truth, world_log)
     print("world: " + ", ".join(f"{r['name']} {r['oi']}" for r in world["robots"]))
     try:
-        report = asyncio.run(_control(args, world, out))
+        report = asyncio.run(_control(args, world, out, proc))
     except KeyboardInterrupt:
         print("interrupted: robots stopped, world stopped", file=sys.stderr)
         return 130
@@ -317,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"done: {report['status']} in {report['duration_s']:.0f} sim s ({report['wall_s']:.0f} "
         f"wall s), coverage {100 * report['coverage']:.1f} %, dirt remaining "
-        f"{'-' if frac is None else f'{100 * frac:.1f} %'}; {robots}"
+        f"{'-' if frac is None else f'{100 * frac:.1f} %'} of the cleanable floor; {robots}"
     )
     print(f"run directory: {out}")
     return 0 if report["status"] == "done" and report["coverage"] >= 1.0 else 1

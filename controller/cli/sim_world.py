@@ -4,6 +4,14 @@ Starts :class:`controller.sim.inprocess.SimWorld` on a (scaled) real-time clock 
 each robot's Create 2 OI and URG-04LX laser as its own ``socket://`` endpoint (like ser2net
 on a real robot) or pty, prints one JSON line describing them, and serves until SIGTERM or
 SIGINT.  Ground truth goes to a JSON-lines side file for evaluation only.
+
+With ``--control-stdin`` it also reads JSON-line commands on stdin and answers each with one
+JSON line on stdout (after the first line); end of stdin stops the world, so a world whose
+controller died does not linger:
+
+* ``{"cmd": "night", "seconds": S}`` -- ``S`` seconds of dirt fall at once (Poisson, from
+  its own seeded stream), the night between two cleanings; answers
+  ``{"ok": true, "cmd": "night", "seconds": S, "deposited": units}``.
 """
 
 from __future__ import annotations
@@ -17,10 +25,14 @@ import os
 import signal
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
 from controller.clock import ScaledClock
+from controller.experiment import cleanable_floor
 from controller.sim.inprocess import SimWorld
 from controller.sim.server import Endpoint, close_endpoint, serve_pty_link, serve_tcp_link
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
@@ -36,6 +48,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", type=Path, default=None, help="ground-truth JSON-lines file")
     parser.add_argument(
         "--truth-period", type=float, default=1.0, help="simulated seconds between truth lines"
+    )
+    parser.add_argument(
+        "--control-stdin",
+        action="store_true",
+        help="read JSON-line commands on stdin (a night of dirt); EOF stops the world",
     )
 
 
@@ -93,25 +110,74 @@ async def _serve(args: argparse.Namespace) -> int:
         loop.add_signal_handler(sig, stop.set)
 
     period_ticks = max(1, round(args.truth_period / 0.015))
+    cleanable = cleanable_floor(world, [r["dock"][:2] for r in robots if r["dock"] is not None])
+    rate = world.dirt.rate
     with truth_path.open("w") as truth_file:
+
+        def truth_line(s: SimWorld, grid: bool) -> str:
+            line = s.truth(with_grid=grid)
+            # The floor some part of a Create 2's head can pass over: the share of the dirt a
+            # cleaning can be held to (the rest is under machines and against walls).
+            line["cleanable"] = {
+                "remaining": float(s.world.dirt.amount[cleanable].sum()),
+                "rate_share": float(rate[cleanable].sum() / max(float(rate.sum()), 1e-12)),
+            }
+            return json.dumps(line) + "\n"
 
         def write_truth(s: SimWorld, f: IO[str] = truth_file) -> None:
             if s.ticks % period_ticks == 0:
-                f.write(json.dumps(s.truth(with_grid=s.ticks % (60 * period_ticks) == 0)) + "\n")
+                f.write(truth_line(s, s.ticks % (60 * period_ticks) == 0))
                 f.flush()
 
         runner = asyncio.create_task(sim.run(ScaledClock(args.speed), on_tick=write_truth))
         stopper = asyncio.create_task(stop.wait())
-        await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        waits = {runner, stopper}
+        if args.control_stdin:
+            waits.add(asyncio.create_task(_commands(sim, args.seed, truth_file, truth_line)))
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        for t in waits - {runner}:
+            t.cancel()
         runner.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await runner
-        stopper.cancel()
-        truth_file.write(json.dumps(sim.truth(with_grid=True)) + "\n")
+        truth_file.write(truth_line(sim, True))
     for ep in endpoints:
         await close_endpoint(ep)
     sim.close()
     return 0
+
+
+async def _commands(
+    sim: SimWorld, seed: int, truth: IO[str], truth_line: Callable[[SimWorld, bool], str]
+) -> None:
+    """Serve stdin commands until EOF (then the world stops)."""
+    loop = asyncio.get_running_loop()
+    reader = asyncio.StreamReader(limit=1 << 16)
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+    # Nights draw from their own stream: the world's own randomness is the same with or
+    # without them.
+    night_rng = np.random.default_rng([seed, 0x4E49474854])
+    while line := await reader.readline():
+        try:
+            cmd = json.loads(line)
+            if cmd.get("cmd") != "night":
+                raise ValueError(f"unknown cmd {cmd.get('cmd')!r} (known: night)")
+            seconds = float(cmd["seconds"])
+            if not (math.isfinite(seconds) and 0 <= seconds <= 30 * 86_400):
+                raise ValueError(f"seconds must be in [0, 2592000], got {seconds!r}")
+            units = sim.world.dirt.deposit(seconds, night_rng)
+            truth.write(truth_line(sim, True))
+            truth.flush()
+            reply: dict[str, Any] = {
+                "ok": True,
+                "cmd": "night",
+                "seconds": seconds,
+                "deposited": units,
+            }
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            reply = {"ok": False, "error": str(exc)}
+        sys.stdout.write(json.dumps(reply) + "\n")
+        sys.stdout.flush()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,6 +34,7 @@ from controller.lidar.scip import (
     VersionInfo,
 )
 from controller.lidar.urg import VirtualURG04LX
+from controller.timesync import MinDelaySync
 
 READ_SIZE = 4096
 
@@ -57,7 +58,8 @@ class LaserClient:
 
     ``start()`` brings the sensor into MD streaming; ``scans()`` yields one Scan per revolution
     (angles from the PP parameters, ranges in metres with nan for error codes, ``t`` the
-    client-clock time of receipt).  Damaged replies are counted, never raised.  A consumer
+    client-clock time its front beam was measured, from the device's stamp by
+    :class:`~controller.timesync.MinDelaySync`; never later than its receipt).  Damaged replies are counted, never raised.  A consumer
     slower than 10 Hz gets the freshest scans: older queued ones are dropped and counted.
     """
 
@@ -92,6 +94,8 @@ class LaserClient:
         self.stream_errors = 0  # MD blocks whose status was not 99 (hardware trouble, 0M…)
         self.stale_replies = 0  # replies nobody was waiting for
         self.device_ms = 0  # last scan's time stamp, unwrapped past the 24-bit timer wrap
+        # Scans are stamped with when they were measured, not when they arrived.
+        self.sync = MinDelaySync()
         self._last_stamp: int | None = None
         self._wraps = 0
         self._scans: asyncio.Queue[Scan | None] = asyncio.Queue(maxsize=queue_size)
@@ -279,8 +283,13 @@ class LaserClient:
         ranges = np.where(ok, raw / 1000.0, np.nan)
         self._stamp(ev.timestamp_ms)
         self.scans_received += 1
+        # The stamp is taken at step 0 and the data can leave once its last step is measured:
+        # the least-delayed arrivals pin that moment to host time.  The scan's time is its
+        # front beam's (AFRT), the middle of the sweep, that many steps earlier.
+        step_s = 60.0 / (params.scan_rpm * params.ares)
+        done = self.sync.observe(self.device_ms / 1000.0 + (ev.last + 1) * step_s, t)
         return Scan(
-            t=t,
+            t=done - (ev.last + 1 - params.afrt) * step_s,
             angles=angles,
             ranges=ranges,
             max_range=params.dmax_mm / 1000.0,

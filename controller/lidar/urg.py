@@ -35,6 +35,8 @@ SCAN_RPM = 600
 SCAN_PERIOD_US = 60_000_000 // SCAN_RPM  # 100 000 µs
 # Data of a revolution is complete once step 768 has been measured.
 READY_AFTER_US = math.ceil((STEP_MAX + 1) * SCAN_PERIOD_US / ARES)
+# The front beam (AFRT), the middle of the sweep, is measured this long after step 0.
+FRONT_AFTER_US = round(AFRT * SCAN_PERIOD_US / ARES)
 
 # Error codes the URG-04LX puts in place of a distance (§6).
 CODE_FAR = 0  # "possibly an object at 22 m": nothing hit at all
@@ -106,7 +108,11 @@ class VirtualURG04LX:
         self._rng = np.random.default_rng(seed)
         self._angles = step_angles()
         self._t_us = 0  # integer µs since power-on: scan phases stay exact over hours
-        self.scans_measured = 0
+        self.scans_measured = 0  # revolutions sent
+        self.revolutions_taken = 0  # revolutions measured (at their front beam)
+        # A revolution is taken whole at the instant of its front beam (the middle of the
+        # sweep, what a host reads the scan's time as) and sent once it is complete.
+        self._held: tuple[int, npt.NDArray[np.int64]] | None = None
 
     # -- time -------------------------------------------------------------------------------
     @property
@@ -130,16 +136,25 @@ class VirtualURG04LX:
         """Let ``dt`` seconds pass: every revolution completed meanwhile is measured and sent."""
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
-        end = self._t_us + round(dt * 1e6)
-        ready = self._next_ready_us(self._t_us)
+        begin = self._t_us
+        end = begin + round(dt * 1e6)
+        ready = self._next_ready_us(begin)
         # Only a command can create a consumer, and commands arrive between steps.
         while ready <= end and self.server.has_consumers:
             self._set_time(ready)
             start_ms = (ready - READY_AFTER_US) // 1000
             if self.server.wants_scan(start_ms):
-                self.server.on_scan(start_ms, self.measure())
+                held = self._held
+                values = held[1] if held is not None and held[0] == ready else self.measure()
+                self.server.on_scan(start_ms, values)
                 self.scans_measured += 1
             ready += SCAN_PERIOD_US
+        if self._held is not None and self._held[0] <= end:
+            self._held = None  # sent above, or nobody wanted it
+        # The revolution in progress: measure it in the step its front beam passes in.
+        front = ready - READY_AFTER_US + FRONT_AFTER_US
+        if self.server.has_consumers and begin < front <= end:
+            self._held = (ready, self.measure())
         self._set_time(end)
 
     def _set_time(self, t_us: int) -> None:
@@ -158,6 +173,7 @@ class VirtualURG04LX:
     # -- physics ------------------------------------------------------------------------------
     def measure(self) -> npt.NDArray[np.int64]:
         """One revolution: raw values for steps 0..768 (error codes where nothing measurable)."""
+        self.revolutions_taken += 1
         true = np.asarray(self.range_fn(self._angles), dtype=np.float64)
         if true.shape != self._angles.shape:
             raise ValueError(f"range_fn must return shape {self._angles.shape}, got {true.shape}")

@@ -36,6 +36,7 @@ from controller.localization.slam import Slam, SlamConfig
 from controller.sim.inprocess import SimRobot, SimWorld
 from controller.sim.world import World
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
+from controller.timesync import PoseHistory
 from oi import commands as C
 from oi.odometry import Odometry
 from oi.stream import Frame, StreamParser
@@ -183,16 +184,21 @@ class _TruthTape:
     def on_tick(self, sim: SimWorld) -> None:
         now = self.clock.now()
         for i, (laser, body) in enumerate(zip(sim.lasers, sim.bodies, strict=True)):
-            if laser.scans_measured != self.seen[i]:
-                self.seen[i] = laser.scans_measured
+            # A revolution is taken at its front beam and sent once complete: the tape keeps
+            # the pose of the moment it was taken.
+            if laser.revolutions_taken != self.seen[i]:
+                self.seen[i] = laser.revolutions_taken
                 self.tapes[i].append((now, np.array(body.pose, dtype=np.float64)))
 
     def at(self, i: int, t: float) -> F64:
-        """Truth of robot ``i``'s latest revolution measured by host time ``t``."""
+        """Truth of robot ``i``'s revolution taken nearest host time ``t`` (revolutions are
+        100 ms apart; the tape's stamp is the end of the world tick it was taken in)."""
         tape = self.tapes[i]
         k = len(tape) - 1
         while k > 0 and tape[k][0] > t:
             k -= 1
+        if k + 1 < len(tape) and abs(tape[k + 1][0] - t) < abs(tape[k][0] - t):
+            k += 1
         return tape[k][1]
 
 
@@ -221,6 +227,7 @@ class _Host:
         self.parser = StreamParser(list(STREAM_IDS))
         self.odom = Odometry()
         self.odom_pose = np.zeros(3)
+        self.odom_history = PoseHistory()
         self.frames = 0
         self.pose = self.start.copy()  # latest estimate, world frame
         self.follower = RouteFollower(
@@ -244,6 +251,7 @@ class _Host:
                 if isinstance(ev, Frame):
                     p = self.odom.update(ev[43], ev[44])
                     self.odom_pose = np.array([p.x, p.y, p.theta])
+                    self.odom_history.add(self.clock.now(), p)
                     self.frames += 1
 
     def _blocked(self) -> bool:
@@ -277,7 +285,9 @@ class _Host:
         async for scan in laser.scans():
             if self.frames == 0:
                 continue
-            odom = self.odom_pose.copy()
+            # The odometry of the moment the scan was taken, not of its arrival.
+            at = self.odom_history.at(scan.t)
+            odom = self.odom_pose.copy() if at is None else np.array([at.x, at.y, at.theta])
             c0 = time.thread_time()
             est, conf = self._estimate(scan, odom)
             self.log.cpu_s += time.thread_time() - c0

@@ -1,0 +1,38 @@
+"""The planner in its worker process: same plan as in-process, in real and in virtual time."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from controller.clock import LoopClock, run_virtual
+from controller.planwork import off_loop
+from planner.grid import Grid
+from planner.plan import plan
+
+
+def _inputs() -> tuple[Grid, np.ndarray, list[tuple[int, int]]]:
+    free = np.ones((12, 15), dtype=bool)
+    free[4:8, 6:9] = False
+    dirt = np.random.default_rng(3).gamma(2.0, 10.0, size=free.shape)
+    return Grid(free), dirt, [(0, 0), (11, 14)]
+
+
+def test_off_loop_plan_equals_the_direct_plan() -> None:
+    grid, dirt, starts = _inputs()
+    direct = plan(grid, dirt, starts, seed=1)
+    remote = asyncio.run(off_loop(plan, grid, dirt, starts, seed=1))
+    assert remote.to_json() == direct.to_json()
+
+
+def test_off_loop_freezes_virtual_time_while_it_works() -> None:
+    grid, dirt, starts = _inputs()
+
+    async def main() -> float:
+        clock = LoopClock()
+        t0 = clock.now()
+        await off_loop(plan, grid, dirt, starts)
+        return clock.now() - t0
+
+    assert run_virtual(main) == 0.0
