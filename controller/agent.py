@@ -137,6 +137,7 @@ class RobotAgent:
         self._undocking = False  # reversing off the dock in Full mode
         self._dock_after_cell = False
         self._cleaning = False
+        self._cleaning_epoch = -1
         self.cells_done: list[Cell] = []
         self.cells_skipped: list[Cell] = []
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
@@ -385,9 +386,13 @@ class RobotAgent:
     # --- motion ----------------------------------------------------------------------------
 
     def _set_cleaning(self, on: bool) -> None:
-        if on != self._cleaning:
+        sup = self.supervisor
+        # Also re-send "on" when the link may have lost it (a restart, a mode change, a stop
+        # by the watchdog): the robot does not report its motors, so believing it is not enough.
+        if on != self._cleaning or (on and self._cleaning_epoch != sup.actuator_epoch):
             self._cleaning = on
-            self.supervisor.set_cleaning(on)
+            self._cleaning_epoch = sup.actuator_epoch
+            sup.set_cleaning(on)
 
     async def _motion_loop(self) -> None:
         period = 1.0 / self.config.motion_rate_hz

@@ -151,7 +151,16 @@ class _VirtualSelector(selectors.BaseSelector):
         ready = self._real.select(0)
         if ready or timeout is None:
             return ready if ready or timeout is not None else self._real.select(None)
-        self._loop._virtual_now += timeout
+        now = self._loop._virtual_now
+        new = now + timeout
+        # asyncio computed timeout = when - now; now + timeout can miss ``when`` by an ulp
+        # (a timer would then seem to fire early or late).  Jump to the timer itself.
+        scheduled = getattr(self._loop, "_scheduled", None)
+        if scheduled:
+            when = scheduled[0].when()
+            if abs(when - new) <= 1e-9 * max(1.0, abs(when)):
+                new = when
+        self._loop._virtual_now = max(now, new)
         return []
 
     def close(self) -> None:

@@ -41,7 +41,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -127,29 +126,57 @@ def cleanable_floor(world: World, starts: Sequence[tuple[float, float]]) -> npt.
 
 
 class CoverageTracker:
-    """Marks the fine cells under each robot's inlet on every world tick the vacuum runs."""
+    """Marks the fine cells under each robot's inlet on every world tick the vacuum runs.
+
+    A tick only notes the pose; the footprints are marked in batches (numpy, not 35 Python
+    steps per robot and tick) whenever :attr:`covered` or :attr:`coverage` is read."""
+
+    # Poses noted between two batches: bounds the memory a long phase holds.
+    BATCH = 8192
 
     def __init__(self, sim: SimWorld) -> None:
         self.world = sim.world
         self._bodies = sim.bodies
         self._devices = sim.devices
-        self.covered = np.zeros(sim.world.shape, dtype=bool)
-        self._flat = self.covered.reshape(-1)  # a view: marks land in ``covered``
+        self._covered = np.zeros(sim.world.shape, dtype=bool)
+        self._flat = self._covered.reshape(-1)  # a view: marks land in ``_covered``
         self.cleanable = cleanable_floor(sim.world, [(b.x, b.y) for b in self._bodies])
+        self._poses: list[tuple[float, float, float]] = []
+        fp = np.array(FOOTPRINT, dtype=np.float64)
+        self._px, self._py = fp[:, 0], fp[:, 1]
 
     def on_tick(self, sim: SimWorld) -> None:
-        w = self.world
-        res, (gx, gy), ncols = w.resolution, w.origin, w.shape[1]
-        flat = self._flat
+        poses = self._poses
         for body, device in zip(self._bodies, self._devices, strict=True):
             act = device.actuators
             if act.vacuum <= 0 and act.main_brush == 0:
                 continue
-            c, s = math.cos(body.theta), math.sin(body.theta)
-            for px, py in FOOTPRINT:
-                wx = body.x + c * px - s * py
-                wy = body.y + s * px + c * py
-                flat[int((wy - gy) / res) * ncols + int((wx - gx) / res)] = True
+            poses.append((body.x, body.y, body.theta))
+        if len(poses) >= self.BATCH:
+            self._mark()
+
+    def _mark(self) -> None:
+        if not self._poses:
+            return
+        p = np.array(self._poses, dtype=np.float64)
+        self._poses = []
+        w = self.world
+        res, (gx, gy), ncols = w.resolution, w.origin, w.shape[1]
+        x, y = p[:, 0:1], p[:, 1:2]
+        c, s = np.cos(p[:, 2:3]), np.sin(p[:, 2:3])
+        # The same arithmetic, in the same order, as one point at a time; int() truncates
+        # toward zero as astype does.
+        wx = x + c * self._px - s * self._py
+        wy = y + s * self._px + c * self._py
+        rows = ((wy - gy) / res).astype(np.intp)
+        cols = ((wx - gx) / res).astype(np.intp)
+        self._flat[(rows * ncols + cols).ravel()] = True
+
+    @property
+    def covered(self) -> npt.NDArray[np.bool_]:
+        """Fine cells the inlet has passed over (padded grid, row 0 at the bottom)."""
+        self._mark()
+        return self._covered
 
     @property
     def coverage(self) -> float:
@@ -535,12 +562,18 @@ async def _fleet_on_sim(
     state_dir: Path,
     options: Any,
     on_tick: Callable[[SimWorld], None] | None,
+    nights: np.random.Generator | None = None,
 ) -> Any:
-    """A Fleet on ``sim``'s in-memory links, running, on the loop's (virtual) clock."""
+    """A Fleet on ``sim``'s in-memory links, running, on the loop's (virtual) clock.
+
+    Calendar time is virtual time (plus the nights skipped), so that the clean, started at
+    the survey's calendar end plus the deposit's age, sees the dirt model's own time line.
+    With ``nights`` the fleet's waits for dirt are skipped: the world's dirt falls for that
+    long (drawn from ``nights``) and calendar time jumps, as ``cleanfleet sim`` does."""
     from controller.fleet import Fleet, RobotSpec, memory_openers
     from controller.store import Store
 
-    clock = LoopClock()
+    clock = LoopClock(wall_offset=0.0)
     oi = {f"memory://{r.name}/oi": r.oi for r in sim.robots}
     laser = {f"memory://{r.name}/laser": r.laser for r in sim.robots}
     open_oi, open_laser = memory_openers(oi, laser)
@@ -553,6 +586,14 @@ async def _fleet_on_sim(
     fleet = Fleet(
         specs, store, clock=clock, options=options, oi_opener=open_oi, laser_opener=open_laser
     )
+    if nights is not None:
+        rng = nights
+
+        async def night(seconds: float) -> None:
+            sim.world.dirt.deposit(seconds, rng)
+            clock.skip_wall(seconds)
+
+        fleet.skip_time = night
     world_task = asyncio.create_task(sim.run(clock, on_tick=on_tick))
     fleet_task = asyncio.create_task(fleet.run())
     try:
@@ -590,23 +631,26 @@ def run_survey(
     """The fleet's survey on its own world — given the floor plan (or, with ``explore``, the
     first robot maps it), dirt passes, then dock; leaves the fleet's store in
     ``out_dir/state`` and a summary in ``out_dir/survey.json``."""
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     w, settings = load_world(world)
     sim = SimWorld(w, robots, seed=survey_seed(seed), dirt=settings)
     state = out_dir / "state"
     if state.exists():
         shutil.rmtree(state)
-    options = fleet_options(world, seed, "default")
+    # Survey passes a dirt cycle apart: each reads a cycle's dirt, not what the last pass
+    # left behind seconds earlier (that inflated the rates ~36-fold).
+    options = replace(fleet_options(world, seed, "default"), survey_interval_s=settings.cycle_s)
+    nights = np.random.default_rng([survey_seed(seed), 7])
 
     async def main() -> dict[str, Any]:
-        async with _fleet_on_sim(sim, state, options, None) as fleet:
+        async with _fleet_on_sim(sim, state, options, None, nights) as fleet:
             if not explore:
                 from controller.mission import save_map, set_map
 
                 set_map(fleet, *floor_plan(sim))
                 await save_map(fleet, None)
             _, summary = await _mission(fleet, SURVEY_PHASES, MISSION_MAX_S)
-            return {"summary": summary, "end_t": fleet.clock.now()}
+            return {"summary": summary, "end_t": fleet.clock.now(), "end_wall": fleet.clock.wall()}
 
     try:
         out = run_virtual(main)
@@ -619,9 +663,12 @@ def run_survey(
         "robots": robots,
         "explore": explore,
         "end_t": out["end_t"],
+        "end_wall": out["end_wall"],
+        "survey_interval_s": options.survey_interval_s,
         "status": out["summary"]["status"],
         "mission": out["summary"],
         "wall_s": time.perf_counter() - t,
+        "cpu_s": time.process_time() - cpu,
     }
     (out_dir / SURVEY_FILE).write_text(json.dumps(info, indent=1, default=float))
     return info
@@ -633,7 +680,7 @@ def _cached_survey(survey_dir: Path, spec: ArmSpec) -> dict[str, Any] | None:
         return None
     info: dict[str, Any] = json.loads(path.read_text())
     key = (info["seed"], info["world"], info["robots"], info.get("explore", False))
-    same = key == (spec.seed, spec.world, spec.robots, spec.explore)
+    same = key == (spec.seed, spec.world, spec.robots, spec.explore) and "end_wall" in info
     return info if same and (survey_dir / "state").is_dir() else None
 
 
@@ -669,7 +716,7 @@ def _timed_clean(
     options = fleet_options(spec.world, spec.seed, method)
     # The deposit is what gathers over the world's initial cycles: the fleet cleans that long
     # after its survey, so its dirt model predicts the dirt that is really there.
-    start = float(survey["end_t"]) + settings.initial_cycles * settings.cycle_s
+    start = float(survey["end_wall"]) + settings.initial_cycles * settings.cycle_s
 
     async def main() -> dict[str, Any]:
         async with _fleet_on_sim(sim, state, options, tracker.on_tick) as fleet:
@@ -739,7 +786,7 @@ def _timed_clean(
 
 def run_arm(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]]]:
     """One arm of one run, in this process, in virtual time."""
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     if spec.arm == "a":
         result, arrays = run_builtin(spec)
     else:
@@ -747,6 +794,8 @@ def run_arm(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]]]
     result["world"] = spec.world
     result["live_dirt"] = spec.live_dirt
     result["wall_s"] = time.perf_counter() - t
+    # CPU of this process, all threads: what the experiment's time budget is made of.
+    result["cpu_s"] = time.process_time() - cpu
     return result, arrays
 
 
@@ -826,7 +875,8 @@ def _run_job(spec: ArmSpec, out_dir: Path, log: Callable[[str], None]) -> dict[s
         f"  {out_dir.name} arm {spec.arm}: {result['duration_s']:.0f} s, "
         f"battery {result['battery_used_pct']:.1f} %, "
         f"dirt left {100 * result['dirt']['remaining_frac']:.1f} %, "
-        f"coverage {100 * result['coverage']:.0f} % (wall {result['wall_s']:.0f} s)"
+        f"coverage {100 * result['coverage']:.0f} % "
+        f"(wall {result['wall_s']:.0f} s, cpu {result.get('cpu_s', 0.0):.0f} s)"
     )
     return result
 
@@ -836,7 +886,8 @@ def run_experiment(
 ) -> dict[str, Any]:
     """Every arm of every run as its own process, ``cfg.jobs`` at a time; writes results.json.
 
-    A run's fleet arms share one survey: its job runs first and then queues them."""
+    A run's fleet arms share one survey: its job runs first and then queues them.  The order
+    is surveys, fleet arms, then the built-in arms (the shortest jobs last)."""
     t = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = run_seeds(cfg.seed, cfg.runs)
@@ -852,7 +903,10 @@ def run_experiment(
                            explore=cfg.explore)  # fmt: skip
             _subprocess(replay_argv(base, d, survey_only=True), f"survey seed {seed}")
             info = json.loads((d / "survey" / SURVEY_FILE).read_text())
-            log(f"  run-{i:02d} survey: {info['end_t']:.0f} s (wall {info['wall_s']:.0f} s)")
+            log(
+                f"  run-{i:02d} survey: {info['end_t']:.0f} s "
+                f"(wall {info['wall_s']:.0f} s, cpu {info.get('cpu_s', 0.0):.0f} s)"
+            )
             specs = [replace(base, arm=a) for a in fleet_arms]
             return [(sp, pool.submit(_run_job, sp, d, log)) for sp in specs]
 
@@ -864,9 +918,7 @@ def run_experiment(
             for i, s in enumerate(seeds)
             if "a" in cfg.arms
         ]
-        done: list[tuple[int, ArmSpec, Future[dict[str, Any]]]] = [
-            (i, spec, pool.submit(_run_job, spec, d, log)) for i, spec, d in singles
-        ]
+        done: list[tuple[int, ArmSpec, Future[dict[str, Any]]]] = []
         for i, fut in surveys:
             try:
                 done += [(i, spec, f) for spec, f in fut.result()]
@@ -874,6 +926,9 @@ def run_experiment(
                 # A failed run is recorded, not fatal: the other runs still make the table.
                 by_run[i].setdefault("errors", {})["survey"] = str(exc)[-2000:]
                 log(f"  run-{i:02d} survey FAILED (see results.json)")
+        # The short built-in arms queue last, behind every fleet arm: they fill the gaps at
+        # the end instead of leaving one long fleet arm running alone.
+        done += [(i, spec, pool.submit(_run_job, spec, d, log)) for i, spec, d in singles]
         for i, spec, f in done:
             d = out_dir / f"run-{i:02d}"
             by_run[i]["replay"][spec.arm] = " ".join(replay_argv(spec, d))

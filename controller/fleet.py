@@ -89,6 +89,9 @@ class FleetOptions:
     #: Passes of one cell this close together are one cleaning session in the dirt model:
     #: the second pass reads what the first left behind, not new dirt.
     dirt_session_gap_s: float = 900.0
+    #: Drive cells that border a wall or machine as close to it as the robot fits with this
+    #: margin (controller.sweep); 0 drives every cell through its centre.
+    hug_margin_m: float = 0.05
     match_every_m: float = 0.10  # scan-match whenever the robot moved this far ...
     match_every_rad: float = math.radians(5.0)  # ... or turned this much
     fail_after_s: float = 8.0  # a robot silent (stale link) this long mid-task has failed
@@ -117,6 +120,7 @@ class FleetOptions:
             ("wait_before_clean_s", self.wait_before_clean_s, 0.0, 86_400.0),
             ("survey_interval_s", self.survey_interval_s, 0.0, 86_400.0),
             ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),
+            ("hug_margin_m", self.hug_margin_m, 0.0, 1.0),
             ("match_every_m", self.match_every_m, 0.0, 10.0),
             ("match_every_rad", self.match_every_rad, 0.0, math.pi),
             ("fail_after_s", self.fail_after_s, 0.1, 3600.0),
@@ -210,14 +214,29 @@ class GridRef:
     def __init__(self, grid: Grid | None = None) -> None:
         self.grid = grid
         self.nogo: set[Cell] = set()
+        self._points: F64 | None = None
+        self._points_grid: Grid | None = None
 
     def require(self) -> Grid:
         if self.grid is None:
             raise ValueError("no map yet: survey first")
         return self.grid
 
+    def set_points(self, points: F64 | None) -> None:
+        """Where each cell of the current grid is driven through (controller.sweep), or None
+        for the centres.  A later grid (exploration replaces it) falls back to centres."""
+        g = self.require()
+        if points is not None and points.shape != (g.rows, g.cols, 2):
+            raise ValueError(f"points must have shape {(g.rows, g.cols, 2)}, got {points.shape}")
+        self._points, self._points_grid = points, g
+
     def center_of(self, r: int, c: int) -> tuple[float, float]:
-        return self.require().center_of(r, c)
+        """The point the robot drives through in cell (r, c)."""
+        g = self.require()
+        if self._points is not None and self._points_grid is g:
+            p = self._points[r, c]
+            return float(p[0]), float(p[1])
+        return g.center_of(r, c)
 
     def cell_of(self, x: float, y: float) -> Cell:
         return self.require().cell_of(x, y)

@@ -37,6 +37,7 @@ from controller.lagprobe import LagProbe
 from controller.motion import Cell, PathStep, steps_from
 from controller.planwork import off_loop
 from controller.robot_state import Event, State
+from controller.sweep import sweep_points
 from planner.dirt import DirtModel
 from planner.dwell import PAPER_DWELL
 from planner.grid import Grid
@@ -735,6 +736,19 @@ def set_map(
         keepout=opts.keepout,
     )
     fleet.grid.grid = grid
+    if opts.hug_margin_m > 0:
+        fleet.grid.set_points(
+            sweep_points(
+                grid,
+                occupancy,
+                resolution,
+                origin,
+                robot_radius=opts.robot_radius_m,
+                margin=opts.hug_margin_m,
+                avoid=[u.spec.dock[:2] for u in fleet.units.values()],
+                keepout=opts.keepout,
+            )
+        )
     return grid
 
 

@@ -5,9 +5,23 @@ wheel speeds for Drive Direct and whether the cleaning motors should run.  The a
 at >= 20 Hz and turns the result into OI bytes, so this module never touches a link or a
 clock and the same code drives a simulated unicycle in tests.
 
-A cell path is the planner's tour: ``(row, col)`` cells, each with a dwell time.  The robot
-drives through cells with no dwell and stops at the centre of a cell with dwell, holding
-still with vacuum and brushes on for that long.
+A cell path is the planner's tour: ``(row, col)`` cells, each with a dwell time.  Dwell is a
+*slow pass*: the robot drives through a dwell cell at the speed that makes its time in the
+cell the transit time plus the dwell, ``v = L / (L / v_max + dwell)``, so every part of the
+swath under the 0.2 m-deep cleaning head gets the extra time, not just a head-sized patch at
+the centre.  Below ``min_pass_speed`` the rest is spent standing at the centre, and the last
+cell of a path (or of a leg that must stop there) ends with a stop that makes up the time.
+A dwell cell where the path turns is such a stop: a slow pass would cut the corner through
+its inside quarter and leave the rest of the cell dirty.
+
+Where the path turns round an obstacle's corner (the cell inside the turn is not free), the
+robot stops at the corner cell's centre and turns in place: pure pursuit would cut the corner
+and a cell beside an obstacle leaves the robot only a few centimetres.  Every leg starts by
+turning in place to face its path, so a robot never sweeps an arc into a wall.  After a safety
+stop (a bump) the robot heads straight for the centre of the cell it was going to, and when
+``max_recoveries`` such retries end in a bump too it gives that cell up (reported skipped,
+the coordinator sweeps it later) instead of pushing into the same obstacle until it is
+declared stuck.
 
 :class:`CellReservations` is shared by every agent of a fleet (one event loop, so plain dicts
 are atomic).  A robot may only head for a cell it has reserved, so two robots never head for
@@ -20,6 +34,7 @@ so waiting can never deadlock the fleet.
 from __future__ import annotations
 
 import enum
+import itertools
 import math
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -35,6 +50,8 @@ Cell = tuple[int, int]
 
 MAX_SPEED_M_S = 0.5  # the Create 2's top wheel speed (spec: Drive Direct ±500 mm/s)
 DEFAULT_CLEAN_SPEED_M_S = 0.25
+# Slowest slow pass: below it the robot stands at the cell's centre for the rest of the dwell.
+MIN_PASS_SPEED_M_S = 0.05
 WHEEL_BASE_M = 0.235
 
 
@@ -197,10 +214,24 @@ class PurePursuit:
         p = points[i] + t * (points[i + 1] - points[i])
         return float(p[0]), float(p[1])
 
+    @staticmethod
+    def heading_error(pose: Pose2D, target: tuple[float, float]) -> float:
+        """Angle (rad, CCW positive) from the robot's heading to the direction of ``target``."""
+        dx, dy = target[0] - pose.x, target[1] - pose.y
+        if dx * dx + dy * dy < 1e-12:
+            return 0.0
+        return _wrap(math.atan2(dy, dx) - pose.theta)
+
     def steer(
-        self, pose: Pose2D, target: tuple[float, float], remaining_m: float, limits: MotionLimits
+        self,
+        pose: Pose2D,
+        target: tuple[float, float],
+        remaining_m: float,
+        limits: MotionLimits,
+        v_cap: float | None = None,
     ) -> tuple[float, float]:
-        """Desired (v, omega) towards a lookahead ``target`` with ``remaining_m`` to the stop."""
+        """Desired (v, omega) towards a lookahead ``target`` with ``remaining_m`` to the stop,
+        at most ``v_cap`` forward (a slow pass)."""
         dx, dy = target[0] - pose.x, target[1] - pose.y
         c, s = math.cos(pose.theta), math.sin(pose.theta)
         xl, yl = c * dx + s * dy, -s * dx + c * dy
@@ -212,6 +243,8 @@ class PurePursuit:
             return 0.0, math.copysign(limits.max_turn_rate, alpha)
         # Slow down so that the stop point is reached at the deceleration limit.
         v = min(limits.max_speed, math.sqrt(2.0 * limits.max_accel * max(remaining_m, 0.0)))
+        if v_cap is not None:
+            v = min(v, v_cap)
         v *= max(0.2, math.cos(alpha))
         omega = v * 2.0 * yl / d2
         if abs(omega) > limits.max_turn_rate:
@@ -341,15 +374,27 @@ class FollowerStats:
     cells_done: int = 0
 
 
+@dataclass(frozen=True)
+class _Zone:
+    """A dwell cell's stretch of a leg (arc length, m) and the speed of its slow pass."""
+
+    start: float
+    end: float
+    speed: float
+    step: int
+
+
 @dataclass
 class CellPathFollower:
     """Drives one robot through a cell path; call :meth:`update` at >= 20 Hz.
 
     The robot follows a *leg* at a time: the polyline from where it stands through the
-    transit cells up to the next cell with a dwell (or the last cell).  It holds a
-    reservation for the cell it heads for and the one it is leaving; ``neighbors`` (e.g.
-    ``Grid.neighbors``) enables re-routing around reserved cells, without it a blocked robot
-    waits until timeout and then skips the cell.
+    cells up to the next place it must stop (a reversal, a corner round an obstacle, a cell
+    whose dwell is too long for a slow pass, or the last cell).  It holds a reservation for
+    the cell it heads for and the one it is leaving; ``neighbors`` (e.g. ``Grid.neighbors``,
+    free 4-neighbours) tells which corners have an obstacle inside and enables re-routing
+    around reserved cells; without it corners are cut and a blocked robot waits until
+    timeout and then skips the cell.
     """
 
     robot: str
@@ -363,6 +408,9 @@ class CellPathFollower:
     wait_timeout_s: float = 5.0
     give_up_factor: float = 4.0  # skip a blocked cell with no way round after this many timeouts
     clean_in_transit: bool = True
+    min_pass_speed: float = MIN_PASS_SPEED_M_S
+    align_tol_rad: float = math.radians(12.0)
+    max_recoveries: int = 3  # straight retries after safety stops before a cell is given up
     stats: FollowerStats = field(default_factory=FollowerStats)
 
     def __post_init__(self) -> None:
@@ -370,6 +418,15 @@ class CellPathFollower:
             raise ValueError(f"arrive_tol_m must be in [0.005, 1] m, got {self.arrive_tol_m!r}")
         if not 0.0 < self.wait_timeout_s <= 3600.0:
             raise ValueError(f"wait_timeout_s must be in (0, 3600] s, got {self.wait_timeout_s!r}")
+        if not 0.0 < self.min_pass_speed <= self.limits.max_speed:
+            raise ValueError(
+                f"min_pass_speed must be in (0, {self.limits.max_speed}] m/s, "
+                f"got {self.min_pass_speed!r}"
+            )
+        if not 0.0 < self.align_tol_rad <= math.pi:
+            raise ValueError(f"align_tol_rad must be in (0, pi], got {self.align_tol_rad!r}")
+        if not 1 <= self.max_recoveries <= 1000:
+            raise ValueError(f"max_recoveries must be in 1..1000, got {self.max_recoveries!r}")
         self._steps: list[PathStep] = list(self.steps)
         self._twist = Twist(self.limits)
         self._next = 0  # index of the step being headed for
@@ -377,7 +434,13 @@ class CellPathFollower:
         self._leg_cum: npt.NDArray[np.float64] = np.zeros(1)
         self._leg_first = 0  # step index of leg point 1 (point 0 is where the leg began)
         self._leg_end = 0  # step index of the leg's stop
+        self._zones: list[_Zone] = []
         self._seg = 0
+        self._align = False  # turning in place to face the leg before driving it
+        self._truncated = False  # the leg was cut short for finish_current_cell
+        self._zone_t: dict[int, float] = {}  # step -> when the robot entered its slow pass
+        self._halted = False  # a safety stop since the last leg was made
+        self._recoveries = 0  # safety stops since the last cell was done
         self._phase = Phase.DRIVE if self._steps else Phase.DONE
         self._dwell_until = 0.0
         self._wait_since: float | None = None
@@ -385,6 +448,8 @@ class CellPathFollower:
         self._finish_after_current = False
         self._done: list[Cell] = []
         self._skipped: list[Cell] = []
+        self._given_up: set[Cell] = set()  # cells skipped: never part of a detour again
+        self._cell_len = self._typical_step()
 
     # --- public ---------------------------------------------------------------------------
 
@@ -401,6 +466,14 @@ class CellPathFollower:
     def current_cell(self) -> Cell | None:
         return self._steps[self._next].cell if self._next < len(self._steps) else None
 
+    def pass_speed(self, dwell_s: float) -> float:
+        """Forward speed of a slow pass through a cell with ``dwell_s`` (before the minimum):
+        the cell's transit time at full speed plus the dwell, spread over the cell."""
+        if not (math.isfinite(dwell_s) and dwell_s >= 0):
+            raise ValueError(f"dwell_s must be in [0, inf) seconds, got {dwell_s!r}")
+        length = self._cell_len
+        return length / (length / self.limits.max_speed + dwell_s)
+
     def finish_current_cell(self) -> None:
         """Low battery: complete the cell in progress, then report DONE."""
         self._finish_after_current = True
@@ -409,6 +482,8 @@ class CellPathFollower:
         """Forget velocity and leg (after a safety stop the robot stands still somewhere else)."""
         self._twist.reset()
         self._leg = None
+        if self._phase in (Phase.DRIVE, Phase.WAIT):
+            self._halted = True
 
     def release(self) -> None:
         """Give up every reservation (the robot stopped, faulted or left the mission)."""
@@ -433,6 +508,13 @@ class CellPathFollower:
 
     # --- internals ------------------------------------------------------------------------
 
+    def _typical_step(self) -> float:
+        """The distance between neighbouring cell centres (the cell size), from the path."""
+        pts = [self.geometry.center_of(*st.cell) for st in self._steps[:64]]
+        d = [math.dist(a, b) for a, b in itertools.pairwise(pts)]
+        d = [x for x in d if x > 1e-6]
+        return float(np.median(d)) if d else 0.4
+
     def _given_up_last(self) -> bool:
         """A re-route inside :meth:`_reserve` gave up the last cell of the path."""
         return self._phase is Phase.DONE
@@ -455,20 +537,106 @@ class CellPathFollower:
         r, c = self._steps[i].cell
         return self.geometry.center_of(r, c)
 
-    def _make_leg(self, pose: Pose2D) -> None:
+    def _must_stop_at(self, i: int) -> bool:
+        d = self._steps[i].dwell_s
+        if d > 0 and self.pass_speed(d) < self.min_pass_speed:
+            return True  # the slow pass cannot take that long: stand for the rest
+        if d > 0 and self._turns_at(i):
+            # Pure pursuit cuts a corner through its inside quarter: a slow pass there spends
+            # the dwell where the cell is not, and the outer part keeps its dirt (measured:
+            # 36 % left on corner dwell cells against 19 % stopping at the centre).  Stop,
+            # stand for what the way in did not give, and turn in place over the cell.
+            return True
+        return self._sharp_turn_at(i) or self._tight_corner_at(i)
+
+    def _turns_at(self, i: int) -> bool:
+        """The path changes direction at step ``i`` (by more than 20 degrees)."""
+        if i == 0 or i + 1 >= len(self._steps):
+            return False
+        a, b, c = self._centre(i - 1), self._centre(i), self._centre(i + 1)
+        u = (b[0] - a[0], b[1] - a[1])
+        w = (c[0] - b[0], c[1] - b[1])
+        nu, nw = math.hypot(*u), math.hypot(*w)
+        if nu == 0 or nw == 0:
+            return False
+        return (u[0] * w[0] + u[1] * w[1]) / (nu * nw) < math.cos(math.radians(20))
+
+    def _make_leg(self, pose: Pose2D, now: float) -> None:
+        recovering = self._halted
+        if recovering:
+            self._recoveries += 1
+            self._halted = False
         end = self._next
-        while (
-            end < len(self._steps) - 1
-            and self._steps[end].dwell_s <= 0.0
-            and not self._sharp_turn_at(end)
-        ):
-            end += 1
+        # After a safety stop, straight to the centre of the cell headed for: the robot is
+        # off its path, and looking further ahead drives it back into what it hit.
+        if not recovering and not self._finish_after_current:
+            while end < len(self._steps) - 1 and not self._must_stop_at(end):
+                end += 1
         pts = [(pose.x, pose.y)] + [self._centre(k) for k in range(self._next, end + 1)]
         self._leg = np.array(pts, dtype=np.float64)
         self._leg_cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(self._leg, axis=0).T))))
         self._leg_first = self._next
         self._leg_end = end
         self._seg = 0
+        self._align = True
+        self._truncated = False
+        self._zones = self._zones_of(self._next, end)
+        self._zone_t = {z.step: now for z in self._zones if z.start <= 0}
+
+    def _zones_of(self, first: int, end: int) -> list[_Zone]:
+        """The slow-pass stretches of the leg through steps ``first..end``."""
+        half = 0.5 * self._cell_len
+        total = float(self._leg_cum[-1])
+        zones = []
+        for k in range(first, end + 1):
+            d = self._steps[k].dwell_s
+            if d <= 0:
+                continue
+            s_k = float(self._leg_cum[k - first + 1])
+            hi = s_k if k == end else min(total, s_k + half)
+            speed = max(self.min_pass_speed, self.pass_speed(d))
+            zones.append(_Zone(max(0.0, s_k - half), hi, speed, k))
+        return zones
+
+    def _speed_cap(self, s: float, now: float) -> float:
+        """The highest speed at arc length ``s`` that still enters every slow pass ahead at
+        its speed (with some margin on the deceleration, for the rate limiter's lag).
+
+        Inside a slow pass the speed keeps to a schedule: the rest of the stretch in the rest
+        of the cell's time.  Where pure pursuit cuts a corner the robot's progress along the
+        leg runs ahead of its speed, and a fixed speed would leave the cell early.
+        """
+        cap = self.limits.max_speed
+        decel = 0.8 * self.limits.max_accel
+        for z in self._zones:
+            if s > z.end:
+                continue
+            if s >= z.start:
+                t0 = self._zone_t.setdefault(z.step, now)
+                budget = (z.end - z.start) / z.speed
+                left = t0 + budget - now
+                v = (z.end - s) / left if left > 1e-3 else self.min_pass_speed
+                cap = min(cap, max(self.min_pass_speed, min(z.speed, v)))
+            else:
+                cap = min(cap, math.sqrt(z.speed * z.speed + 2.0 * decel * (z.start - s)))
+        return cap
+
+    def _truncate_for_finish(self, s: float) -> None:
+        """Finishing early: end the leg at the first cell centre the robot can still stop at."""
+        assert self._leg is not None
+        brake = self._twist.v * self._twist.v / (2.0 * self.limits.max_accel)
+        k = self._next
+        while k < self._leg_end and float(self._leg_cum[k - self._leg_first + 1]) - s < brake:
+            k += 1
+        j = k - self._leg_first + 1
+        self._leg = self._leg[: j + 1]
+        self._leg_cum = self._leg_cum[: j + 1]
+        self._leg_end = k
+        zones = [z for z in self._zones if z.step <= k]
+        if zones and zones[-1].step == k:
+            z = zones[-1]
+            zones[-1] = _Zone(z.start, float(self._leg_cum[-1]), z.speed, z.step)
+        self._zones = zones
 
     def _sharp_turn_at(self, i: int) -> bool:
         """The path turns back on itself at step ``i``: stop there and turn in place.
@@ -485,6 +653,28 @@ class CellPathFollower:
         if nu == 0 or nw == 0:
             return False
         return (u[0] * w[0] + u[1] * w[1]) / (nu * nw) < math.cos(math.radians(100))
+
+    def _tight_corner_at(self, i: int) -> bool:
+        """The path turns at step ``i`` round a cell that is not free (a machine's corner).
+
+        Pure pursuit cuts every corner by up to its lookahead, and a robot centred in a cell
+        next to an obstacle has only a few centimetres to spare: round an obstacle the robot
+        stops at the corner and turns in place.  Without ``neighbors`` nothing is known about
+        the cells beside the path, and corners are driven round.
+        """
+        if self.neighbors is None or i == 0 or i + 1 >= len(self._steps):
+            return False
+        a, b, c = self._steps[i - 1].cell, self._steps[i].cell, self._steps[i + 1].cell
+        u = (b[0] - a[0], b[1] - a[1])
+        w = (c[0] - b[0], c[1] - b[1])
+        if abs(u[0]) + abs(u[1]) != 1 or abs(w[0]) + abs(w[1]) != 1 or u[0] * w[0] + u[1] * w[1]:
+            return False  # straight on, a reversal, or not a grid step: nothing to cut round
+        inside = (a[0] + w[0], a[1] + w[1])
+        try:
+            free = {(int(r), int(cc)) for r, cc in self.neighbors(*a)}
+        except ValueError:
+            return True
+        return inside not in free
 
     def _reserve(self, i: int, pose: Pose2D, now: float) -> bool:
         """Hold step ``i``'s cell; wait, then re-route or skip if another robot has it."""
@@ -510,13 +700,13 @@ class CellPathFollower:
         return False
 
     def _route_around(self, i: int, give_up: bool) -> bool:
-        """Go round step ``i``'s blocked cell to the step after it; False = keep waiting.
+        """Go round step ``i``'s cell (reserved by another robot, or the robot keeps hitting
+        something on its way there) to the step after it; False = keep trying.
 
         With no way round, the cell is given up (reported skipped, the coordinator re-plans
         it) only when ``give_up``: a cell that frees soon is worth waiting for.
         """
         res = self.reservations
-        assert res is not None
         blocked = self._steps[i].cell
         here = self._steps[i - 1].cell if i > 0 else None
         path: list[Cell] | None = None
@@ -525,18 +715,29 @@ class CellPathFollower:
                 here,
                 self._steps[i + 1].cell,
                 self.neighbors,
-                lambda c: c == blocked or res.holder(c) not in (None, self.robot),
+                lambda c: (
+                    c == blocked
+                    or c in self._given_up
+                    or (res is not None and res.holder(c) not in (None, self.robot))
+                ),
             )
         if path is None and not give_up:
             return False
-        res.stop_waiting(self.robot)
+        if res is not None:
+            res.stop_waiting(self.robot)
         self._wait_since = None
+        # Never route back through a cell given up: a detour round an obstacle the map does
+        # not show (or a pose estimate that is off) may run into it again, and going round
+        # that by the first cell would loop for ever.
+        self._given_up.add(blocked)
         self._steps[i : i + 1] = [PathStep(c, 0.0) for c in (path or [])[1:-1]]
         if path is not None:
             self.stats.reroutes += 1
         self.stats.skipped += 1
         self._skipped.append(blocked)
         self._leg = None
+        self._recoveries = 0
+        self._halted = False
         if self._next >= len(self._steps):
             self._phase = Phase.DONE
             self.release()
@@ -555,21 +756,34 @@ class CellPathFollower:
         for cell in res.held_by(self.robot) - keep:
             res.release(self.robot, cell)
 
+    def _cell_finished(self) -> None:
+        self._done.append(self._steps[self._next].cell)
+        self.stats.cells_done += 1
+        self._next += 1
+        self._recoveries = 0
+
     def _drive(self, pose: Pose2D, now: float, dt: float) -> MotionOutput:
         if self._leg is None:
-            self._make_leg(pose)
+            if self._halted and self._recoveries >= self.max_recoveries:
+                # Safety stops again and again on the way to this cell: something the map
+                # does not show (or a body) is in the way.  Go round it, or give it up.
+                self._route_around(self._next, give_up=True)
+                return self._coast(dt, Phase.DRIVE)
+            self._make_leg(pose, now)
         assert self._leg is not None
         self._seg, s = PurePursuit.progress(self._leg, pose.x, pose.y, self._seg)
         # Transit cells whose centre is behind the robot along the leg are done.
         while self._next < self._leg_end and self._leg_cum[self._next - self._leg_first + 1] <= s:
-            self._done.append(self._steps[self._next].cell)
-            self.stats.cells_done += 1
-            self._next += 1
+            self._cell_finished()
             self._release_behind()
             if not self._reserve(self._next, pose, now):
                 return self._coast(dt, Phase.WAIT)
             if self._leg is None:  # re-routed: the leg changed under us
                 return self._coast(dt, Phase.DRIVE)
+        if self._finish_after_current and not self._truncated:
+            self._truncated = True  # once per leg: the stop chosen must not move back
+            if self._leg_end > self._next:
+                self._truncate_for_finish(s)
         stop = self._leg[-1]
         to_stop = math.hypot(float(stop[0]) - pose.x, float(stop[1]) - pose.y)
         # Arrive only once slow enough to stop within one update, so that stopping never
@@ -579,31 +793,44 @@ class CellPathFollower:
         ):
             return self._arrive(now)
         target = PurePursuit.point_at(self._leg, s + self.pursuit.lookahead)
-        remaining = max(float(self._leg_cum[-1]) - s, to_stop)
-        v, w = self.pursuit.steer(pose, target, remaining, self.limits)
-        v, w = self._twist.toward(v, w, dt)
         self._phase = Phase.DRIVE
+        if self._align:
+            err = PurePursuit.heading_error(pose, target)
+            if abs(err) > self.align_tol_rad and to_stop > self.arrive_tol_m:
+                # Turn on the spot, braking so as to stop turning at the heading.
+                lim = self.limits
+                rate = min(lim.max_turn_rate, math.sqrt(2.0 * lim.max_turn_accel * abs(err)))
+                v, w = self._twist.toward(0.0, math.copysign(rate, err), dt)
+                return self._out(WheelSpeeds.from_twist(v, w, lim), self.clean_in_transit)
+            self._align = False
+        remaining = max(float(self._leg_cum[-1]) - s, to_stop)
+        v, w = self.pursuit.steer(pose, target, remaining, self.limits, self._speed_cap(s, now))
+        v, w = self._twist.toward(v, w, dt)
         return self._out(WheelSpeeds.from_twist(v, w, self.limits), self.clean_in_transit)
 
     def _arrive(self, now: float) -> MotionOutput:
         while self._next < self._leg_end:  # transit cells the leg cut short
-            self._done.append(self._steps[self._next].cell)
-            self.stats.cells_done += 1
-            self._next += 1
+            self._cell_finished()
         self._leg = None
         self._twist.reset()
         step = self._steps[self._next]
         if step.dwell_s > 0:
-            self._phase = Phase.DWELL
-            self._dwell_until = now + step.dwell_s
-            return self._out(STOPPED, True)
+            stand = step.dwell_s
+            last = self._zones[-1] if self._zones else None
+            t0 = self._zone_t.get(self._next)
+            if last is not None and last.step == self._next and t0 is not None:
+                # What the slow way in did not give: transit plus dwell in the cell in all.
+                entry = (last.end - last.start) / self.limits.max_speed
+                stand = step.dwell_s + entry - (now - t0)
+            if stand > 1e-6:
+                self._phase = Phase.DWELL
+                self._dwell_until = now + stand
+                return self._out(STOPPED, True)
         self._complete_current()
         return self._out(STOPPED, self.clean_in_transit)
 
     def _complete_current(self) -> None:
-        self._done.append(self._steps[self._next].cell)
-        self.stats.cells_done += 1
-        self._next += 1
+        self._cell_finished()
         if self._next >= len(self._steps) or self._finish_after_current:
             self._phase = Phase.DONE
             # Stay in the last cell: keep it, release the rest.

@@ -241,6 +241,11 @@ class LinkSupervisor:
         #: The mode the robot should be in; Safe while driving, Passive on the dock.
         self.desired_mode: OIMode = OIMode.SAFE
         self._mode_confirmed = False
+        #: Bumped whenever the robot may have dropped actuator state it was told: a mode is
+        #: (re)confirmed after a Start, a mode change or a drop, or the motors were stopped
+        #: here.  The agent re-sends its cleaning motors when it changes (a restarted link
+        #: otherwise left a robot cleaning with the vacuum off, believing it on).
+        self.actuator_epoch = 0
         self._parser = StreamParser(config.packet_ids)
         self._link: Link | None = None
         self._prio: deque[bytes] = deque()
@@ -283,6 +288,7 @@ class LinkSupervisor:
         data = commands.drive_direct(0, 0)
         if brushes_too:
             data += commands.pwm_motors(0, 0, 0)
+            self.actuator_epoch += 1
         self.send_priority(data)
 
     def drive_direct(self, left_mm_s: int, right_mm_s: int) -> None:
@@ -515,6 +521,8 @@ class LinkSupervisor:
             return
         want = self.desired_mode
         if mode == want:
+            if not self._mode_confirmed:
+                self.actuator_epoch += 1
             self._mode_confirmed = True
             return
         # Mode changes take a frame or two (gotcha 29): only a confirmed mode can "drop".

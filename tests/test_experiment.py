@@ -61,8 +61,8 @@ def small_world(tmp: Path) -> Path:
 
 
 def _numbers(result: dict[str, Any]) -> dict[str, Any]:
-    """A result without its wall-clock time (the only thing allowed to differ on replay)."""
-    return {k: v for k, v in result.items() if k != "wall_s"}
+    """A result without its wall and CPU time (the only things allowed to differ on replay)."""
+    return {k: v for k, v in result.items() if k not in ("wall_s", "cpu_s")}
 
 
 def test_run_seeds_are_stable_and_distinct() -> None:
@@ -262,3 +262,37 @@ def test_floor_plan_holds_the_dock_towers(tmp_path: Path) -> None:
     # Nothing else of the free floor is marked.
     extra = (occ == 100) & ~w.occupied
     assert 0 < extra.sum() <= 2 * 13  # two discs of 8 cm radius on a 5 cm grid
+
+
+def test_batched_coverage_marks_what_each_tick_would(tmp_path: Path) -> None:
+    from controller.experiment import CoverageTracker
+    from controller.sim.body import FOOTPRINT
+    from controller.sim.inprocess import SimWorld
+    from controller.sim.worldfile import load_world
+    from oi import commands as C
+
+    w, settings = load_world(small_world(tmp_path))
+    sim = SimWorld(w, 2, seed=5, dirt=settings)
+    for dev in sim.devices:
+        dev.receive(C.start() + C.clean())
+    tracker = CoverageTracker(sim)
+    tracker.BATCH = 97  # batches end mid-run, at odd places
+    ref = np.zeros(w.shape, dtype=bool)
+    res, (gx, gy), ncols = w.resolution, w.origin, w.shape[1]
+    for _ in range(1500):
+        sim.step()
+        tracker.on_tick(sim)
+        for body, dev in zip(sim.bodies, sim.devices, strict=True):
+            act = dev.actuators
+            if act.vacuum <= 0 and act.main_brush == 0:
+                continue
+            c, s = math.cos(body.theta), math.sin(body.theta)
+            for px, py in FOOTPRINT:
+                col = int((body.x + c * px - s * py - gx) / res)
+                row = int((body.y + s * px + c * py - gy) / res)
+                ref.reshape(-1)[row * ncols + col] = True
+    assert ref.sum() > 200  # the robots cleaned
+    np.testing.assert_array_equal(tracker.covered, ref)
+    assert tracker.coverage == pytest.approx(
+        float((ref & tracker.cleanable).sum()) / tracker.cleanable.sum()
+    )

@@ -32,6 +32,8 @@ def _dock_from(world_json: Path, state_dir: Path, out: dict[str, tuple[float, fl
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
         set_map(f, np.ascontiguousarray(occ[::-1]), res, (origin[0], origin[1], origin[2]))
+        # As a mission does before it drives anywhere: laser localization, not odometry alone.
+        f.set_localizers(f.active_units())
         m = Mission(f, ("dock",))
         grid = f.grid.require()
 

@@ -74,6 +74,9 @@ def run(
             if out.phase is Phase.DWELL:
                 assert out.wheels == WheelSpeeds(0, 0) and out.cleaning
                 entry["dwell_t"] = float(entry["dwell_t"]) + dt  # type: ignore[arg-type]
+            here = (int(-body.y // CELL), int(body.x // CELL))
+            in_cell = entry.setdefault("in_cell", {})
+            in_cell[here] = in_cell.get(here, 0.0) + dt  # type: ignore[union-attr, attr-defined]
             body.step(out.wheels, dt)
         t += dt
         if all(f.phase is Phase.DONE for f, _ in followers):
@@ -93,7 +96,13 @@ def test_follows_a_lawnmower_path_and_dwells() -> None:
     assert log["a"]["done"] == cells
     end = centre(2, 1)
     assert math.hypot(body.x - end[0], body.y - end[1]) <= f.arrive_tol_m + 0.02
-    assert 3.0 - 0.1 <= float(log["a"]["dwell_t"]) <= 3.0 + 0.2  # type: ignore[arg-type]
+    # Dwell is a slow pass: the robot spends the transit time plus the dwell in the cell
+    # (the first dwell cell is a corner, which pure pursuit cuts).
+    in_cell = log["a"]["in_cell"]
+    transit = CELL / f.limits.max_speed
+    assert in_cell[(0, 5)] >= transit + 2.0 - 0.3, in_cell  # type: ignore[index]
+    assert in_cell[(1, 2)] >= transit + 1.0 - 0.3, in_cell  # type: ignore[index]
+    assert in_cell[(1, 3)] <= transit + 0.5, in_cell  # type: ignore[index]
     # Stays near the polyline of cell centres: never more than half a cell off it.
     pts = np.array([centre(*c) for c in cells])
     for p in log["a"]["poses"]:  # type: ignore[attr-defined]

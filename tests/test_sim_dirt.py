@@ -205,3 +205,47 @@ def test_the_side_brush_widens_the_swath_on_the_right() -> None:
     without, with_side = swath(False), swath(True)
     assert 0.25 <= without <= 0.35
     assert 0.35 <= with_side <= 0.42
+
+
+def test_footprints_in_a_batch_are_the_cells_of_one_at_a_time() -> None:
+    from controller.sim.dirt import footprint_cells, footprint_masks
+
+    rng = np.random.default_rng(11)
+    fx, fy = rng.uniform(0, 1, 16), rng.uniform(0, 1, 16)
+    for theta in (0.0, 0.3, -2.9, 5.0):
+        (dr, dc), head, side = footprint_masks(fx, fy, theta, 0.05)
+        for i in range(fx.size):
+            hr, hc, sr, sc = footprint_cells(float(fx[i]), float(fy[i]), theta, 0.05)
+            assert (dr[head[i]].tolist(), dc[head[i]].tolist()) == (hr.tolist(), hc.tolist())
+            assert (dr[side[i]].tolist(), dc[side[i]].tolist()) == (sr.tolist(), sc.tolist())
+    with pytest.raises(ValueError, match="theta"):
+        footprint_masks(fx, fy, math.inf, 0.05)
+
+
+def test_pick_at_takes_what_pick_flat_takes() -> None:
+    a, b = DirtField(np.full((10, 10), 0.5)), DirtField(np.full((10, 10), 0.5))
+    a.deposit(20.0, np.random.default_rng(2))
+    b.deposit(20.0, np.random.default_rng(2))
+    cells = [3, 17, 18, 44, 99]
+    got_a = a.pick_at(np.array(cells), 0.3)
+    got_b = b.pick_flat(cells, 0.3)
+    assert got_a == pytest.approx(got_b, rel=1e-12) and got_a > 0
+    np.testing.assert_array_equal(a.amount, b.amount)
+    assert a.picked == pytest.approx(b.picked, rel=1e-12)
+    with pytest.raises(ValueError, match="fraction"):
+        a.pick_at(np.array(cells), 1.5)
+
+
+def test_a_rebound_rate_is_what_falls_next() -> None:
+    field = DirtField(np.full((10, 10), 0.5))
+    rng = np.random.default_rng(4)
+    assert field.deposit(10.0, rng) > 0
+    field.rate = np.zeros((10, 10))
+    assert field.deposit(10.0, rng) == 0.0
+    only = np.zeros((10, 10))
+    only[2, 3] = 5.0
+    field.rate = only
+    before = field.amount.copy()
+    assert field.deposit(10.0, rng) > 0
+    grew = field.amount != before
+    assert grew[2, 3] and grew.sum() == 1

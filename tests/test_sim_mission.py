@@ -72,6 +72,11 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
         link.stalled = False
         await until(lambda: r2.state is not State.STALE, clock, timeout=10.0)
         seen["after_stall"] = r2.state
+        # The restarted link lost the cleaning motors' command: the agent must re-send it
+        # (it once drove the rest of its tour with the vacuum off, believing it on).
+        await clock.sleep(1.0)
+        act = h.sim.devices[1].actuators  # a Start gives the device fresh actuators
+        seen["cleaning_after_stall"] = (r2.state, act.vacuum, act.main_brush)
         await until(lambda: m.phase != "clean", clock)
         seen["dirt_left"] = truth_dirt_on(h.sim, f.grid.grid, m.target)
         seen["dirt_totals"] = h.sim.truth()["dirt"]
@@ -90,6 +95,8 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
     # The stall: wheels stopped while the link was silent, then the clean carried on.
     assert seen["wheels_while_stale"] == (0, 0)
     assert seen["after_stall"] is State.CLEAN
+    state, vacuum, brush = seen["cleaning_after_stall"]
+    assert state is State.CLEAN and vacuum > 0 and brush != 0, seen["cleaning_after_stall"]
     assert seen["stats"]["stale_episodes"] >= 1
     assert seen["stats"]["skipped_bytes"] > 0 or seen["stats"]["checksum_errors"] > 0
     # The map the first robot made was saved and shared; every robot was scan-matched.

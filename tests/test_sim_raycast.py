@@ -91,3 +91,23 @@ def test_scan_agrees_with_traversal_among_obstacles() -> None:
         if not world.is_free(x, y):
             continue
         np.testing.assert_allclose(scan(world, x, y, a, 6.0), cast(world, x, y, a, 6.0), atol=1e-9)
+
+
+def test_a_kept_fan_turned_by_the_heading_scans_as_absolute_angles() -> None:
+    from controller.sim.raycast import Fan, scan_fan
+
+    inner = np.zeros((60, 80), dtype=bool)
+    world, _ = build_world(inner, 0.05, (0.0, 0.0), obstacles=[[1.0, 1.0, 1.6, 1.3]])
+    rel = (np.arange(44, 726) - 384) * (2 * math.pi / 1024)  # the URG-04LX's steps
+    fan = Fan(rel)
+    rng = np.random.default_rng(5)
+    circles = np.array([[2.0, 2.0, 0.17], [3.0, 0.6, 0.06]])
+    for _ in range(30):
+        x, y, th = rng.uniform(0.2, 3.8), rng.uniform(0.2, 2.8), rng.uniform(-4.0, 4.0)
+        if not world.is_free(x, y):
+            continue
+        got = scan_fan(world, x, y, th, fan, 6.0, circles)
+        np.testing.assert_allclose(got, scan(world, x, y, rel + th, 6.0, circles), atol=1e-9)
+        np.testing.assert_allclose(got, cast(world, x, y, rel + th, 6.0, circles), atol=1e-9)
+    with pytest.raises(ValueError, match="max_range"):
+        scan_fan(world, 1.0, 1.0, 0.0, fan, 0.0)

@@ -32,7 +32,10 @@ from controller.store import Store
 from controller.supervisor import STREAM_PERIOD_S
 
 _BAR = 30
-JITTER_S = 0.03  # wall seconds of scheduling jitter the watchdogs tolerate in a sim run
+# Wall seconds of scheduling jitter the watchdogs tolerate in a sim run: two processes on a
+# loaded 2-core laptop are descheduled for tens of milliseconds (0.03 s gave 37 laser restarts
+# in one run at load 6).
+JITTER_S = 0.06
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

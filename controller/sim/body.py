@@ -15,13 +15,14 @@ import random
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from controller.sim.builtin import Clean, Drive, Percept, SeekDock, Spot
 from controller.sim.dirt import (
     MAIN_HEAD_DEPTH_M,
     MAIN_HEAD_WIDTH_M,
     MAIN_HEAD_X_M,
-    footprint_cells,
+    footprint_masks,
     pickup_fraction,
 )
 from controller.sim.dock import TOWER_RADIUS_M, Dock, receivers
@@ -52,13 +53,33 @@ FOOTPRINT = tuple(
 # computed once and reused: (resolution, cols, qx, qy, qh) -> flat offsets (head, side).
 _POS_BINS = 8
 _HEADING_BINS = 128
-_FOOTPRINT_CACHE: dict[tuple[float, int, int, int, int], tuple[list[int], list[int]]] = {}
+_Offsets = npt.NDArray[np.intp]
+_FOOTPRINT_CACHE: dict[tuple[float, int, int, int, int], tuple[_Offsets, _Offsets]] = {}
 IR_PERIOD_S = 0.06
 PROXIMITY_EVERY = 2
 WHEEL_DROP_DEPTH_M = 0.06  # a wheel this far over an edge falls in
 STALL_OVERCURRENT_S = 1.0
 _CONTACT_SEARCH_M = ROBOT_RADIUS_M + 0.05
 _PROXIMITY_ANGLES = (*LIGHT_BUMPER_ANGLES, WALL_SENSOR_ANGLE)
+
+
+def _cache_heading(res: float, ncols: int, qh: int) -> None:
+    """Footprint offsets of every sub-cell position at one heading bin, in one numpy pass
+    (a position at a time costs a dozen numpy calls each)."""
+    q = np.arange(_POS_BINS)
+    qx, qy = np.meshgrid(q, q, indexing="ij")
+    qx, qy = qx.ravel(), qy.ravel()
+    (dr, dc), head, side = footprint_masks(
+        (qx + 0.5) / _POS_BINS, (qy + 0.5) / _POS_BINS, qh * math.tau / _HEADING_BINS, res
+    )
+    flat = (dr * ncols + dc).ravel()
+    heads, sides = head.reshape(len(qx), -1), side.reshape(len(qx), -1)
+    for i in range(len(qx)):
+        # Row-major order, as footprint_cells lists them.
+        _FOOTPRINT_CACHE[(res, ncols, int(qx[i]), int(qy[i]), qh)] = (
+            flat[heads[i]],
+            flat[sides[i]],
+        )
 
 
 def _cliff_signal(over_drop: bool, noise: float) -> int:
@@ -413,20 +434,14 @@ class SimBody:
         key = (res, ncols, qx, qy, qh)
         offsets = _FOOTPRINT_CACHE.get(key)
         if offsets is None:
-            hr, hc, sr, sc = footprint_cells(
-                (qx + 0.5) / _POS_BINS, (qy + 0.5) / _POS_BINS, qh * math.tau / _HEADING_BINS, res
-            )
-            offsets = (
-                [int(r) * ncols + int(c) for r, c in zip(hr, hc, strict=True)],
-                [int(r) * ncols + int(c) for r, c in zip(sr, sc, strict=True)],
-            )
-            _FOOTPRINT_CACHE[key] = offsets
+            _cache_heading(res, ncols, qh)
+            offsets = _FOOTPRINT_CACHE[key]
         # The footprint is inside the padded grid, so no bounds checks.
         base = row * ncols + col
         frac = pickup_fraction(dt, self.pickup_tau_s, eff)
-        got = w.dirt.pick_flat([base + k for k in offsets[0]], frac)
+        got = w.dirt.pick_at(offsets[0] + base, frac)
         if side:
-            got += w.dirt.pick_flat([base + k for k in offsets[1]], frac * abs(side) / 127.0)
+            got += w.dirt.pick_at(offsets[1] + base, frac * abs(side) / 127.0)
         self.dirt_picked += got
         # One dirt unit is one expected count; the piezo saturates at 255.
         return int(min(255, self.np_rng.poisson(got))) if got > 0 else 0

@@ -70,6 +70,12 @@ class DirtField:
             raise ValueError("rate must be finite and >= 0 in every cell")
         self.amount = np.zeros_like(self.rate)
         self._flat = self.amount.reshape(-1)  # a view: writes land in amount
+        self._index_rate()
+
+    def _index_rate(self) -> None:
+        # The cells that can get dirt, for the rate array now bound; rebinding ``rate`` (the
+        # experiment freezes deposits so) re-indexes at the next deposit.
+        self._rate_seen = self.rate
         self._active = np.flatnonzero(self.rate > 0)
 
     @property
@@ -80,10 +86,11 @@ class DirtField:
         """Let ``dt`` seconds of dirt fall (Poisson per cell); returns the units deposited."""
         if not dt >= 0:
             raise ValueError(f"dt must be >= 0 s, got {dt!r}")
+        if self.rate is not self._rate_seen:
+            self._index_rate()
         if dt == 0 or self._active.size == 0:
             return 0.0
-        flat_rate = self.rate.ravel()[self._active]
-        n = rng.poisson(flat_rate * dt).astype(np.float64)
+        n = rng.poisson(self.rate.ravel()[self._active] * dt).astype(np.float64)
         self.amount.ravel()[self._active] += n
         total = float(n.sum())
         self.deposited += total
@@ -116,6 +123,19 @@ class DirtField:
                 taken = here * fraction
                 flat[k] = here - taken
                 total += taken
+        self.picked += total
+        return total
+
+    def pick_at(self, cells: npt.NDArray[np.intp], fraction: float) -> float:
+        """:meth:`pick_flat` for distinct flat indices as an array: a few numpy calls instead
+        of a Python step per cell (the simulated vacuum calls it every tick)."""
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"fraction must be in 0..1, got {fraction!r}")
+        flat = self._flat
+        here = flat[cells]
+        taken = here * fraction
+        flat[cells] = here - taken
+        total = float(np.add.reduce(taken))
         self.picked += total
         return total
 
@@ -159,6 +179,19 @@ def footprint_cells(
     """
     if not (0.0 <= fx <= 1.0 and 0.0 <= fy <= 1.0):
         raise ValueError(f"fx and fy must be in 0..1, got {fx!r}, {fy!r}")
+    (dr, dc), head, side = footprint_masks(np.array([fx]), np.array([fy]), theta, resolution)
+    return dr[head[0]], dc[head[0]], dr[side[0]], dc[side[0]]
+
+
+def footprint_masks(
+    fx: npt.NDArray[np.float64], fy: npt.NDArray[np.float64], theta: float, resolution: float
+) -> tuple[
+    tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.bool_],
+]:
+    """:func:`footprint_cells` for many axle positions at one heading at once: the offset grids
+    ``(dr, dc)`` (k x k) and, per position, the head and side-brush masks (n x k x k)."""
     if not (math.isfinite(resolution) and resolution > 0):
         raise ValueError(f"resolution must be > 0 m, got {resolution!r}")
     if not math.isfinite(theta):
@@ -166,8 +199,12 @@ def footprint_cells(
     reach = math.ceil(FOOTPRINT_REACH_M / resolution) + 1
     offs = np.arange(-reach, reach + 1)
     dr, dc = np.meshgrid(offs, offs, indexing="ij")
-    dx = (dc + 0.5 - fx) * resolution
-    dy = (dr + 0.5 - fy) * resolution
+    fxs = np.asarray(fx, dtype=np.float64).reshape(-1, 1, 1)
+    fys = np.asarray(fy, dtype=np.float64).reshape(-1, 1, 1)
+    # The same operations in the same order for every position, so a batch gives exactly the
+    # cells one position at a time would.
+    dx = (dc + 0.5 - fxs) * resolution
+    dy = (dr + 0.5 - fys) * resolution
     c, s = math.cos(theta), math.sin(theta)
     px = c * dx + s * dy
     py = -s * dx + c * dy
@@ -178,7 +215,7 @@ def footprint_cells(
     )
     hx, hy = SIDE_BRUSH_HUB_M
     side = ((px - hx) ** 2 + (py - hy) ** 2 <= SIDE_BRUSH_RADIUS_M**2) & ~head
-    return dr[head], dc[head], dr[side], dc[side]
+    return (dr, dc), head, side
 
 
 def rate_grid(

@@ -27,7 +27,7 @@ from controller.lidar.urg import VirtualURG04LX
 from controller.sim.body import SimBody
 from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M, Dock
-from controller.sim.raycast import scan
+from controller.sim.raycast import Fan, scan_fan
 from controller.sim.world import ROBOT_RADIUS_M, World
 from controller.sim.worldfile import DirtSettings
 from oi.device import VirtualCreate2
@@ -140,16 +140,24 @@ class SimWorld:
     def _range_fn(
         self, body: SimBody
     ) -> Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]]:
+        # The laser asks with the same angle array every revolution: its sorted fan is kept
+        # (and rebuilt should it ever ask with another array).
+        fans: list[tuple[npt.NDArray[np.float64], Fan]] = []
+
         def ranges_mm(angles: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-            return 1000.0 * self._scan_from(body, angles)
+            if not fans or fans[0][0] is not angles:
+                fans[:] = [(angles, Fan(angles))]
+            out = self._scan_from(body, fans[0][1])
+            out *= 1000.0
+            return out.reshape(np.shape(angles))
 
         return ranges_mm
 
-    def _scan_from(self, body: SimBody, angles: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def _scan_from(self, body: SimBody, fan: Fan) -> npt.NDArray[np.float64]:
         others = [(b.x, b.y, ROBOT_RADIUS_M) for b in self._bodies if b is not body]
         others += [(d.ex, d.ey, TOWER_RADIUS_M) for d in self.docks]
         circles = np.array(others) if others else None
-        return scan(self.world, body.x, body.y, angles + body.theta, LASER_MAX_RANGE_M, circles)
+        return scan_fan(self.world, body.x, body.y, body.theta, fan, LASER_MAX_RANGE_M, circles)
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self) -> None:

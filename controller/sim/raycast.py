@@ -54,17 +54,19 @@ def cast(
     return hit.reshape(shape)
 
 
-class _Beams:
-    """A scan's beams sorted by angle, to find the beams inside an angular interval."""
+class Fan:
+    """A laser's beams in its own frame (radians CCW from its heading), sorted by angle once:
+    a scan then rotates the few wall segments into the sensor frame instead of re-sorting
+    the beams, and finds the beams inside each segment's angular interval."""
 
-    def __init__(self, a: FloatArray) -> None:
+    def __init__(self, angles: npt.ArrayLike) -> None:
+        a = np.array(angles, dtype=float).ravel()
         self.a = a
         self.n = a.size
         wa = np.mod(a, _TWO_PI)
         self.order = np.argsort(wa, kind="stable")
         ws = wa[self.order]
         self.sorted = np.concatenate((ws, ws + _TWO_PI))
-        self.dx, self.dy = np.cos(a), np.sin(a)
 
     def pairs(
         self, lo: FloatArray, span: FloatArray
@@ -100,12 +102,27 @@ def scan(
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0 m, got {max_range!r}")
     a = np.asarray(angles, dtype=float)
-    shape = a.shape
-    a = a.ravel()
-    out = np.full(a.size, np.inf)
     if a.size == 0:
-        return out.reshape(shape)
-    beams = _Beams(a)
+        return np.full(a.shape, np.inf)
+    return scan_fan(world, x, y, 0.0, Fan(a), max_range, circles).reshape(a.shape)
+
+
+def scan_fan(
+    world: World,
+    x: float,
+    y: float,
+    heading: float,
+    fan: Fan,
+    max_range: float,
+    circles: FloatArray | None = None,
+) -> FloatArray:
+    """:func:`scan` of the beams ``fan`` from a sensor at (x, y) facing ``heading`` (rad):
+    the ranges of ``fan.a + heading``, in ``fan``'s order.  A laser keeps its fan."""
+    if not max_range > 0:
+        raise ValueError(f"max_range must be > 0 m, got {max_range!r}")
+    out = np.full(fan.n, np.inf)
+    if fan.n == 0:
+        return out
     # Segments and circles share one beam lookup and one reduction: per numpy call overhead,
     # not arithmetic, is what a scan costs.
     lo_parts: list[FloatArray] = []
@@ -123,8 +140,10 @@ def scan(
         ax, ay, ex, ey = ax[near], ay[near], ex[near], ey[near]
         start = np.arctan2(ay, ax)
         span = (np.arctan2(ay + ey, ax + ex) - start + np.pi) % _TWO_PI - np.pi
-        # Walk every segment counter-clockwise from lo over span >= 0.
-        lo_parts.append(np.mod(np.where(span < 0, start + span, start), _TWO_PI))
+        # Walk every segment counter-clockwise from lo over span >= 0, in the sensor frame.
+        lo_parts.append(
+            np.mod(np.mod(np.where(span < 0, start + span, start), _TWO_PI) - heading, _TWO_PI)
+        )
         span_parts.append(np.abs(span))
         n_seg = ax.size
     if circles is not None and len(circles):
@@ -134,18 +153,19 @@ def scan(
         keep = (d - r <= max_range) & (d > r)
         cx, cy, r, d = cx[keep], cy[keep], r[keep], d[keep]
         half = np.arcsin(r / d)
-        lo_parts.append(np.mod(np.arctan2(cy, cx) - half, _TWO_PI))
+        lo_parts.append(np.mod(np.mod(np.arctan2(cy, cx) - half, _TWO_PI) - heading, _TWO_PI))
         span_parts.append(2 * half)
     if not lo_parts:
-        return out.reshape(shape)
+        return out
     lo = lo_parts[0] if len(lo_parts) == 1 else np.concatenate(lo_parts)
     spans = span_parts[0] if len(span_parts) == 1 else np.concatenate(span_parts)
-    item, beam = beams.pairs(lo, spans)
+    item, beam = fan.pairs(lo, spans)
     if item.size == 0:
-        return out.reshape(shape)
+        return out
     # pairs() lists items in order, so segment pairs come first.
     k = int(np.searchsorted(item, n_seg))
-    bdx, bdy = beams.dx[beam], beams.dy[beam]
+    a = fan.a[beam] + heading
+    bdx, bdy = np.cos(a), np.sin(a)
     t = np.empty(item.size)
     if k:
         si = item[:k]
@@ -161,7 +181,7 @@ def scan(
         t[k:] = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
     np.minimum.at(out, beam, t)
     out[out > max_range] = np.inf
-    return out.reshape(shape)
+    return out
 
 
 _JUMPS = 3  # distance-bound jumps between traversal chunks

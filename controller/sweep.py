@@ -1,0 +1,122 @@
+"""Controller room: where in each cleaning cell the robot drives — hugging walls and machines.
+
+A robot that drives through the *centres* of 0.4 m cells never brings its cleaning head
+(0.30 m wide under the axle) closer to a machine than the edge of the last free cell, which
+depending on how the grid falls on the floor is anything from 0.05 to 0.45 m.  That band is
+where a factory's dirt collects (it falls off the machines), and a run that only visited
+centres left more than half of the cleanable floor's dirt in it.
+
+:func:`sweep_points` moves the point a cell is driven through, for cells that border an
+obstacle, towards that obstacle as far as the robot fits with ``margin`` to spare — the
+occupancy map's distance field says how far — and keeps it inside the cell, so ``cell_of``
+of the point is still the cell.  Cells in the open, near a dock or near a no-go zone keep
+their centre: the dock needs its approach straight, and a drop-off is not in the laser's map.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from planner.grid import Grid
+
+F64 = npt.NDArray[np.float64]
+Rect = tuple[float, float, float, float]
+
+#: Smallest shift worth making (m): below it the centre does as well.
+MIN_SHIFT_M = 0.03
+#: The point stays this far inside its cell's edges (m), so it never reads as a neighbour.
+INSIDE_M = 0.04
+
+
+def sweep_points(
+    grid: Grid,
+    occupancy: npt.NDArray[np.int8],
+    resolution: float,
+    origin: tuple[float, float] | tuple[float, float, float],
+    *,
+    robot_radius: float,
+    margin: float = 0.05,
+    avoid: Iterable[tuple[float, float]] = (),
+    avoid_radius: float = 0.8,
+    keepout: Iterable[Rect] = (),
+    keepout_clear: float = 0.6,
+) -> F64:
+    """Per cell (rows, cols, 2): the (x, y) the robot drives through; the centre unless moved.
+
+    ``occupancy`` is a ROS int8 map (row 0 at the bottom; 0 free, anything else an obstacle
+    or unknown).  ``avoid`` are points (docks) within ``avoid_radius`` of which cells keep
+    their centre, as do cells within ``keepout_clear`` of a ``keepout`` rectangle.
+    """
+    for name, v in (
+        ("resolution", resolution),
+        ("robot_radius", robot_radius),
+        ("margin", margin),
+        ("avoid_radius", avoid_radius),
+        ("keepout_clear", keepout_clear),
+    ):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be in [0, inf), got {v!r}")
+    if resolution <= 0:
+        raise ValueError(f"resolution must be in (0, inf) m, got {resolution!r}")
+    occ = np.asarray(occupancy)
+    if occ.ndim != 2:
+        raise ValueError(f"occupancy must be a 2-D map, got shape {occ.shape}")
+    ox, oy = float(origin[0]), float(origin[1])
+    # Clearance of every pixel centre: the distance to the nearest non-free pixel.
+    clear = ndimage.distance_transform_edt(occ == 0) * resolution
+    need = robot_radius + margin
+    cs = grid.cell_size
+    out = np.zeros((grid.rows, grid.cols, 2))
+    for r in range(grid.rows):
+        for c in range(grid.cols):
+            out[r, c] = grid.center_of(r, c)
+    # Candidate offsets inside a cell, on the map's pixel lattice.
+    half = 0.5 * cs - INSIDE_M
+    steps = np.arange(-half, half + 1e-9, resolution)
+    dx, dy = np.meshgrid(steps, steps)
+    dx, dy = dx.ravel(), dy.ravel()
+    avoid_pts = [(float(x), float(y)) for x, y in avoid]
+    rects = [tuple(float(v) for v in r) for r in keepout]
+    free = grid.free
+    for r, c in np.argwhere(free):
+        r, c = int(r), int(c)
+        if all(
+            0 <= nr < grid.rows and 0 <= nc < grid.cols and free[nr, nc]
+            for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1))
+        ):
+            continue  # open floor on every side: the lanes either side cover it
+        cx, cy = out[r, c]
+        if any((cx - ax) ** 2 + (cy - ay) ** 2 <= avoid_radius**2 for ax, ay in avoid_pts):
+            continue
+        if any(
+            x0 - keepout_clear <= cx <= x1 + keepout_clear
+            and y0 - keepout_clear <= cy <= y1 + keepout_clear
+            for x0, y0, x1, y1 in rects
+        ):
+            continue
+        px = np.floor((cx + dx - ox) / resolution).astype(np.int64)
+        py = np.floor((cy + dy - oy) / resolution).astype(np.int64)
+        inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
+        d = np.full(dx.shape, -1.0)
+        d[inside] = clear[py[inside], px[inside]]
+        centre_d = _clearance_at(clear, cx, cy, ox, oy, resolution)
+        ok = d >= need
+        if not ok.any() or centre_d < need:
+            continue  # the robot barely fits at the centre already: leave it there
+        # Closest to an obstacle while it fits; of equals, the one nearest the centre.
+        key = np.where(ok, d, np.inf) + 1e-6 * np.hypot(dx, dy)
+        k = int(np.argmin(key))
+        if centre_d - d[k] >= MIN_SHIFT_M:
+            out[r, c] = (cx + dx[k], cy + dy[k])
+    return out
+
+
+def _clearance_at(clear: F64, x: float, y: float, ox: float, oy: float, res: float) -> float:
+    px, py = int(np.floor((x - ox) / res)), int(np.floor((y - oy) / res))
+    if 0 <= py < clear.shape[0] and 0 <= px < clear.shape[1]:
+        return float(clear[py, px])
+    return 0.0

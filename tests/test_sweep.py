@@ -1,0 +1,81 @@
+"""Sweep points: cells by walls and machines are driven close to them, never into them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from controller.explore import cleaning_grid
+from controller.sweep import sweep_points
+
+RES = 0.05
+
+
+def _room(box: tuple[int, int, int, int], shift: tuple[int, int]) -> np.ndarray:
+    """A walled room (ROS order, row 0 at the bottom) with one machine; ``shift`` moves the
+    walls so the 0.4 m grid falls differently on the floor."""
+    occ = np.zeros((90 + shift[0], 110 + shift[1]), dtype=np.int8)
+    occ[:2, :] = occ[-2:, :] = 100
+    occ[:, :2] = occ[:, -2:] = 100
+    r0, c0, h, w = box
+    occ[r0 : r0 + h, c0 : c0 + w] = 100
+    return occ
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.tuples(st.integers(15, 45), st.integers(15, 60), st.integers(6, 25), st.integers(6, 25)),
+    st.tuples(st.integers(0, 7), st.integers(0, 7)),
+)
+def test_points_stay_in_their_cell_fit_the_robot_and_come_closer(
+    box: tuple[int, int, int, int], shift: tuple[int, int]
+) -> None:
+    occ = _room(box, shift)
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.05)
+    clear = ndimage.distance_transform_edt(occ == 0) * RES
+
+    def clearance(x: float, y: float) -> float:
+        return float(clear[int(y / RES), int(x / RES)])
+
+    moved = 0
+    for r, c in np.argwhere(grid.free):
+        cx, cy = grid.center_of(r, c)
+        px, py = pts[r, c]
+        assert grid.cell_of(px, py) == (r, c)
+        if (px, py) != (cx, cy):
+            moved += 1
+            assert clearance(px, py) >= 0.17 + 0.05 - 1e-9  # the robot fits, with margin
+            assert clearance(px, py) <= clearance(cx, cy) - 0.03  # and it came closer
+    # Every room has cells along its walls worth moving.
+    assert moved > 0
+
+
+def test_open_floor_docks_and_no_go_zones_keep_their_centres() -> None:
+    occ = _room((40, 50, 10, 10), (3, 5))
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    dock = (1.0, 0.3)
+    zone = (4.0, 3.0, 5.0, 4.0)
+    pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, avoid=[dock], keepout=[zone])
+    for r, c in np.argwhere(grid.free):
+        cx, cy = grid.center_of(r, c)
+        nbrs = [(r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)]
+        open_floor = all(
+            0 <= a < grid.rows and 0 <= b < grid.cols and grid.free[a, b] for a, b in nbrs
+        )
+        near_dock = np.hypot(cx - dock[0], cy - dock[1]) <= 0.8
+        near_zone = 4.0 - 0.6 <= cx <= 5.0 + 0.6 and 3.0 - 0.6 <= cy <= 4.0 + 0.6
+        if open_floor or near_dock or near_zone:
+            assert tuple(pts[r, c]) == (cx, cy)
+
+
+def test_bad_arguments() -> None:
+    occ = _room((40, 50, 10, 10), (0, 0))
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="margin"):
+        sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=-0.1)
+    with pytest.raises(ValueError, match="occupancy"):
+        sweep_points(grid, occ[0], RES, (0.0, 0.0), robot_radius=0.17)
