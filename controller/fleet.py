@@ -747,15 +747,28 @@ class Fleet:
 
 
 class _LocalizerAdapter:
-    """A Localizer that relocalizes globally when it reports itself lost."""
+    """A Localizer that relocalizes globally when it reports itself lost — at most once
+    per ``relocalize_every_s`` of scan time.
 
-    def __init__(self, loc: Localizer, tracker: PoseTracker) -> None:
+    A global search costs 100-200 ms against ~5 ms for a tracking match.  Run on every scan
+    of a lost robot it starved the loop (measured: a 2-core laptop at --speed 10 spent a third
+    of the controller's CPU in it, links went stale, the other robots lost track too and the
+    mission ended with metres of error).  Between two searches the robot rides on odometry,
+    which drifts centimetres in a few seconds.
+    """
+
+    def __init__(
+        self, loc: Localizer, tracker: PoseTracker, relocalize_every_s: float = 3.0
+    ) -> None:
         self.loc = loc
         self.tracker = tracker
+        self.relocalize_every_s = relocalize_every_s
+        self._last_global = -math.inf
 
     def update(self, scan: Scan, odom: F64) -> tuple[F64, float]:
         pose, conf = self.loc.update(scan, odom)
-        if self.loc.lost:
+        if self.loc.lost and scan.t - self._last_global >= self.relocalize_every_s:
+            self._last_global = scan.t
             self.tracker.stats.relocalized += 1
             pose, conf = self.loc.relocalize(scan)
         if conf < self.loc.config.lost_threshold:
