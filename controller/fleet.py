@@ -92,6 +92,11 @@ class FleetOptions:
     #: Drive cells that border a wall or machine as close to it as the robot fits with this
     #: margin (controller.sweep); 0 drives every cell through its centre.
     hug_margin_m: float = 0.05
+    #: ... and let that point leave the cell by up to this much towards a neighbour the grid
+    #: does not hold (partly a machine): that floor belongs to no cell.  Off by default:
+    #: measured on the factory (experiment run 0), 0.15 m left 22 % of the dirt instead of
+    #: 27 % but took 29 % longer (the paper's arm: 19 % vs 26 %, 60 % longer).
+    hug_reach_m: float = 0.0
     match_every_m: float = 0.10  # scan-match whenever the robot moved this far ...
     match_every_rad: float = math.radians(5.0)  # ... or turned this much
     fail_after_s: float = 8.0  # a robot silent (stale link) this long mid-task has failed
@@ -121,6 +126,7 @@ class FleetOptions:
             ("survey_interval_s", self.survey_interval_s, 0.0, 86_400.0),
             ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),
             ("hug_margin_m", self.hug_margin_m, 0.0, 1.0),
+            ("hug_reach_m", self.hug_reach_m, 0.0, 1.0),
             ("match_every_m", self.match_every_m, 0.0, 10.0),
             ("match_every_rad", self.match_every_rad, 0.0, math.pi),
             ("fail_after_s", self.fail_after_s, 0.1, 3600.0),

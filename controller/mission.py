@@ -747,6 +747,7 @@ def set_map(
                 margin=opts.hug_margin_m,
                 avoid=[u.spec.dock[:2] for u in fleet.units.values()],
                 keepout=opts.keepout,
+                reach=opts.hug_reach_m,
             )
         )
     return grid

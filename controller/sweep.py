@@ -44,12 +44,20 @@ def sweep_points(
     avoid_radius: float = 0.8,
     keepout: Iterable[Rect] = (),
     keepout_clear: float = 0.6,
+    reach: float = 0.0,
 ) -> F64:
     """Per cell (rows, cols, 2): the (x, y) the robot drives through; the centre unless moved.
 
     ``occupancy`` is a ROS int8 map (row 0 at the bottom; 0 free, anything else an obstacle
     or unknown).  ``avoid`` are points (docks) within ``avoid_radius`` of which cells keep
     their centre, as do cells within ``keepout_clear`` of a ``keepout`` rectangle.
+
+    ``reach`` (m) lets the point leave its cell by up to that much across an edge shared
+    with a cell the grid does not hold (partly covered by a machine, or off the map): the
+    grid keeps only wholly free cells, so the floor of those partial cells — a band up to a
+    cell wide along every machine — is otherwise never under the head.  Never across an edge
+    to a held cell: that floor is its own cell's.  With ``reach`` > 0 ``cell_of`` of a point
+    may be such a partial neighbour.
     """
     for name, v in (
         ("resolution", resolution),
@@ -57,6 +65,7 @@ def sweep_points(
         ("margin", margin),
         ("avoid_radius", avoid_radius),
         ("keepout_clear", keepout_clear),
+        ("reach", reach),
     ):
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be in [0, inf), got {v!r}")
@@ -76,19 +85,37 @@ def sweep_points(
             out[r, c] = grid.center_of(r, c)
     # Candidate offsets inside a cell, on the map's pixel lattice.
     half = 0.5 * cs - INSIDE_M
-    steps = np.arange(-half, half + 1e-9, resolution)
+    far = 0.5 * cs + reach
+    # On the lattice round the centre; the per-cell bounds below cut it to the cell (or past
+    # an edge to a partial neighbour).
+    n = int(np.floor(far / resolution + 1e-9))
+    steps = np.arange(-n, n + 1) * resolution
     dx, dy = np.meshgrid(steps, steps)
     dx, dy = dx.ravel(), dy.ravel()
     avoid_pts = [(float(x), float(y)) for x, y in avoid]
     rects = [tuple(float(v) for v in r) for r in keepout]
     free = grid.free
+
+    def held(nr: int, nc: int) -> bool:
+        return 0 <= nr < grid.rows and 0 <= nc < grid.cols and bool(free[nr, nc])
+
     for r, c in np.argwhere(free):
         r, c = int(r), int(c)
-        if all(
-            0 <= nr < grid.rows and 0 <= nc < grid.cols and free[nr, nc]
-            for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1))
-        ):
+        # Row r - 1 is north (+y), column c + 1 east (+x).
+        north, south, west, east = held(r - 1, c), held(r + 1, c), held(r, c - 1), held(r, c + 1)
+        if north and south and west and east:
             continue  # open floor on every side: the lanes either side cover it
+        if reach > 0:
+            lo_x, hi_x = -(half if west else far), half if east else far
+            lo_y, hi_y = -(half if south else far), half if north else far
+            box = (
+                (dx >= lo_x - 1e-9)
+                & (dx <= hi_x + 1e-9)
+                & (dy >= lo_y - 1e-9)
+                & (dy <= hi_y + 1e-9)
+            )
+        else:
+            box = (np.abs(dx) <= half + 1e-9) & (np.abs(dy) <= half + 1e-9)
         cx, cy = out[r, c]
         if any((cx - ax) ** 2 + (cy - ay) ** 2 <= avoid_radius**2 for ax, ay in avoid_pts):
             continue
@@ -98,13 +125,19 @@ def sweep_points(
             for x0, y0, x1, y1 in rects
         ):
             continue
+        if reach > 0:
+            # Never off the grid (its partial top and right strips are dropped): every point
+            # still has a cell, held or not.
+            gx, gy = grid.origin
+            box &= (cx + dx >= gx + INSIDE_M) & (cx + dx <= gx + grid.cols * cs - INSIDE_M)
+            box &= (cy + dy >= gy + INSIDE_M) & (cy + dy <= gy + grid.rows * cs - INSIDE_M)
         px = np.floor((cx + dx - ox) / resolution).astype(np.int64)
         py = np.floor((cy + dy - oy) / resolution).astype(np.int64)
         inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
         d = np.full(dx.shape, -1.0)
         d[inside] = clear[py[inside], px[inside]]
         centre_d = _clearance_at(clear, cx, cy, ox, oy, resolution)
-        ok = d >= need
+        ok = (d >= need) & box
         if not ok.any() or centre_d < need:
             continue  # the robot barely fits at the centre already: leave it there
         # Closest to an obstacle while it fits; of equals, the one nearest the centre.

@@ -79,3 +79,34 @@ def test_bad_arguments() -> None:
         sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=-0.1)
     with pytest.raises(ValueError, match="occupancy"):
         sweep_points(grid, occ[0], RES, (0.0, 0.0), robot_radius=0.17)
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.tuples(st.integers(15, 45), st.integers(15, 60), st.integers(6, 25), st.integers(6, 25)),
+    st.tuples(st.integers(0, 7), st.integers(0, 7)),
+    st.sampled_from([0.1, 0.15, 0.2]),
+)
+def test_reach_leaves_a_cell_only_towards_floor_no_cell_holds(
+    box: tuple[int, int, int, int], shift: tuple[int, int], reach: float
+) -> None:
+    occ = _room(box, shift)
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.05, reach=reach)
+    clear = ndimage.distance_transform_edt(occ == 0) * RES
+    half = 0.5 * grid.cell_size
+    left = 0
+    for r, c in np.argwhere(grid.free):
+        cx, cy = grid.center_of(r, c)
+        px, py = pts[r, c]
+        if (px, py) == (cx, cy):
+            continue
+        assert float(clear[int(py / RES), int(px / RES)]) >= 0.17 + 0.05 - 1e-9
+        assert abs(px - cx) <= half + reach + 1e-9 and abs(py - cy) <= half + reach + 1e-9
+        cell = grid.cell_of(px, py)
+        if cell != (r, c):
+            left += 1
+            # Out of its cell only into one the grid does not hold.
+            assert not grid.free[cell], ((r, c), cell)
+    # Machines and walls that cut cells leave partial neighbours worth reaching into.
+    assert left > 0
