@@ -138,6 +138,7 @@ class RobotAgent:
         self._dock_after_cell = False
         self._cleaning = False
         self._cleaning_epoch = -1
+        self._charged_reported = False
         self.cells_done: list[Cell] = []
         self.cells_skipped: list[Cell] = []
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
@@ -233,8 +234,15 @@ class RobotAgent:
         if self.state is State.CHARGING:
             frac = f.battery_frac
             full = f.get(PacketId.CHARGING_STATE) == ChargingState.TRICKLE_CHARGING
-            if full or (frac is not None and frac >= self.config.charged_frac):
+            if (full or (frac is not None and frac >= self.config.charged_frac)) and not (
+                self._charged_reported
+            ):
+                # Once per stay on the dock: on every frame it was 66 events a second per
+                # robot (400 at --speed 6), each a transition, a log line and a report.
+                self._charged_reported = True
                 self._handle(Event.CHARGED)
+        else:
+            self._charged_reported = False
         self._observe_dirt(f)
 
     def _observe_dirt(self, f: SensorFrame) -> None:

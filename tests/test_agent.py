@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from test_supervisor import TICK, DevicePump, until
 
-from controller.agent import RobotAgent
+from controller.agent import AgentConfig, RobotAgent
 from controller.clock import LoopClock, run_virtual
 from controller.motion import CellReservations, steps_from
 from controller.robot_state import Event, State
@@ -34,7 +34,9 @@ def _start() -> Pose2D:
 Scenario = Callable[[RobotAgent, DevicePump, OpenFloorBody], Awaitable[None]]
 
 
-def run_agent(scenario: Scenario, store_dir: Path | None = None) -> RobotAgent:
+def run_agent(
+    scenario: Scenario, store_dir: Path | None = None, config: AgentConfig | None = None
+) -> RobotAgent:
     async def main() -> RobotAgent:
         clock = LoopClock()
         x, y = GRID.center_of(1, 0)
@@ -52,6 +54,7 @@ def run_agent(scenario: Scenario, store_dir: Path | None = None) -> RobotAgent:
             start_pose=_start(),
             store=store,
             opener=pump.opener,
+            config=config,
         )
         agent.supervisor.writes = []
         task = asyncio.create_task(agent.run())
@@ -189,6 +192,28 @@ def test_docking_goes_passive() -> None:
         await agent.clock.sleep(TICK)
 
     run_agent(scenario)
+
+
+def test_charged_is_reported_once_per_stay_on_the_dock() -> None:
+    seen: list[Event] = []
+
+    async def scenario(agent: RobotAgent, pump: DevicePump, body: OpenFloorBody) -> None:
+        handle = agent._handle
+
+        def counting(event: Event) -> object:
+            seen.append(event)
+            return handle(event)
+
+        agent._handle = counting  # type: ignore[method-assign]
+        agent.command(Event.DOCK)
+        await agent.clock.sleep(0.2)
+        body.on_home_base = True
+        await until(lambda: agent.state is State.CHARGING, agent.clock)
+        await agent.clock.sleep(2.0)  # ~130 frames on the dock, every one "charged"
+        assert seen.count(Event.CHARGED) == 1, seen.count(Event.CHARGED)
+
+    # Any battery counts as charged: the condition holds on every frame.
+    run_agent(scenario, config=AgentConfig(charged_frac=0.01))
 
 
 def test_dirt_is_read_only_with_the_vacuum_on(tmp_path: Path) -> None:
