@@ -587,7 +587,7 @@ async def _fleet_on_sim(
         specs, store, clock=clock, options=options, oi_opener=open_oi, laser_opener=open_laser
     )
     if nights is not None:
-        rng = nights
+        rng = nights  # bound here: mypy keeps the Optional on ``nights`` inside the closure
 
         async def night(seconds: float) -> None:
             sim.world.dirt.deposit(seconds, rng)

@@ -549,17 +549,22 @@ class CellPathFollower:
             return True
         return self._sharp_turn_at(i) or self._tight_corner_at(i)
 
-    def _turns_at(self, i: int) -> bool:
-        """The path changes direction at step ``i`` (by more than 20 degrees)."""
+    def _turn_cos(self, i: int) -> float:
+        """Cosine of the path's change of direction at step ``i`` (1.0 = straight on, also at
+        either end of the path or where two points coincide)."""
         if i == 0 or i + 1 >= len(self._steps):
-            return False
+            return 1.0
         a, b, c = self._centre(i - 1), self._centre(i), self._centre(i + 1)
         u = (b[0] - a[0], b[1] - a[1])
         w = (c[0] - b[0], c[1] - b[1])
         nu, nw = math.hypot(*u), math.hypot(*w)
         if nu == 0 or nw == 0:
-            return False
-        return (u[0] * w[0] + u[1] * w[1]) / (nu * nw) < math.cos(math.radians(20))
+            return 1.0
+        return (u[0] * w[0] + u[1] * w[1]) / (nu * nw)
+
+    def _turns_at(self, i: int) -> bool:
+        """The path changes direction at step ``i`` (by more than 20 degrees)."""
+        return self._turn_cos(i) < math.cos(math.radians(20))
 
     def _make_leg(self, pose: Pose2D, now: float) -> None:
         recovering = self._halted
@@ -644,15 +649,7 @@ class CellPathFollower:
         Pure pursuit cannot follow a reversal (its closest point is ambiguous on a path that
         overlaps itself), and a differential drive turns on the spot anyway.
         """
-        if i == 0 or i + 1 >= len(self._steps):
-            return False
-        a, b, c = self._centre(i - 1), self._centre(i), self._centre(i + 1)
-        u = (b[0] - a[0], b[1] - a[1])
-        w = (c[0] - b[0], c[1] - b[1])
-        nu, nw = math.hypot(*u), math.hypot(*w)
-        if nu == 0 or nw == 0:
-            return False
-        return (u[0] * w[0] + u[1] * w[1]) / (nu * nw) < math.cos(math.radians(100))
+        return self._turn_cos(i) < math.cos(math.radians(100))
 
     def _tight_corner_at(self, i: int) -> bool:
         """The path turns at step ``i`` round a cell that is not free (a machine's corner).
