@@ -71,3 +71,36 @@ def test_ros_grid_input_and_arguments(grid: OccupancyGrid, tmp_path: Path) -> No
     assert from_file.score(scan, TRUTH[3]) > from_file.score(scan, TRUTH[3] + [0.2, 0.1, 0.05])
     with pytest.raises(ValueError, match="resolution and origin"):
         Localizer(ros, TRUTH[0])
+
+
+def test_fast_path_tracks_as_well_as_searching_every_scan(grid: OccupancyGrid) -> None:
+    from controller.localization.localizer import LocalizerConfig
+
+    rng = np.random.default_rng(7)
+    odom = noisy_odometry(TRUTH, 0.03, 0.02, rng, rot_bias=0.02)
+    scans = [cast(WORLD, p, noise=0.01, rng=rng) for p in TRUTH]
+    errs = {}
+    for ratio in (0.0, 0.92):
+        loc = Localizer(grid, TRUTH[0], config=LocalizerConfig(fast_ratio=ratio))
+        e = [np.hypot(*(loc.update(s, o)[0][:2] - p[:2])) for s, o, p in zip(scans, odom, TRUTH)]
+        errs[ratio] = float(np.sqrt(np.mean(np.square(e))))
+        if ratio == 0.0:
+            assert loc.fast_updates == 0 and loc.searched_updates == len(TRUTH)
+        else:
+            # Most updates skip the search, and tracking is no worse for it.
+            assert loc.fast_updates > len(TRUTH) // 2
+    assert errs[0.92] < 0.05 and errs[0.92] <= errs[0.0] + 0.01
+
+
+def test_fast_path_falls_back_to_the_search_when_odometry_jumps(grid: OccupancyGrid) -> None:
+    loc = Localizer(grid, TRUTH[0])
+    for p in TRUTH[:20]:
+        loc.update(cast(WORLD, p), p)
+    searched = loc.searched_updates
+    # The robot slid 12 cm sideways that odometry did not see (a bump): the refinement from
+    # the prediction cannot get there within its 5 cm, so the search must run.
+    th = TRUTH[20][2]
+    true = TRUTH[20] + np.array([-0.12 * np.sin(th), 0.12 * np.cos(th), 0.0])
+    pose, conf = loc.update(cast(WORLD, true), TRUTH[20])
+    assert loc.searched_updates == searched + 1
+    assert np.hypot(*(pose[:2] - true[:2])) < 0.05 and conf > 0.5

@@ -14,6 +14,7 @@ and the caller should call ``relocalize``.  Thread-confined and synchronous.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,16 @@ class LocalizerConfig:
     hypotheses: int = 8  # coarse relocalization candidates refined on the fine field
     hypothesis_slack: float = 0.05  # coarse score below the best a candidate may be
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    # Fast path: Gauss-Newton straight from the odometry prediction, kept without the
+    # correlative search when it scores at least ``fast_ratio`` of the recent typical score
+    # (and ``fast_min_score``) and moves less than ``fast_max_shift`` metres / ``fast_max_turn``
+    # radians off the prediction.  Between matches 10 cm apart odometry drifts millimetres, so
+    # the search almost never finds anything better; it costs ~4x the refinement.
+    # ``fast_ratio = 0`` turns the fast path off (every update searches).
+    fast_ratio: float = 0.92
+    fast_min_score: float = 0.5
+    fast_max_shift: float = 0.05
+    fast_max_turn: float = float(np.radians(2.0))
 
     def __post_init__(self) -> None:
         if not 0 < self.sigma <= 1:
@@ -59,6 +70,10 @@ class LocalizerConfig:
             raise ValueError(f"lost_after must be in [1, 10000], got {self.lost_after!r}")
         if not 1 <= self.coarse_factor <= 64:
             raise ValueError(f"coarse_factor must be in [1, 64], got {self.coarse_factor!r}")
+        if not 0 <= self.fast_ratio <= 1:
+            raise ValueError(f"fast_ratio must be in [0, 1], got {self.fast_ratio!r}")
+        if not 0 <= self.fast_min_score <= 1:
+            raise ValueError(f"fast_min_score must be in [0, 1], got {self.fast_min_score!r}")
 
 
 class Localizer:
@@ -116,6 +131,9 @@ class Localizer:
         self.confidence = 1.0
         self._odom: F64 | None = None
         self._low = 0
+        self._typical = 0.0  # running mean of searched match scores (0: none yet)
+        self.fast_updates = 0  # updates the fast path settled (for benchmarks and reports)
+        self.searched_updates = 0
 
     @classmethod
     def from_map_file(
@@ -157,7 +175,15 @@ class Localizer:
         pts = self._points(scan)
         pose, conf = pred, 0.0
         if pts.shape[0] >= 5:
-            m = match(self.field, pts, pred, cfg.window, cfg.min_score, prior_weight=cfg.prior)
+            m = self._fast(pts, pred)
+            if m is None:
+                m = match(self.field, pts, pred, cfg.window, cfg.min_score, prior_weight=cfg.prior)
+                self.searched_updates += 1
+                if m is not None:
+                    t = self._typical
+                    self._typical = m.score if t == 0.0 else t + 0.1 * (m.score - t)
+            else:
+                self.fast_updates += 1
             if m is not None:
                 dev = between(pred, m.pose)
                 ok = (
@@ -174,6 +200,23 @@ class Localizer:
         self.confidence = conf
         self._low = self._low + 1 if conf < cfg.lost_threshold else 0
         return pose.copy(), conf
+
+    def _fast(self, pts: F64, pred: F64) -> Match | None:
+        """The refinement alone from the prediction, if it is as good as a search would be."""
+        cfg = self.config
+        if cfg.fast_ratio <= 0.0 or self._typical <= 0.0:
+            return None
+        n = pts.shape[0]
+        info = np.diag([cfg.prior[0], cfg.prior[0], cfg.prior[1]]) * n
+        m = refine(self.field, pts, pred, prior=pred, prior_info=info)
+        dev = between(pred, m.pose)
+        if (
+            m.score >= max(cfg.fast_min_score, cfg.fast_ratio * self._typical)
+            and math.hypot(dev[0], dev[1]) <= cfg.fast_max_shift
+            and abs(dev[2]) <= cfg.fast_max_turn
+        ):
+            return m
+        return None
 
     def relocalize(self, scan: Scan) -> tuple[F64, float]:
         """Global search over every free cell and heading; returns (pose, confidence) and
