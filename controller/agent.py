@@ -26,6 +26,7 @@ import structlog
 from controller.clock import Clock, LoopClock
 from controller.motion import (
     Cell,
+    CellCenters,
     CellGeometry,
     CellPathFollower,
     CellReservations,
@@ -84,6 +85,21 @@ class AgentConfig:
 Report = Callable[["RobotAgent", str, dict[str, Any]], None]
 
 
+def plain_centres(geometry: CellGeometry) -> CellGeometry | None:
+    """The true cell centres behind a geometry that may move cells' points (the fleet's
+    ``GridRef`` drives wall-side cells through points hugging the wall; its ``grid`` is the
+    planner's Grid with the plain centres).  None when the geometry has no such grid."""
+    if not hasattr(geometry, "grid"):
+        return None
+
+    def centre(r: int, c: int) -> tuple[float, float]:
+        # Looked up at each call: the fleet replaces its grid (exploration, a new map).
+        grid = getattr(geometry, "grid", None)
+        return geometry.center_of(r, c) if grid is None else grid.center_of(r, c)
+
+    return CellCenters(centre)
+
+
 def compose(a: Pose2D, b: Pose2D) -> Pose2D:
     """Pose ``b`` (in frame ``a``) expressed in ``a``'s parent frame."""
     c, s = math.cos(a.theta), math.sin(a.theta)
@@ -110,11 +126,15 @@ class RobotAgent:
         mission_id: int | None = None,
         opener: Opener = _default_opener,
         on_report: Report | None = None,
+        centres: CellGeometry | None = None,
     ) -> None:
         self.name = name
         self.clock: Clock = clock if clock is not None else LoopClock()
         self.config = config if config is not None else AgentConfig()
         self.geometry = geometry
+        # Plain cell centres: the follower's fallback when a wall-hugging point cannot be
+        # reached (see CellPathFollower.centres).
+        self.centres = centres if centres is not None else plain_centres(geometry)
         self.reservations = reservations
         self.neighbors = neighbors
         self.cell_of = cell_of
@@ -378,6 +398,7 @@ class RobotAgent:
             reservations=self.reservations,
             neighbors=self.neighbors,
             wait_timeout_s=self.config.wait_timeout_s,
+            centres=self.centres,
         )
         self._dwell = {st.cell: st.dwell_s for st in self._assigned}
         self._assigned = []
@@ -450,7 +471,12 @@ class RobotAgent:
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)
-            self._report("skipped", {"cells": list(out.cells_skipped)})
+            cells = [list(c) for c in out.cells_skipped]
+            reasons = list(out.skip_reasons)
+            # One line per report: a cell given up is a cell the mission must sweep later,
+            # and why (bumps, another robot's reservation) is what tells the two apart.
+            self.log.info("cells_skipped", state=self.state.value, cells=cells, reasons=reasons)
+            self._report("skipped", {"cells": list(out.cells_skipped), "reasons": reasons})
         if out.phase is Phase.DONE:
             self._end_visit()
             self._set_cleaning(False)

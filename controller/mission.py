@@ -528,6 +528,7 @@ class Mission:
             by_name = {r.name: r for r in current.robots}
             units = [u for u in f.active_units() if u.name in by_name]
             self._round_base = {u.name: len(u.agent.cells_done) for u in units}
+            skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
 
             async def one(unit: RobotUnit, r: RobotPlan) -> str:
                 return await self.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
@@ -543,7 +544,21 @@ class Mission:
                     self.blocked |= set(f.reservations.held_by(dead.name)) - self.done
             self.target -= self.blocked
             left = self.target - self.done
-            log.info("clean_round", round=rounds, outcomes=outcomes, cells_left=len(left))
+            # Cells given up this round (the agents log each with its reason): a cell that
+            # stays left round after round shows here with the robot that keeps skipping it.
+            skipped = {
+                u.name: [list(c) for c in u.agent.cells_skipped[skip_base[u.name] :]]
+                for u in units
+                if len(u.agent.cells_skipped) > skip_base[u.name]
+            }
+            log.info(
+                "clean_round",
+                round=rounds,
+                outcomes=outcomes,
+                cells_left=len(left),
+                left=[list(c) for c in sorted(left)][:10],
+                skipped=skipped,
+            )
             if not left or rounds >= max_rounds:
                 break
             survivors = [u for u in f.active_units() if u.state in (State.IDLE, State.CHARGING)]

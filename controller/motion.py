@@ -21,7 +21,11 @@ turning in place to face its path, so a robot never sweeps an arc into a wall.  
 stop (a bump) the robot heads straight for the centre of the cell it was going to, and when
 ``max_recoveries`` such retries end in a bump too it gives that cell up (reported skipped,
 the coordinator sweeps it later) instead of pushing into the same obstacle until it is
-declared stuck.
+declared stuck.  Where ``geometry`` moves a cell's point off its centre (towards a wall, see
+controller/sweep.py) and ``centres`` gives the plain centres, the retries run out first on
+the moved point and the cell is then tried once more at its centre, where the cleaning grid
+says the robot fits, before it is given up: a point squeezed against a machine that the map
+or the pose is a few centimetres off about is not worth losing the cell for.
 
 :class:`CellReservations` is shared by every agent of a fleet (one event loop, so plain dicts
 are atomic).  A robot may only head for a cell it has reserved, so two robots never head for
@@ -364,6 +368,7 @@ class MotionOutput:
     phase: Phase
     cells_done: tuple[Cell, ...] = ()  # finished (dwelt in or driven through) this update
     cells_skipped: tuple[Cell, ...] = ()  # given up: blocked with no way round
+    skip_reasons: tuple[str, ...] = ()  # one per skipped cell: "bumps", "reserved by r2", ...
 
 
 @dataclass
@@ -411,6 +416,9 @@ class CellPathFollower:
     min_pass_speed: float = MIN_PASS_SPEED_M_S
     align_tol_rad: float = math.radians(12.0)
     max_recoveries: int = 3  # straight retries after safety stops before a cell is given up
+    # The cells' plain centres when ``geometry`` moves points off them (wall hugging): the
+    # fallback after the retries on a moved point run out.  None: no fallback.
+    centres: CellGeometry | None = None
     stats: FollowerStats = field(default_factory=FollowerStats)
 
     def __post_init__(self) -> None:
@@ -448,7 +456,9 @@ class CellPathFollower:
         self._finish_after_current = False
         self._done: list[Cell] = []
         self._skipped: list[Cell] = []
+        self._skip_why: list[str] = []
         self._given_up: set[Cell] = set()  # cells skipped: never part of a detour again
+        self._plain: set[Cell] = set()  # cells driven to their plain centre (``centres``)
         self._cell_len = self._typical_step()
 
     # --- public ---------------------------------------------------------------------------
@@ -520,9 +530,17 @@ class CellPathFollower:
         return self._phase is Phase.DONE
 
     def _out(self, wheels: WheelSpeeds, cleaning: bool) -> MotionOutput:
-        out = MotionOutput(wheels, cleaning, self._phase, tuple(self._done), tuple(self._skipped))
+        out = MotionOutput(
+            wheels,
+            cleaning,
+            self._phase,
+            tuple(self._done),
+            tuple(self._skipped),
+            tuple(self._skip_why),
+        )
         self._done.clear()
         self._skipped.clear()
+        self._skip_why.clear()
         return out
 
     def _coast(self, dt: float, phase: Phase) -> MotionOutput:
@@ -535,7 +553,29 @@ class CellPathFollower:
 
     def _centre(self, i: int) -> tuple[float, float]:
         r, c = self._steps[i].cell
+        if self.centres is not None and (r, c) in self._plain:
+            return self.centres.center_of(r, c)
         return self.geometry.center_of(r, c)
+
+    def _retry_at_centre(self, i: int) -> bool:
+        """The bounded retries ran out on the way to step ``i``'s moved (wall-hugging) point:
+        aim at the cell's plain centre instead, with the retries counted afresh; False when
+        there is no other point to try (no ``centres``, already there, or the same point).
+
+        Measured (factory, a SLAM map a few cm off): the point of a cell at a machine's corner
+        lay where the body touches the machine; the robot bumped four times, gave the cell
+        up, and every sweep round after sent it there the same way (coverage 273 of 274).
+        """
+        cell = self._steps[i].cell
+        if self.centres is None or cell in self._plain:
+            return False
+        moved = self.geometry.center_of(*cell)
+        plain = self.centres.center_of(*cell)
+        if math.dist(moved, plain) < 0.01:
+            return False
+        self._plain.add(cell)
+        self._recoveries = 0  # the centre gets its own retries; still a straight recovery leg
+        return True
 
     def _must_stop_at(self, i: int) -> bool:
         d = self._steps[i].dwell_s
@@ -690,13 +730,15 @@ class CellPathFollower:
         breaker = cycle is not None and self.robot == max(cycle)
         if waited >= self.wait_timeout_s or breaker:
             give_up = breaker or waited >= self.give_up_factor * self.wait_timeout_s
-            if self._route_around(i, give_up):
+            holder = res.holder(self._steps[i].cell)
+            why = f"{'deadlock with' if breaker else 'reserved by'} {holder}"
+            if self._route_around(i, give_up, why=why):
                 if self._phase is Phase.DONE:
                     return True
                 return res.try_reserve(self.robot, self._steps[i].cell)
         return False
 
-    def _route_around(self, i: int, give_up: bool) -> bool:
+    def _route_around(self, i: int, give_up: bool, why: str = "") -> bool:
         """Go round step ``i``'s cell (reserved by another robot, or the robot keeps hitting
         something on its way there) to the step after it; False = keep trying.
 
@@ -732,6 +774,7 @@ class CellPathFollower:
             self.stats.reroutes += 1
         self.stats.skipped += 1
         self._skipped.append(blocked)
+        self._skip_why.append(why)
         self._leg = None
         self._recoveries = 0
         self._halted = False
@@ -761,10 +804,15 @@ class CellPathFollower:
 
     def _drive(self, pose: Pose2D, now: float, dt: float) -> MotionOutput:
         if self._leg is None:
-            if self._halted and self._recoveries >= self.max_recoveries:
-                # Safety stops again and again on the way to this cell: something the map
-                # does not show (or a body) is in the way.  Go round it, or give it up.
-                self._route_around(self._next, give_up=True)
+            # Safety stops again and again on the way to this cell: something the map does
+            # not show (or a body) is in the way.  Try its plain centre if it was headed for
+            # a point moved towards a wall; else go round it, or give it up.
+            if (
+                self._halted
+                and self._recoveries >= self.max_recoveries
+                and not self._retry_at_centre(self._next)
+            ):
+                self._route_around(self._next, give_up=True, why="bumps")
                 return self._coast(dt, Phase.DRIVE)
             self._make_leg(pose, now)
         assert self._leg is not None

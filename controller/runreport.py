@@ -292,6 +292,9 @@ def build_report(
                     if u.tracker.stats.matched
                     else None
                 ),
+                # A lost robot searches the whole map (100-200 ms): how often is telling.
+                "relocalized": u.tracker.stats.relocalized,
+                "low_confidence_matches": u.tracker.stats.low_confidence,
                 "link": u.agent.supervisor.stats.as_dict(),
             }
         )

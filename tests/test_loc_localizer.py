@@ -82,7 +82,10 @@ def test_fast_path_tracks_as_well_as_searching_every_scan(grid: OccupancyGrid) -
     errs = {}
     for ratio in (0.0, 0.92):
         loc = Localizer(grid, TRUTH[0], config=LocalizerConfig(fast_ratio=ratio))
-        e = [np.hypot(*(loc.update(s, o)[0][:2] - p[:2])) for s, o, p in zip(scans, odom, TRUTH)]
+        e = [
+            np.hypot(*(loc.update(s, o)[0][:2] - p[:2]))
+            for s, o, p in zip(scans, odom, TRUTH, strict=True)
+        ]
         errs[ratio] = float(np.sqrt(np.mean(np.square(e))))
         if ratio == 0.0:
             assert loc.fast_updates == 0 and loc.searched_updates == len(TRUTH)

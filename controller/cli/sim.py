@@ -18,6 +18,7 @@ import contextlib
 import datetime as dt
 import json
 import math
+import resource
 import select
 import signal
 import subprocess
@@ -34,8 +35,11 @@ from controller.supervisor import STREAM_PERIOD_S
 _BAR = 30
 # Wall seconds of scheduling jitter the watchdogs tolerate in a sim run: two processes on a
 # loaded 2-core laptop are descheduled for tens of milliseconds (0.03 s gave 37 laser restarts
-# in one run at load 6).
-JITTER_S = 0.06
+# in one run at load 6; 0.06 s still gave 2-4 stale episodes per robot at --speed 6, each a
+# stop, a back-off and a restart, and every link of the fleet at once when a third busy process
+# shared the cores).  Only the simulation is this lenient: a real robot's watchdog keeps its
+# three stream periods, and cliffs and bumps act on every frame whatever the watchdog says.
+JITTER_S = 0.1
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -351,6 +355,14 @@ def run(args: argparse.Namespace) -> int:
         stop_world(proc)
         world_log.close()
         log.close()
+    # CPU of both processes: what decides how fast a run can go on this machine.
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    world_ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    report["cpu_s"] = {
+        "controller": round(me.ru_utime + me.ru_stime, 1),
+        "world": round(world_ru.ru_utime + world_ru.ru_stime, 1),
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     parts = []
     for r in report["robots"]:
         rmse = r["localization_rmse_m"]
@@ -364,6 +376,12 @@ def run(args: argparse.Namespace) -> int:
         f"done: {report['status']} in {report['duration_s']:.0f} sim s ({report['wall_s']:.0f} "
         f"wall s), coverage {100 * report['coverage']:.1f} %, dirt remaining "
         f"{'-' if frac is None else f'{100 * frac:.1f} %'} of the cleanable floor; {robots}"
+    )
+    cpu = report["cpu_s"]
+    print(
+        f"cpu: controller {cpu['controller']:.0f} s, world {cpu['world']:.0f} s "
+        f"({(cpu['controller'] + cpu['world']) / max(report['duration_s'], 1e-9):.3f} CPU-s per "
+        "simulated s)"
     )
     print(f"run directory: {out}")
     return 0 if report["status"] == "done" and report["coverage"] >= 1.0 else 1
