@@ -47,11 +47,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--robots", type=int, default=3, help="number of robots (1..32)")
     parser.add_argument("--world", type=Path, default=DEFAULT_WORLD, help="world JSON file")
-    # 6, not more: the world and the controller need ~0.22 CPU-s per simulated second, so at
-    # 10x a 2-core laptop is saturated (measured: links stale, 70-180 ms scan matches, 0.4-1.9 m
-    # localization error); at 6x it uses 1.3 cores and localizes to ~5 cm.
+    # 7, not more: the world and the controller need ~0.19 CPU-s per simulated second (0.22
+    # before the localizer's fast path), so at 7x they use ~1.35 of a 2-core laptop's cores.
+    # At 10x it was saturated (measured: links stale, 70-180 ms scan matches, 0.4-1.9 m
+    # localization error); at 7x three runs took 135-160 wall s, localized to 2-10 cm, and no
+    # link went stale.
     parser.add_argument(
-        "--speed", type=float, default=6.0, help="simulated s per wall s (default 6)"
+        "--speed", type=float, default=7.0, help="simulated s per wall s (default 7)"
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="run directory (runs/<time>)")
