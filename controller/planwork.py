@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import asyncio
 import atexit
+import contextlib
 import multiprocessing
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -37,13 +39,27 @@ def _executor() -> Executor | None:
         if _pool is None:
             try:
                 _pool = ProcessPoolExecutor(
-                    max_workers=1, mp_context=multiprocessing.get_context("spawn")
+                    max_workers=1,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_lower_priority,
                 )
             except (OSError, ValueError) as exc:  # no /dev/shm, too many processes, ...
                 log.warning("plan_worker_unavailable", error=str(exc))
                 return None
             atexit.register(shutdown)
         return _pool
+
+
+# Niceness added to the worker: on a 2-core laptop the fleet, the simulator and the planner
+# are three busy processes, and whichever the kernel deschedules stalls.  Measured: plans in
+# `cleanfleet sim` stalled the loop 29-50 ms at equal priority.  A plan that takes a little
+# longer costs nothing; a link that misses its watchdog does.
+WORKER_NICENESS = 5
+
+
+def _lower_priority() -> None:
+    with contextlib.suppress(OSError, AttributeError):  # not on every platform
+        os.nice(WORKER_NICENESS)
 
 
 def shutdown() -> None:

@@ -36,3 +36,14 @@ def test_off_loop_freezes_virtual_time_while_it_works() -> None:
         return clock.now() - t0
 
     assert run_virtual(main) == 0.0
+
+
+def test_the_worker_runs_at_a_lower_priority_than_the_fleet() -> None:
+    import os
+
+    from controller.planwork import WORKER_NICENESS
+
+    mine = os.nice(0)
+    theirs = asyncio.run(off_loop(os.nice, 0))
+    # The kernel caps niceness at 19: a fleet already there cannot go lower.
+    assert theirs == min(19, mine + WORKER_NICENESS)
