@@ -161,6 +161,7 @@ class RobotAgent:
         self._charged_reported = False
         self.cells_done: list[Cell] = []
         self.cells_skipped: list[Cell] = []
+        self.skip_reasons: list[str] = []  # one per cells_skipped entry
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
         self._visit: tuple[Cell, float, float] | None = None  # cell, entered t, dirt sum
         self._dwell: dict[Cell, float] = {}
@@ -471,8 +472,10 @@ class RobotAgent:
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)
+            # The follower gives one reason per cell; pad defensively so the lists align.
+            reasons = [*out.skip_reasons, *[""] * len(out.cells_skipped)][: len(out.cells_skipped)]
+            self.skip_reasons.extend(reasons)
             cells = [list(c) for c in out.cells_skipped]
-            reasons = list(out.skip_reasons)
             # One line per report: a cell given up is a cell the mission must sweep later,
             # and why (bumps, another robot's reservation) is what tells the two apart.
             self.log.info("cells_skipped", state=self.state.value, cells=cells, reasons=reasons)

@@ -53,6 +53,9 @@ I8 = npt.NDArray[np.int8]
 
 _POLL_S = 0.2
 _DOCK_APPROACH_M = 0.7
+# Clean rounds in which robots bumped at a cell (its centre included) before the mission
+# stops sending them there (Mission.obstructed).
+OBSTRUCTED_AFTER_ROUNDS = 2
 _SEEK_FROM_STAGING_S = 60.0  # the beams bring a staged robot home in ~10 s
 _SEEK_STALL_S = 15.0  # Seek Dock standing this long off the contacts is caught on the tower
 _DOCK_RETRY_STEP_M = 0.3
@@ -106,6 +109,12 @@ class Mission:
         self.done: set[Cell] = set()
         self.blocked: set[Cell] = set()  # held by a robot that failed there
         self.unreachable: set[Cell] = set()
+        # Cells the robots bumped into something at, centre retry included, in this many
+        # clean rounds: an obstacle the map does not show (a pallet, a map a few cm off at a
+        # pillar).  Sent there again they only bump again, so they leave the target and are
+        # reported, as cells under a dead robot are.
+        self.obstructed: set[Cell] = set()
+        self._bump_rounds: dict[Cell, int] = {}
         self.status = "running"
         self.started_t = 0.0
         self.ended_t: float | None = None
@@ -207,6 +216,7 @@ class Mission:
             "failures": dict(self.stats.failures),
             "blocked_cells": sorted(self.blocked),
             "unreachable_cells": sorted(self.unreachable),
+            "obstructed_cells": sorted(self.obstructed),
         }
 
     def _fail(self, unit: RobotUnit, why: str) -> None:
@@ -543,7 +553,6 @@ class Mission:
                 if dead.failed is not None:
                     self.blocked |= set(f.reservations.held_by(dead.name)) - self.done
             self.target -= self.blocked
-            left = self.target - self.done
             # Cells given up this round (the agents log each with its reason): a cell that
             # stays left round after round shows here with the robot that keeps skipping it.
             skipped = {
@@ -551,11 +560,28 @@ class Mission:
                 for u in units
                 if len(u.agent.cells_skipped) > skip_base[u.name]
             }
+            bumped = {
+                cell
+                for u in units
+                for cell, why in zip(
+                    u.agent.cells_skipped[skip_base[u.name] :],
+                    u.agent.skip_reasons[skip_base[u.name] :],
+                    strict=False,
+                )
+                if why == "bumps"
+            } - self.done
+            for cell in bumped:
+                self._bump_rounds[cell] = self._bump_rounds.get(cell, 0) + 1
+                if self._bump_rounds[cell] >= OBSTRUCTED_AFTER_ROUNDS:
+                    self.obstructed.add(cell)
+            self.target -= self.obstructed
+            left = self.target - self.done
             log.info(
                 "clean_round",
                 round=rounds,
                 outcomes=outcomes,
                 cells_left=len(left),
+                obstructed=[list(c) for c in sorted(self.obstructed)],
                 left=[list(c) for c in sorted(left)][:10],
                 skipped=skipped,
             )

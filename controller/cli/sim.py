@@ -374,6 +374,11 @@ def run(args: argparse.Namespace) -> int:
         )
     robots = ", ".join(parts)
     frac = report["dirt_remaining_frac"]
+    obstructed = (report.get("summary") or {}).get("obstructed_cells") or []
+    if obstructed:
+        # Out of the coverage figure, so said out loud: cells the robots bumped at, centre
+        # included, round after round (an obstacle the map does not show).
+        print(f"obstructed cells, left out of coverage: {obstructed}")
     print(
         f"done: {report['status']} in {report['duration_s']:.0f} sim s ({report['wall_s']:.0f} "
         f"wall s), coverage {100 * report['coverage']:.1f} %, dirt remaining "
