@@ -35,7 +35,7 @@ import structlog
 from controller.explore import SurveyMapper, cleaning_grid, next_frontier
 from controller.lagprobe import LagProbe
 from controller.motion import Cell, PathStep, steps_from
-from controller.planwork import off_loop
+from controller.planwork import off_loop, warm_up
 from controller.robot_state import Event, State
 from controller.sweep import sweep_points
 from planner.dirt import DirtModel
@@ -167,6 +167,8 @@ class Mission:
         )
         for u in f.units.values():
             u.agent.mission_id = self.mission_id
+        # The planner's worker process starts now, on a thread, not inside the first plan.
+        warming = asyncio.create_task(asyncio.to_thread(warm_up), name="plan-worker-warm-up")
         self._enter("connecting")
         for name in await f.wait_connected():
             self._fail(f.units[name], "never connected")
@@ -174,6 +176,8 @@ class Mission:
             latest = u.agent.supervisor.latest
             u.battery_start = None if latest is None else latest.battery_frac
         try:
+            with contextlib.suppress(Exception):  # off_loop falls back to a thread anyway
+                await warming
             if "survey" in self.phases:
                 await self.survey()
             if "plan" in self.phases:

@@ -71,6 +71,24 @@ def shutdown() -> None:
         pool.shutdown(wait=False, cancel_futures=True)
 
 
+def warm_up() -> None:
+    """Start the worker process now and wait until it answers (blocking: call it on a thread).
+
+    The pool spawns its process on the first submit, on the caller's thread.  Done from the
+    event loop inside the first plan, that start stalled the loop 29-49 ms (`cleanfleet sim`,
+    the survey plan; every later plan stalled it 3-7 ms).  A mission starts it on a thread
+    while the links come up, so no plan pays for it.
+    """
+    pool = _executor()
+    if pool is None:
+        return
+    try:
+        pool.submit(len, ()).result()
+    except (BrokenProcessPool, OSError) as exc:
+        log.warning("plan_worker_died", error=str(exc))
+        shutdown()
+
+
 async def off_loop(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     """``fn(*args, **kwargs)`` in the worker process (``fn`` and its arguments must pickle)."""
     loop = asyncio.get_running_loop()

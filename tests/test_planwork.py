@@ -47,3 +47,16 @@ def test_the_worker_runs_at_a_lower_priority_than_the_fleet() -> None:
     theirs = asyncio.run(off_loop(os.nice, 0))
     # The kernel caps niceness at 19: a fleet already there cannot go lower.
     assert theirs == min(19, mine + WORKER_NICENESS)
+
+
+def test_warm_up_starts_the_worker_so_the_first_plan_does_not() -> None:
+    from controller import planwork
+
+    planwork.shutdown()
+    assert planwork._pool is None
+    planwork.warm_up()
+    pool = planwork._pool
+    assert pool is not None
+    grid, dirt, starts = _inputs()
+    asyncio.run(off_loop(plan, grid, dirt, starts))
+    assert planwork._pool is pool  # the same worker, not a new one
