@@ -38,7 +38,11 @@ MAP_RESOLUTION_M = 0.05
 # floor a few times, but the edge of the laser's reach only once, and map_saver's 0.196
 # would leave it unknown.  One hit is enough for occupied, as in map_saver.
 FREE_P = 0.45
-KEEPOUT_MARGIN_M = 0.05
+# Beyond the robot's radius, how far whole cleaning cells stay from a no-go zone (a drop-off).
+# 0.05 m was too little: a robot localized 13 cm off (a live run, `cleanfleet sim`) drove its
+# front cliff sensor over the factory's pit at the zone's corner and faulted.  The localizer's
+# error is up to ~15 cm in live runs, and a cliff ends that robot's mission.
+KEEPOUT_MARGIN_M = 0.15
 OCCUPIED_P = 0.65
 
 

@@ -197,9 +197,14 @@ def test_keepout_cells_are_not_free() -> None:
     cut = cleaning_grid(occ, RES, (0.0, 0.0), keepout=[(3.3, 0.1, 4.3, 0.9)])
     lost = full.free & ~cut.free
     assert lost.sum() > 0 and not (cut.free & ~full.free).any()
+    # Only cells within the robot's reach plus the margin of the zone go (their centres half
+    # a cell further).
+    from controller.explore import KEEPOUT_MARGIN_M
+
+    reach = 0.17 + KEEPOUT_MARGIN_M + 0.2
     for r, c in np.argwhere(lost):
         x, y = full.center_of(int(r), int(c))
-        assert x > 3.3 - 0.4 and y < 0.9 + 0.4
+        assert x > 3.3 - reach and y < 0.9 + reach
 
 
 class FaultyLink:
