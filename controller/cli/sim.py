@@ -231,7 +231,8 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
     end = loop.time() + timeout_s
     while loop.time() < end:
         if path.exists():
-            lines = path.read_text().splitlines()
+            # On a thread: the truth file grows to megabytes, and the loop runs the robots.
+            lines = (await asyncio.to_thread(path.read_text)).splitlines()
             for line in reversed(lines):
                 with contextlib.suppress(json.JSONDecodeError):
                     return float(json.loads(line)["t"])
