@@ -24,7 +24,7 @@ import numpy.typing as npt
 
 from controller.lidar.scan import Scan
 from controller.localization.occupancy import OccupancyGrid
-from controller.localization.se2 import compose, inverse
+from controller.localization.se2 import compose
 from controller.localization.slam import Slam, SlamConfig
 from planner.grid import Grid, from_occupancy
 
@@ -73,9 +73,6 @@ class SurveyMapper:
         self._points: list[F64] = []
         self._lock = threading.Lock()
         self.scans = 0
-        #: What the final optimisation did at the latest scan, as a map-frame pose C: a pose
-        #: the live SLAM gave before it is ``compose(C, pose)`` in the final map.
-        self.correction: F64 = np.zeros(3)
 
     # -- the pose tracker's matcher interface ----------------------------------------------
     def update(self, scan: Scan, odom: F64) -> tuple[F64, float]:
@@ -105,16 +102,9 @@ class SurveyMapper:
         with self._lock:
             if self._first is None or not self._points:
                 raise ValueError("no scans were mapped")
-            before = self.slam.trajectory()
             self.slam.finish()
-            after = self.slam.trajectory()
-            poses = compose(self._first, after)
+            poses = compose(self._first, self.slam.trajectory())
             points = list(self._points)
-            if len(before):
-                # The robot is still where its latest scan put it in the live graph's frame;
-                # the map it is about to localize on is the optimised one.
-                live_last = compose(self._first, before[-1])
-                self.correction = np.asarray(compose(poses[-1], inverse(live_last)))
         grid = OccupancyGrid.from_scans(
             poses, [p.astype(np.float64) for p in points], self.resolution, margin=0.5
         )

@@ -34,7 +34,6 @@ import structlog
 
 from controller.explore import SurveyMapper, cleaning_grid, next_frontier
 from controller.lagprobe import LagProbe
-from controller.localization.se2 import compose
 from controller.motion import Cell, PathStep, steps_from
 from controller.planwork import off_loop, warm_up
 from controller.robot_state import Event, State
@@ -367,12 +366,6 @@ class Mission:
             # frontier that the last leg already resolved.
             tried.update(fr.path)
         occ_final, res, origin = await asyncio.to_thread(mapper.final_map)
-        # The robot's pose came from the live graph; the final map is the optimised one.
-        # Carried over uncorrected it starts the localizer off by the optimisation's shift
-        # there (the mapping robot was the worst-localized one in most runs).
-        unit.tracker.anchor_map = np.asarray(
-            compose(mapper.correction, unit.tracker.anchor_map), dtype=np.float64
-        )
         set_map(f, occ_final, res, origin)
         await save_map(f, None)
         f.publish({"event": "map", "rows": f.grid.require().rows, "cols": f.grid.require().cols})
