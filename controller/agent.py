@@ -26,7 +26,6 @@ import structlog
 from controller.clock import Clock, LoopClock
 from controller.motion import (
     Cell,
-    CellCenters,
     CellGeometry,
     CellPathFollower,
     CellReservations,
@@ -85,21 +84,6 @@ class AgentConfig:
 Report = Callable[["RobotAgent", str, dict[str, Any]], None]
 
 
-def plain_centres(geometry: CellGeometry) -> CellGeometry | None:
-    """The true cell centres behind a geometry that may move cells' points (the fleet's
-    ``GridRef`` drives wall-side cells through points hugging the wall; its ``grid`` is the
-    planner's Grid with the plain centres).  None when the geometry has no such grid."""
-    if not hasattr(geometry, "grid"):
-        return None
-
-    def centre(r: int, c: int) -> tuple[float, float]:
-        # Looked up at each call: the fleet replaces its grid (exploration, a new map).
-        grid = getattr(geometry, "grid", None)
-        return geometry.center_of(r, c) if grid is None else grid.center_of(r, c)
-
-    return CellCenters(centre)
-
-
 def compose(a: Pose2D, b: Pose2D) -> Pose2D:
     """Pose ``b`` (in frame ``a``) expressed in ``a``'s parent frame."""
     c, s = math.cos(a.theta), math.sin(a.theta)
@@ -133,8 +117,8 @@ class RobotAgent:
         self.config = config if config is not None else AgentConfig()
         self.geometry = geometry
         # Plain cell centres: the follower's fallback when a wall-hugging point cannot be
-        # reached (see CellPathFollower.centres).
-        self.centres = centres if centres is not None else plain_centres(geometry)
+        # reached (see CellPathFollower.centres); None: no fallback.
+        self.centres = centres
         self.reservations = reservations
         self.neighbors = neighbors
         self.cell_of = cell_of
@@ -472,8 +456,7 @@ class RobotAgent:
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)
-            # The follower gives one reason per cell; pad defensively so the lists align.
-            reasons = [*out.skip_reasons, *[""] * len(out.cells_skipped)][: len(out.cells_skipped)]
+            reasons = list(out.skip_reasons)  # one per cell: the follower appends both at once
             self.skip_reasons.extend(reasons)
             cells = [list(c) for c in out.cells_skipped]
             # One line per report: a cell given up is a cell the mission must sweep later,

@@ -38,7 +38,7 @@ from controller.lidar.link import ByteLink, LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
 from controller.localization.se2 import between
-from controller.motion import Cell, CellReservations, MotionLimits
+from controller.motion import Cell, CellCenters, CellReservations, MotionLimits
 from controller.robot_state import Event, State
 from controller.safety import SafetyConfig
 from controller.store import Store
@@ -244,6 +244,10 @@ class GridRef:
             return float(p[0]), float(p[1])
         return g.center_of(r, c)
 
+    def plain_center_of(self, r: int, c: int) -> tuple[float, float]:
+        """The centre of cell (r, c), wherever its driven point was moved."""
+        return self.require().center_of(r, c)
+
     def cell_of(self, x: float, y: float) -> Cell:
         return self.require().cell_of(x, y)
 
@@ -397,6 +401,7 @@ class RobotUnit:
             ),
             reservations=fleet.reservations,
             neighbors=fleet.grid.neighbors,
+            centres=CellCenters(fleet.grid.plain_center_of),
             cell_of=fleet.grid.cell_of,
             start_pose=Pose2D(*spec.dock),
             pose_source=self.pose,

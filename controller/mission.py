@@ -557,23 +557,20 @@ class Mission:
                 if dead.failed is not None:
                     self.blocked |= set(f.reservations.held_by(dead.name)) - self.done
             self.target -= self.blocked
-            # Cells given up this round (the agents log each with its reason): a cell that
-            # stays left round after round shows here with the robot that keeps skipping it.
-            skipped = {
-                u.name: [list(c) for c in u.agent.cells_skipped[skip_base[u.name] :]]
-                for u in units
-                if len(u.agent.cells_skipped) > skip_base[u.name]
-            }
-            bumped = {
-                cell
-                for u in units
-                for cell, why in zip(
-                    u.agent.cells_skipped[skip_base[u.name] :],
-                    u.agent.skip_reasons[skip_base[u.name] :],
-                    strict=False,
+            # Cells given up this round, with why (the agents log each): a cell that stays
+            # left round after round shows here with the robot that keeps skipping it.
+            new_skips = {
+                u.name: list(
+                    zip(
+                        u.agent.cells_skipped[skip_base[u.name] :],
+                        u.agent.skip_reasons[skip_base[u.name] :],
+                        strict=True,
+                    )
                 )
-                if why == "bumps"
-            } - self.done
+                for u in units
+            }
+            skipped = {n: [list(c) for c, _ in s] for n, s in new_skips.items() if s}
+            bumped = {c for s in new_skips.values() for c, why in s if why == "bumps"} - self.done
             for cell in bumped:
                 self._bump_rounds[cell] = self._bump_rounds.get(cell, 0) + 1
                 if self._bump_rounds[cell] >= OBSTRUCTED_AFTER_ROUNDS:

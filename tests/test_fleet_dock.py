@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from test_fleet_harness import Harness, run_fleet, write_small_world
 
+from controller.cli.sim import keepout_of
 from controller.fleet import FleetOptions
 from controller.maps import load_ros_map
 from controller.mission import Mission, set_map
@@ -27,7 +28,7 @@ def _dock_from(world_json: Path, state_dir: Path, out: dict[str, tuple[float, fl
     """Drive each robot to its ``out`` point, then run the dock phase's per-robot docking."""
     spec = json.loads(world_json.read_text())
     occ, res, origin = load_ros_map(world_json.parent / spec["map"])
-    keepout = tuple(tuple(float(v) for v in r) for r in spec.get("cliffs", []))
+    keepout = keepout_of(world_json)  # the world's drop-offs, as `cleanfleet sim` marks them
 
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from test_fleet_harness import Harness, run_fleet
 
+from controller.cli.sim import keepout_of
 from controller.fleet import FleetOptions
 from controller.maps import load_ros_map
 from controller.mission import Mission, set_map
@@ -110,7 +111,7 @@ def test_robot_against_a_machine_cleans_its_cell_in_the_simulator(tmp_path: Path
         pytest.skip(f"no factory world at {_FACTORY}")
     spec = json.loads(_FACTORY.read_text())
     occ, res, origin = load_ros_map(_FACTORY.parent / spec["map"])
-    keepout = tuple(tuple(float(v) for v in r) for r in spec.get("cliffs", []))
+    keepout = keepout_of(_FACTORY)  # the world's drop-offs, as `cleanfleet sim` marks them
 
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
