@@ -114,6 +114,10 @@ class FleetOptions:
     stale_periods: int = 3
     laser_timeout_s: float = 1.0
     laser_scan_timeout_s: float = 1.6
+    #: Revolutions the laser skips after each one it sends (MD's scan interval): 1 streams
+    #: 5 Hz instead of 10.  Scans are matched every ``match_every_m`` anyway; fewer cost less
+    #: on the link and the host (and, in simulation, are never ray-cast).
+    laser_scan_skip: int = 0
 
     def __post_init__(self) -> None:
         checks: tuple[tuple[str, float, float, float], ...] = (
@@ -143,6 +147,8 @@ class FleetOptions:
             raise ValueError(f"plan_method must be 'default' or 'paper', got {self.plan_method!r}")
         if not 0 <= self.sweep_rounds <= 20:
             raise ValueError(f"sweep_rounds must be in 0..20, got {self.sweep_rounds!r}")
+        if not 0 <= self.laser_scan_skip <= 9:
+            raise ValueError(f"laser_scan_skip must be in 0..9, got {self.laser_scan_skip!r}")
         if not 1 <= self.stale_periods <= 1000:
             raise ValueError(f"stale_periods must be in 1..1000, got {self.stale_periods!r}")
         for name, v in (
@@ -498,6 +504,7 @@ class RobotUnit:
                     clock,
                     timeout=opts.laser_timeout_s,
                     scan_timeout=opts.laser_scan_timeout_s,
+                    scan_interval=opts.laser_scan_skip,
                 )
                 self.laser = client
                 await client.start()

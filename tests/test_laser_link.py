@@ -38,13 +38,14 @@ async def with_urg(
     *,
     clock: LoopClock | ScaledClock | None = None,
     host_link: Callable[[MemoryLink], MemoryLink] | None = None,
+    scan_interval: int = 0,
 ) -> T:
     """Serve a virtual URG on one end of a memory pair, run ``body`` with a client on the other."""
     clock = clock or LoopClock()
     host, dev = memory_link_pair()
     urg = urg or VirtualURG04LX(square_room)
     server = asyncio.create_task(serve_urg(urg, dev, clock))
-    client = LaserClient(host_link(host) if host_link else host, clock)
+    client = LaserClient(host_link(host) if host_link else host, clock, scan_interval=scan_interval)
     try:
         return await body(client, urg, dev)
     finally:
@@ -100,6 +101,21 @@ def test_end_to_end_ten_scans_per_second_in_virtual_time() -> None:
         assert [s async for s in client.scans()] == []  # stop ends the iterator
 
     run_virtual(lambda: with_urg(body, VirtualURG04LX(half_open_room)))
+
+
+def test_a_scan_interval_streams_every_other_revolution_and_ray_casts_only_those() -> None:
+    async def body(client: LaserClient, urg: VirtualURG04LX, _: MemoryLink) -> None:
+        await client.start()
+        got = await take(client, 20)
+        assert np.allclose(np.diff([s.t for s in got]), 0.2)  # 5 Hz
+        for s in got:
+            check_geometry(s, square_room)
+        # The revolutions the stream skips are never measured (one may be in progress).
+        assert urg.revolutions_taken <= urg.scans_measured + 1
+        assert client.dropped == 0
+        await client.stop()
+
+    run_virtual(lambda: with_urg(body, scan_interval=1))
 
 
 def test_error_codes_become_nan() -> None:
@@ -263,6 +279,8 @@ def test_client_rejects_out_of_range_options() -> None:
         ({"scan_timeout": math.inf}, "scan_timeout"),
         ({"queue_size": 0}, "queue_size"),
         ({"cluster": 100}, "cluster"),
+        ({"scan_interval": 10}, "scan_interval"),
+        ({"scan_interval": 9, "scan_timeout": 1.0}, "scan_timeout"),
     ):
         with pytest.raises(ValueError, match=name):
             LaserClient(host, LoopClock(), **kwargs)

@@ -232,3 +232,39 @@ def test_cadence_is_independent_of_how_time_is_stepped(dts: list[float]) -> None
     got = scans(events)
     assert len(got) == expected
     assert [s.timestamp_ms for s in got] == [100 * k for k in range(expected)]
+
+
+@given(
+    st.integers(0, 9),
+    st.lists(st.floats(0.0, 0.35), min_size=1, max_size=30),
+)
+def test_a_skipping_stream_ray_casts_only_the_revolutions_it_sends(
+    interval: int, dts: list[float]
+) -> None:
+    """MD's scan interval k: one revolution in k + 1 is sent, on the same 100 ms grid however
+    time is stepped, and the skipped ones are never measured (the simulator's saving)."""
+    urg, client = VirtualURG04LX(square_room), ScipClient()
+    urg.receive(client.start_md(AMIN, AMAX, 1, interval, 0))
+    events: list[Event] = []
+    for dt in dts:
+        urg.step(dt)
+        events += client.feed(urg.output())
+    elapsed_us = sum(round(dt * 1e6) for dt in dts)
+    revolutions = max(0, (elapsed_us - READY_AFTER_US) // 100_000 + 1)
+    expected = -(-revolutions // (interval + 1))  # revolutions 0, k+1, 2(k+1), ...
+    got = scans(events)
+    assert [s.timestamp_ms for s in got] == [100 * (interval + 1) * k for k in range(expected)]
+    assert urg.scans_measured == expected
+    # At most one more: the revolution in progress, measured when its front beam passed.
+    assert expected <= urg.revolutions_taken <= expected + 1
+
+
+def test_a_gd_during_a_skipping_stream_still_gets_the_next_revolution() -> None:
+    urg, client = VirtualURG04LX(square_room), ScipClient()
+    run(urg, client, client.start_md(AMIN, AMAX, 1, 9, 0), READY_AFTER_US / 1e6)
+    # Revolution 0 went to the stream; the next nine are skipped by it but one is asked for.
+    run(urg, client, b"", 0.1)
+    taken = urg.revolutions_taken
+    evs = run(urg, client, client.get_scan_gd(AMIN, AMAX), 0.1)
+    assert [e.command for e in scans(evs)] == ["GD"]
+    assert urg.revolutions_taken == taken + 1

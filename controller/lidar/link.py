@@ -33,10 +33,11 @@ from controller.lidar.scip import (
     StatusReply,
     VersionInfo,
 )
-from controller.lidar.urg import VirtualURG04LX
+from controller.lidar.urg import SCAN_PERIOD_US, VirtualURG04LX
 from controller.timesync import MinDelaySync
 
 READ_SIZE = 4096
+SCAN_PERIOD_S = SCAN_PERIOD_US / 1e6  # one revolution of the URG-04LX (600 rpm)
 
 
 class ByteLink(Protocol):
@@ -72,6 +73,7 @@ class LaserClient:
         scan_timeout: float = 1.6,
         queue_size: int = 4,
         cluster: int = 1,
+        scan_interval: int = 0,
     ) -> None:
         if not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"timeout must be > 0 seconds, got {timeout!r}")
@@ -81,11 +83,22 @@ class LaserClient:
             raise ValueError(f"queue_size must be in 1..1000, got {queue_size!r}")
         if not 1 <= cluster <= 99:
             raise ValueError(f"cluster must be in 1..99, got {cluster!r}")
+        if not 0 <= scan_interval <= 9:
+            raise ValueError(f"scan_interval must be in 0..9, got {scan_interval!r}")
+        if scan_timeout <= SCAN_PERIOD_S * (scan_interval + 1):
+            raise ValueError(
+                f"scan_timeout must be longer than a scan every {scan_interval + 1} revolutions "
+                f"({SCAN_PERIOD_S * (scan_interval + 1):.1f} s), got {scan_timeout!r}"
+            )
         self.link = link
         self.clock = clock
         self.timeout = timeout
         self.scan_timeout = scan_timeout
         self.cluster = cluster
+        # MD's scan interval: the sensor sends one revolution, then skips this many (each
+        # 0.1 s).  A host that matches a scan every 10 cm needs nowhere near 10 Hz at 0.25 m/s,
+        # and every skipped revolution is bytes not sent, decoded or queued.
+        self.scan_interval = scan_interval
         self.protocol = ScipClient()
         self.version: VersionInfo | None = None
         self.parameters: Parameters | None = None
@@ -151,7 +164,7 @@ class LaserClient:
         bm = await self._request(p.laser_on())
         if not (isinstance(bm, StatusReply) and bm.status in ("00", "02")):
             raise LaserError(f"BM failed: {bm!r}")
-        md = p.start_md(params.amin, params.amax, self.cluster, 0, 0)
+        md = p.start_md(params.amin, params.amax, self.cluster, self.scan_interval, 0)
         self._streaming = True
         try:
             self._expect_ok(await self._request(md), "MD")

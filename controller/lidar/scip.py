@@ -715,12 +715,22 @@ class ScipServer:
         return self.laser_on and (self._stream is not None or bool(self._pending_gets))
 
     def wants_scan(self, start_ms: int) -> bool:
-        """Would a revolution whose step 0 passed at uptime ``start_ms`` be sent to anyone?"""
+        """Would a revolution whose step 0 passed at uptime ``start_ms`` be sent to anyone?
+
+        A stream that skips scans (MD's scan interval) does not want the revolutions it skips,
+        so a simulated sensor need not measure them: it calls :meth:`pass_scan` instead of
+        :meth:`on_scan` for those."""
         if not self.laser_on:
             return False
-        return bool(self._pending_gets) or (
-            self._stream is not None and start_ms >= self._stream.since_ms
-        )
+        s = self._stream
+        return bool(self._pending_gets) or (s is not None and start_ms >= s.since_ms and not s.skip)
+
+    def pass_scan(self, start_ms: int) -> None:
+        """A revolution went by unmeasured (:meth:`wants_scan` said no): a stream skipping
+        scans counts it as one of those it skips, as :meth:`on_scan` would have."""
+        s = self._stream
+        if self.laser_on and s is not None and start_ms >= s.since_ms and s.skip:
+            s.skip -= 1
 
     def output(self) -> bytes:
         out = bytes(self._out)

@@ -148,12 +148,15 @@ class VirtualURG04LX:
                 values = held[1] if held is not None and held[0] == ready else self.measure()
                 self.server.on_scan(start_ms, values)
                 self.scans_measured += 1
+            else:
+                self.server.pass_scan(start_ms)
             ready += SCAN_PERIOD_US
         if self._held is not None and self._held[0] <= end:
             self._held = None  # sent above, or nobody wanted it
         # The revolution in progress: measure it in the step its front beam passes in.
         front = ready - READY_AFTER_US + FRONT_AFTER_US
-        if self.server.has_consumers and begin < front <= end:
+        # (Only a revolution someone wants: a stream skipping scans leaves the rest unmeasured.)
+        if begin < front <= end and self.server.wants_scan((ready - READY_AFTER_US) // 1000):
             self._held = (ready, self.measure())
         self._set_time(end)
 
