@@ -58,10 +58,11 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from controller.clock import Clock, LoopClock, run_virtual
+from controller.dirtbound import HEAD_AREA_M2, head_time_for, least_remaining
 from controller.sim.body import FOOTPRINT
-from controller.sim.dirt import PAPER_CELL_M
+from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M
-from controller.sim.inprocess import SimWorld
+from controller.sim.inprocess import TICK_S, SimWorld
 from controller.sim.world import ROBOT_RADIUS_M, World
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
 from oi import commands
@@ -142,6 +143,7 @@ class CoverageTracker:
         self._flat = self._covered.reshape(-1)  # a view: marks land in ``_covered``
         self.cleanable = cleanable_floor(sim.world, [(b.x, b.y) for b in self._bodies])
         self._poses: list[tuple[float, float, float]] = []
+        self.cleaning_ticks = 0  # robot-ticks with the motors on, for the dirt bound
         fp = np.array(FOOTPRINT, dtype=np.float64)
         self._px, self._py = fp[:, 0], fp[:, 1]
 
@@ -152,6 +154,7 @@ class CoverageTracker:
             if act.vacuum <= 0 and act.main_brush == 0:
                 continue
             poses.append((body.x, body.y, body.theta))
+            self.cleaning_ticks += 1
         if len(poses) >= self.BATCH:
             self._mark()
 
@@ -177,6 +180,11 @@ class CoverageTracker:
         """Fine cells the inlet has passed over (padded grid, row 0 at the bottom)."""
         self._mark()
         return self._covered
+
+    @property
+    def cleaning_s(self) -> float:
+        """Robot-seconds with the vacuum or the main brush running."""
+        return self.cleaning_ticks * TICK_S
 
     @property
     def coverage(self) -> float:
@@ -218,6 +226,39 @@ class DirtLedger:
             "remaining_frac": d.remaining / total if total > 0 else 0.0,
             "out_of_reach": self.out_of_reach0,
             "removed_frac": removed / total if total > 0 else 0.0,
+        }
+
+
+@dataclass
+class DirtBound:
+    """The deposit per 0.4 m cell at the start of a phase (dirt on cleanable floor and that
+    floor's area; the last entry holds the dirt no inlet reaches), for controller.dirtbound."""
+
+    dirt: npt.NDArray[np.float64]
+    area_m2: npt.NDArray[np.float64]
+    tau_s: float
+
+    @classmethod
+    def start(cls, sim: SimWorld, cleanable: npt.NDArray[np.bool_], tau_s: float) -> DirtBound:
+        w = sim.world
+        p, k = w.pad, round(PAPER_CELL_M / w.resolution)
+        inner = (slice(p, w.shape[0] - p), slice(p, w.shape[1] - p))
+        amount, ok = w.dirt.amount[inner], cleanable[inner]
+        dirt = block_sum(np.where(ok, amount, 0.0), k).ravel()
+        area = block_sum(ok.astype(np.float64), k).ravel() * w.resolution**2
+        unreached = float(w.dirt.amount.sum() - dirt.sum())
+        return cls(np.append(dirt, unreached), np.append(area, 0.0), tau_s)
+
+    def report(self, cleaning_s: float, target_frac: float = 0.02) -> dict[str, float]:
+        """The least dirt the phase's own cleaning robot-seconds could have left, and the
+        cleaning robot-seconds ``target_frac`` left needs at the least."""
+        head = HEAD_AREA_M2 * cleaning_s
+        need = head_time_for(self.dirt, self.area_m2, self.tau_s, target_frac) / HEAD_AREA_M2
+        return {
+            "cleaning_robot_s": cleaning_s,
+            "least_remaining_frac": least_remaining(self.dirt, self.area_m2, self.tau_s, head),
+            "target_frac": target_frac,
+            "robot_s_for_target": need,
         }
 
 
@@ -346,7 +387,9 @@ async def builtin_phase(
     end = state.end_t if state.end_t is not None else clock.now()
     return {
         "duration_s": end - state.t0,
-        "robots": [state.battery.report(robot.name, state.docked)],
+        "robots": [
+            {**state.battery.report(robot.name, state.docked), "home_after_s": end - state.t0}
+        ],
         "reseeks": state.reseeks,
         "parser": {
             "frames": parser.stats.frames,
@@ -423,6 +466,7 @@ def run_builtin(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[An
         freeze_deposits(sim)
     tracker = CoverageTracker(sim)
     ledger = DirtLedger.start(sim, tracker.cleanable)
+    bound = DirtBound.start(sim, tracker.cleanable, settings.pickup_tau_s)
     dirt0 = sim.dirt_grid()
 
     async def main() -> dict[str, Any]:
@@ -440,6 +484,7 @@ def run_builtin(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[An
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
         "dirt": ledger.report(sim),
+        "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
         "robots": out["robots"],
@@ -480,10 +525,16 @@ def world_keepout(world: str) -> tuple[tuple[float, float, float, float], ...]:
 def fleet_options(world: str, seed: int, method: str) -> Any:
     from controller.fleet import FleetOptions
 
+    # The paper's arm plans what the paper plans -- partition, tours and dwell over its grid
+    # of whole cells -- on cleanfleet's controller, which drives each planned cell (hugging
+    # walls inside it).  Reaching past a cell into the partial cells the grid drops decides
+    # which floor is cleaned, a planning choice the paper does not make: cleanfleet's only.
+    reach = 0.0 if method == "paper" else FleetOptions.hug_reach_m
     # One localization worker: scan matches then finish in a fixed order, so a seed replays
     # to the same numbers (two workers would race, and the fleet would see them in either order).
     return FleetOptions(
         plan_method=method,
+        hug_reach_m=reach,
         seed=seed,
         keepout=world_keepout(world),
         localization_workers=1,
@@ -555,7 +606,8 @@ class _DockWatch:
             t, mah = self.arrival[u.name] if docked else self.last[u.name]
             end = max(end, t)
             b = BatteryReading(self.start_mah[u.name], mah, self.capacity_mah[u.name])
-            robots.append(b.report(u.name, docked))
+            # Its own working time: a robot home early charges while the others finish.
+            robots.append({**b.report(u.name, docked), "home_after_s": t - t0})
         return end - t0, robots
 
 
@@ -715,6 +767,7 @@ def _timed_clean(
         freeze_deposits(sim)
     tracker = CoverageTracker(sim)
     ledger = DirtLedger.start(sim, tracker.cleanable)
+    bound = DirtBound.start(sim, tracker.cleanable, settings.pickup_tau_s)
     dirt0 = sim.dirt_grid()
     options = fleet_options(spec.world, spec.seed, method)
     # The deposit is what gathers over the world's initial cycles: the fleet cleans that long
@@ -762,6 +815,7 @@ def _timed_clean(
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
         "dirt": ledger.report(sim),
+        "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
         "robots": out["robots"],
@@ -974,6 +1028,18 @@ METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
     "dirt_remaining_pct": ("dirt remaining (%)", lambda r: 100.0 * r["dirt"]["remaining_frac"]),
     "coverage_pct": ("coverage (%)", lambda r: 100.0 * float(r["coverage"])),
 }
+# Reported where an arm has it (controller.dirtbound): not in the table's every row.
+BOUND_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
+    "least_dirt_pct": (
+        "least dirt its cleaning time could leave (%)",
+        lambda r: 100.0 * float(r["dirt_bound"]["least_remaining_frac"]),
+    ),
+    "cleaning_robot_s": ("robot-s cleaning", lambda r: float(r["dirt_bound"]["cleaning_robot_s"])),
+    "robot_s_for_target": (
+        "robot-s of cleaning the dirt target needs at the least",
+        lambda r: float(r["dirt_bound"]["robot_s_for_target"]),
+    ),
+}
 
 
 def summarise(by_run: list[dict[str, Any]], arms: Sequence[str]) -> dict[str, Any]:
@@ -984,11 +1050,15 @@ def summarise(by_run: list[dict[str, Any]], arms: Sequence[str]) -> dict[str, An
         if not results:
             continue  # every run of this arm failed: nothing to summarise
         stats: dict[str, Any] = {"label": ARMS[arm], "n": len(results)}
-        for key, (_, get) in METRICS.items():
+        metrics = dict(METRICS)
+        if all("dirt_bound" in r for r in results):
+            metrics.update(BOUND_METRICS)
+        for key, (_, get) in metrics.items():
             v = np.array([get(r) for r in results], dtype=np.float64)
             std = float(v.std(ddof=1)) if v.size > 1 else 0.0
             stats[key] = {"mean": float(v.mean()), "std": std, "values": v.tolist()}
         stats["all_docked"] = all(bool(r["all_docked"]) for r in results)
+        stats["robots"] = int(results[0].get("n_robots", 1))
         out[arm] = stats
     return out
 
@@ -1012,6 +1082,16 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
     if "b" in summary:
         left = m("b", "dirt_remaining_pct")
         out["b_dirt_remaining_pct"] = {"value": left, "target": "<= 2", "met": left <= 2.0}
+        if "least_dirt_pct" in summary["b"]:
+            # What the head's physics allows: the least dirt (b)'s own cleaning time could
+            # leave, and how long (b)'s robots would have to clean, doing nothing else, to
+            # leave 2 % -- against the duration (b) may take.
+            need = m("b", "robot_s_for_target") / float(summary["b"].get("robots", 1))
+            out["b_dirt_remaining_pct"]["bound"] = {
+                "least_possible_pct": m("b", "least_dirt_pct"),
+                "makespan_for_2pct_s": need,
+                "duration_limit_s": 0.4 * m("a", "duration_s") if "a" in summary else None,
+            }
     if "b" in summary and "c" in summary:
         for key in ("duration_s", "battery_used_pct"):
             v = m("c", key) / m("b", key)
@@ -1023,8 +1103,11 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
 
 def markdown_table(summary: dict[str, Any]) -> str:
     """Mean ± std over the runs, one row per arm."""
-    keys = list(METRICS)
-    head = "| arm | runs | " + " | ".join(METRICS[k][0] for k in keys) + " |"
+    names = {k: v[0] for k, v in METRICS.items()}
+    if summary and all("least_dirt_pct" in s for s in summary.values()):
+        names["least_dirt_pct"] = "least possible dirt (%)"
+    keys = list(names)
+    head = "| arm | runs | " + " | ".join(names[k] for k in keys) + " |"
     rule = "|" + "---|" * (len(keys) + 2)
     rows = [head, rule]
     for arm, s in summary.items():
@@ -1042,4 +1125,14 @@ def targets_text(targets: dict[str, Any]) -> str:
     for key, t in targets.items():
         mark = "met" if t["met"] else "NOT met"
         lines.append(f"- {key}: {t['value']:.3f} (target {t['target']}) — {mark}")
+        b = t.get("bound")
+        if b:
+            limit = b["duration_limit_s"]
+            lines.append(
+                f"  - the head's physics: (b)'s cleaning time could leave no less than "
+                f"{b['least_possible_pct']:.1f} % even spread perfectly over the cells; 2 % "
+                f"needs its robots to clean {b['makespan_for_2pct_s']:.0f} s each without a "
+                "break"
+                + (f" (the duration target allows {limit:.0f} s)" if limit is not None else "")
+            )
     return "\n".join(lines)

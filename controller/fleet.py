@@ -93,10 +93,11 @@ class FleetOptions:
     #: margin (controller.sweep); 0 drives every cell through its centre.
     hug_margin_m: float = 0.05
     #: ... and let that point leave the cell by up to this much towards a neighbour the grid
-    #: does not hold (partly a machine): that floor belongs to no cell.  Off by default:
-    #: measured on the factory (experiment run 0), 0.15 m left 22 % of the dirt instead of
-    #: 27 % but took 29 % longer (the paper's arm: 19 % vs 26 %, 60 % longer).
-    hug_reach_m: float = 0.0
+    #: does not hold (partly a machine): that floor belongs to no cell, and it is where a
+    #: factory's dirt lies.  Measured on the factory (experiment runs 0, 1, 3, 4, 5): 0.08 m
+    #: left 24.6 % of the dirt instead of 27.6 % in the same time (402 vs 409 s) and battery
+    #: (349 vs 349 mAh); 0.15 m left 22 % but took 29 % longer (run 0).
+    hug_reach_m: float = 0.08
     match_every_m: float = 0.10  # scan-match whenever the robot moved this far ...
     match_every_rad: float = math.radians(5.0)  # ... or turned this much
     fail_after_s: float = 8.0  # a robot silent (stale link) this long mid-task has failed

@@ -121,6 +121,11 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             assert 0 < d["remaining_frac"] < 1
             assert 0 < res["coverage"] <= 1
             assert "--replay" in run["replay"][arm]
+            # The physics' floor for this arm's own cleaning time, and what 2 % would take.
+            bound = res["dirt_bound"]
+            assert bound["cleaning_robot_s"] <= res["n_robots"] * res["sim_s"]
+            assert 0 <= bound["least_remaining_frac"] < d["remaining_frac"]
+            assert bound["robot_s_for_target"] > 0
         b, c = run["arms"]["b"], run["arms"]["c"]
         # One survey per run, shared by both fleet arms; the same deposit for all three arms.
         assert b["survey"] == c["survey"] and b["survey"]["status"] == "done"
@@ -135,6 +140,9 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             )
             assert plan["method"] == res["method"] and len(plan["robots"]) == 2
     assert set(saved["targets"]) >= {"b_duration_over_a", "c_duration_s_over_b"}
+    bound = saved["targets"]["b_dirt_remaining_pct"]["bound"]
+    assert bound["makespan_for_2pct_s"] > 0 and bound["duration_limit_s"] > 0
+    assert "least possible dirt (%)" in markdown_table(saved["summary"])
     s = saved["summary"]["a"]
     assert s["n"] == 2
     vals = s["duration_s"]["values"]

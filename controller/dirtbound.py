@@ -1,0 +1,108 @@
+"""Controller room: the least dirt a cleaning with a given amount of head time could leave.
+
+The simulated cleaning head picks up ``1 - exp(-t / tau)`` of the dirt on floor it has spent
+``t`` seconds over (controller.sim.dirt).  A fleet's robots spend a known number of
+robot-seconds with their motors on, so the floor has received at most
+``HEAD_AREA_M2 x robot-seconds`` of head time (m² s), however it was spread.  Spreading it
+optimally over 0.4 m cells -- each cell cleaned evenly, which is what a planner that knows
+its dirt per cell (the paper's dwell table, cleanfleet's planner) can aim for -- gives the
+least dirt any such plan could leave:
+
+    minimise  sum_k D_k exp(-t_k / tau)   subject to   sum_k A_k t_k = H,  t_k >= 0,
+
+with D_k the cell's dirt and A_k its cleanable area.  The optimum is water-filling on the
+dirt density: ``t_k = tau * ln(rho_k / level)`` where the density ``rho_k = D_k / A_k`` is
+above the level, 0 elsewhere.  No travel, no turns, no overlap are charged, so the bound is
+generous: a real run leaves more.  Its inverse, :func:`head_time_for`, says how much head
+time a target such as "2 % left" needs at the least.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.sim.dirt import MAIN_HEAD_DEPTH_M, MAIN_HEAD_WIDTH_M, SIDE_BRUSH_RADIUS_M
+
+F64 = npt.NDArray[np.float64]
+
+#: Floor under the main head plus the side brush's disc: the most floor one robot can work on
+#: at once (counting the side brush as a full head makes the bound lower, so still a bound).
+HEAD_AREA_M2 = MAIN_HEAD_WIDTH_M * MAIN_HEAD_DEPTH_M + math.pi * SIDE_BRUSH_RADIUS_M**2
+
+
+def _check(dirt: F64, area: F64, tau_s: float) -> tuple[F64, F64, float]:
+    d = np.asarray(dirt, dtype=np.float64).ravel()
+    a = np.asarray(area, dtype=np.float64).ravel()
+    if d.shape != a.shape:
+        raise ValueError(f"dirt and area must have one value per cell, got {d.size} and {a.size}")
+    if np.any(~np.isfinite(d)) or np.any(d < 0):
+        raise ValueError("dirt must be finite and in [0, inf)")
+    if np.any(~np.isfinite(a)) or np.any(a < 0):
+        raise ValueError("area must be finite and in [0, inf) m²")
+    if not (math.isfinite(tau_s) and tau_s > 0):
+        raise ValueError(f"tau_s must be in (0, inf) s, got {tau_s!r}")
+    return d, a, float(d.sum())
+
+
+def _allocation(d: F64, a: F64, tau_s: float, log_level: float) -> F64:
+    """Seconds of head time per cell at a water level (log density)."""
+    t = np.zeros_like(d)
+    ok = (a > 0) & (d > 0)
+    t[ok] = np.maximum(0.0, tau_s * (np.log(d[ok]) - np.log(a[ok]) - log_level))
+    return t
+
+
+def _left(d: F64, a: F64, tau_s: float, t: F64) -> float:
+    # Dirt on cells without cleanable floor stays where it is.
+    return float(np.where(a > 0, d * np.exp(-t / tau_s), d).sum())
+
+
+def least_remaining(dirt: F64, area: F64, tau_s: float, head_m2s: float) -> float:
+    """The least fraction of the total dirt any even-per-cell spreading of ``head_m2s`` m² s
+    of head time could leave (``dirt`` per cell, ``area`` its cleanable floor in m²)."""
+    d, a, total = _check(dirt, area, tau_s)
+    if not (math.isfinite(head_m2s) and head_m2s >= 0):
+        raise ValueError(f"head_m2s must be in [0, inf) m² s, got {head_m2s!r}")
+    if total == 0:
+        return 0.0
+    ok = (a > 0) & (d > 0)
+    if not ok.any() or head_m2s == 0:
+        return 1.0
+    dens = np.log(d[ok]) - np.log(a[ok])
+    # The level lies between the top density (no time used) and far below the lowest one.
+    hi = float(dens.max())
+    lo = float(dens.min()) - head_m2s / (tau_s * float(a[ok].sum())) - 1.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        used = float((a * _allocation(d, a, tau_s, mid)).sum())
+        if used > head_m2s:
+            lo = mid
+        else:
+            hi = mid
+    return _left(d, a, tau_s, _allocation(d, a, tau_s, hi)) / total
+
+
+def head_time_for(dirt: F64, area: F64, tau_s: float, fraction: float) -> float:
+    """The least head time (m² s) that could leave ``fraction`` of the dirt; inf when dirt on
+    floor no head reaches is more than that already."""
+    d, a, total = _check(dirt, area, tau_s)
+    if not (math.isfinite(fraction) and 0 < fraction <= 1):
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    if total == 0 or least_remaining(d, a, tau_s, 0.0) <= fraction:
+        return 0.0
+    unreachable = float(d[a <= 0].sum()) / total
+    if unreachable >= fraction:
+        return math.inf
+    lo, hi = 0.0, 1.0
+    while least_remaining(d, a, tau_s, hi) > fraction:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if least_remaining(d, a, tau_s, mid) > fraction:
+            lo = mid
+        else:
+            hi = mid
+    return hi
