@@ -539,9 +539,6 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
         keepout=world_keepout(world),
         localization_workers=1,
         task_timeout_s=TASK_TIMEOUT_S,
-        # 5 Hz scans: the fleet matches one every 10 cm (2.5 a second at 0.25 m/s) either
-        # way, and the sim then ray-casts half as many revolutions.
-        laser_scan_skip=1,
     )
 
 

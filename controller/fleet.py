@@ -116,9 +116,11 @@ class FleetOptions:
     laser_timeout_s: float = 1.0
     laser_scan_timeout_s: float = 1.6
     #: Revolutions the laser skips after each one it sends (MD's scan interval): 1 streams
-    #: 5 Hz instead of 10.  Scans are matched every ``match_every_m`` anyway; fewer cost less
-    #: on the link and the host (and, in simulation, are never ray-cast).
-    laser_scan_skip: int = 0
+    #: 5 Hz instead of 10.  Scans are matched every ``match_every_m`` (2.5 a second at
+    #: 0.25 m/s) anyway; fewer cost less on the link and the host (and, in simulation, are
+    #: never ray-cast).  Measured on three runs of ``cleanfleet sim``: 0.113-0.144 CPU-s per
+    #: simulated s instead of 0.157-0.20, localization 1.3-3.4 cm RMSE on every robot.
+    laser_scan_skip: int = 1
 
     def __post_init__(self) -> None:
         checks: tuple[tuple[str, float, float, float], ...] = (

@@ -69,7 +69,10 @@ async def _fleet_phase(n: int, seconds: float, world: Path) -> dict[str, Any]:
                 for r in info["robots"]
             ]
             store = Store(Path(tmp) / "state")
-            fleet = Fleet(specs, store, options=FleetOptions(localization_workers=2))
+            # Every revolution offered (10 Hz, not the 5 Hz default): the figures measure
+            # what the matchers and the loop can keep up with, comparable across runs.
+            options = FleetOptions(localization_workers=2, laser_scan_skip=0)
+            fleet = Fleet(specs, store, options=options)
             task = asyncio.create_task(fleet.run())
             await fleet.started()
             missing = await fleet.wait_connected(30.0)
