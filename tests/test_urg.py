@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import numpy.typing as npt
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from controller.lidar.scip import (
@@ -219,26 +219,12 @@ def test_identity_replies() -> None:
     assert isinstance(pp, Parameters) and (pp.amin, pp.amax, pp.afrt) == (AMIN, AMAX, AFRT)
 
 
-@given(st.lists(st.floats(0.0, 0.35), min_size=1, max_size=30))
-def test_cadence_is_independent_of_how_time_is_stepped(dts: list[float]) -> None:
-    urg, client = VirtualURG04LX(square_room), ScipClient()
-    urg.receive(client.start_md(AMIN, AMAX, 1, 0, 0))
-    events: list[Event] = []
-    for dt in dts:
-        urg.step(dt)
-        events += client.feed(urg.output())
-    elapsed_us = sum(round(dt * 1e6) for dt in dts)
-    expected = max(0, (elapsed_us - READY_AFTER_US) // 100_000 + 1)
-    got = scans(events)
-    assert len(got) == expected
-    assert [s.timestamp_ms for s in got] == [100 * k for k in range(expected)]
-
-
 @given(
     st.integers(0, 9),
     st.lists(st.floats(0.0, 0.35), min_size=1, max_size=30),
 )
-def test_a_skipping_stream_ray_casts_only_the_revolutions_it_sends(
+@example(0, [0.35] * 10)  # every revolution: the plain 10 Hz cadence
+def test_cadence_is_independent_of_how_time_is_stepped_and_skips_are_never_measured(
     interval: int, dts: list[float]
 ) -> None:
     """MD's scan interval k: one revolution in k + 1 is sent, on the same 100 ms grid however
