@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from controller.cli import available_commands, main
 
 
@@ -25,3 +27,8 @@ def test_console_script_runs() -> None:
         [sys.executable, "-m", "controller", "--help"], capture_output=True, text=True, check=False
     )
     assert proc.returncode == 0 and "bench" in proc.stdout
+
+
+def test_bench_fleet_rejects_a_laser_skip_out_of_range() -> None:
+    with pytest.raises(SystemExit, match=r"--laser-skip must be in 0\.\.9, got 10"):
+        main(["bench", "fleet", "--laser-skip", "10", "--sizes", "3"])

@@ -4,7 +4,7 @@ One controller process (this one) runs a :class:`~controller.fleet.Fleet` of 3, 
 robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.  Per size:
 
 * event-loop lag (a probe task sleeping 5 ms) p50 / p99 / max, robots streaming at 15 ms and
-  lasers at 10 Hz;
+  lasers at the fleet's rate (5 Hz by default; ``--laser-skip 0`` offers all 10 Hz);
 * the loop thread's CPU per robot — links, parsing, safety, state machines, motion — as a
   percentage of one core (``time.thread_time`` on the loop thread, so localization threads
   are not counted);
@@ -42,6 +42,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sizes", default="3,16,32", help="fleet sizes, comma-separated")
     parser.add_argument("--seconds", type=float, default=8.0, help="wall seconds per phase")
     parser.add_argument("--plan-cells", type=int, default=10_000)
+    parser.add_argument(
+        "--laser-skip",
+        type=int,
+        default=None,
+        help="revolutions the lasers skip after each one sent (default: the fleet's, 1 = 5 Hz)",
+    )
 
 
 async def _probe(seconds: float) -> dict[str, float]:
@@ -52,7 +58,7 @@ async def _probe(seconds: float) -> dict[str, float]:
     return probe.stats()
 
 
-async def _fleet_phase(n: int, seconds: float, world: Path) -> dict[str, Any]:
+async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> dict[str, Any]:
     from controller.cli.sim import start_world, stop_world
     from controller.fleet import Fleet, FleetOptions, RobotSpec
     from controller.localization.localizer import Localizer
@@ -69,9 +75,7 @@ async def _fleet_phase(n: int, seconds: float, world: Path) -> dict[str, Any]:
                 for r in info["robots"]
             ]
             store = Store(Path(tmp) / "state")
-            # Every revolution offered (10 Hz, not the 5 Hz default): the figures measure
-            # what the matchers and the loop can keep up with, comparable across runs.
-            options = FleetOptions(localization_workers=2, laser_scan_skip=0)
+            options = FleetOptions(localization_workers=2, laser_scan_skip=laser_skip)
             fleet = Fleet(specs, store, options=options)
             task = asyncio.create_task(fleet.run())
             await fleet.started()
@@ -114,6 +118,7 @@ async def _fleet_phase(n: int, seconds: float, world: Path) -> dict[str, Any]:
     per_robot_hz = matched / dt / n
     return {
         "robots": n,
+        "laser_hz": 10.0 / (laser_skip + 1),
         "connected": n - len(missing),
         "frames_per_s": (frames1 - frames0) / (wall1 - wall0),
         "stale_episodes": stale,
@@ -198,8 +203,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     if not sizes or min(sizes) < 1 or max(sizes) > 64:
         raise SystemExit(f"--sizes must be 1..64 robots each, got {args.sizes!r}")
+    from controller.fleet import FleetOptions
+
+    skip = FleetOptions.laser_scan_skip if args.laser_skip is None else int(args.laser_skip)
+    if not 0 <= skip <= 9:
+        raise SystemExit(f"--laser-skip must be in 0..9, got {args.laser_skip!r}")
     idle = await _probe(min(args.seconds, 3.0))
-    fleets = [await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD)) for n in sizes]
+    fleets = [await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip) for n in sizes]
     planning = await _plan_phase(args.plan_cells)
     return {
         "bench": "fleet",
