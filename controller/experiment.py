@@ -603,7 +603,8 @@ class _DockWatch:
             t, mah = self.arrival[u.name] if docked else self.last[u.name]
             end = max(end, t)
             b = BatteryReading(self.start_mah[u.name], mah, self.capacity_mah[u.name])
-            # Its own working time: a robot home early charges while the others finish.
+            # When it was home: the mission docks every robot once the last tour is done, so
+            # one that finished its share early waits on the floor first.
             robots.append({**b.report(u.name, docked), "home_after_s": t - t0})
         return end - t0, robots
 
