@@ -609,6 +609,43 @@ class _DockWatch:
         return end - t0, robots
 
 
+@dataclass
+class _PoseAudit:
+    """Each robot's localization error against the world's truth, sampled once a second while
+    the fleet has an estimate (the experiment's numbers mean little if a robot was lost)."""
+
+    units: list[Any]
+    sim: SimWorld
+    period_s: float = 1.0
+    errors: dict[str, list[float]] = field(default_factory=dict)
+
+    def sample(self) -> None:
+        truth = {r.name: b for r, b in zip(self.sim.robots, self.sim.bodies, strict=True)}
+        for u in self.units:
+            est = u.agent.pose()
+            body = truth.get(u.name)
+            if est is None or body is None:
+                continue
+            err = float(np.hypot(est.x - body.x, est.y - body.y))
+            self.errors.setdefault(u.name, []).append(err)
+
+    async def run(self, clock: Clock) -> None:
+        while True:
+            self.sample()
+            await clock.sleep(self.period_s)
+
+    def report(self) -> dict[str, dict[str, float | int | None]]:
+        out: dict[str, dict[str, float | int | None]] = {}
+        for u in self.units:
+            e = np.asarray(self.errors.get(u.name, []), dtype=np.float64)
+            out[u.name] = {
+                "samples": int(e.size),
+                "rmse_m": float(np.sqrt(np.mean(e**2))) if e.size else None,
+                "max_m": float(e.max()) if e.size else None,
+            }
+        return out
+
+
 @contextlib.asynccontextmanager
 async def _fleet_on_sim(
     sim: SimWorld,
@@ -783,10 +820,13 @@ def _timed_clean(
             watch = _DockWatch(list(fleet.units.values()))
             watch.mark_start()
             watcher = asyncio.create_task(watch.run(fleet.clock))
+            audit = _PoseAudit(list(fleet.units.values()), sim)
+            auditor = asyncio.create_task(audit.run(fleet.clock))
             try:
                 mission, summary = await _mission(fleet, CLEAN_PHASES, MISSION_MAX_S)
             finally:
                 watcher.cancel()
+                auditor.cancel()
             watch.poll()
             t0 = float(summary["phases"]["plan"]["start"])
             duration, robots = watch.report(t0)
@@ -795,6 +835,7 @@ def _timed_clean(
                 "duration_s": duration,
                 "robots": robots,
                 "mission": summary,
+                "localization": audit.report(),
                 "plan": None if plan is None else plan.to_json(),
                 "expected": None if mission.expected is None else np.asarray(mission.expected),
             }
@@ -817,6 +858,7 @@ def _timed_clean(
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
         "robots": out["robots"],
+        "localization": out["localization"],
         "mission": {
             "status": mission["status"],
             "cell_coverage": mission["coverage"],
@@ -926,11 +968,15 @@ def _subprocess(argv: list[str], what: str) -> None:
 def _run_job(spec: ArmSpec, out_dir: Path, log: Callable[[str], None]) -> dict[str, Any]:
     _subprocess(replay_argv(spec, out_dir), f"arm {spec.arm} seed {spec.seed}")
     result: dict[str, Any] = json.loads((out_dir / f"arm-{spec.arm}.json").read_text())
+    loc = ""
+    if result.get("localization"):
+        worst = LOC_METRICS["worst_loc_rmse_cm"][1](result)
+        loc = f", worst localization RMSE {worst:.1f} cm"
     log(
         f"  {out_dir.name} arm {spec.arm}: {result['duration_s']:.0f} s, "
         f"battery {result['battery_used_pct']:.1f} %, "
         f"dirt left {100 * result['dirt']['remaining_frac']:.1f} %, "
-        f"coverage {100 * result['coverage']:.0f} % "
+        f"coverage {100 * result['coverage']:.0f} %{loc} "
         f"(wall {result['wall_s']:.0f} s, cpu {result.get('cpu_s', 0.0):.0f} s)"
     )
     return result
@@ -1038,6 +1084,13 @@ BOUND_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         lambda r: float(r["dirt_bound"]["robot_s_for_target"]),
     ),
 }
+# Fleet arms only: the worst robot's localization RMSE against the world's truth.
+LOC_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
+    "worst_loc_rmse_cm": (
+        "worst robot's localization RMSE (cm)",
+        lambda r: 100.0 * max((v["rmse_m"] or 0.0) for v in r["localization"].values()),
+    ),
+}
 
 
 def summarise(by_run: list[dict[str, Any]], arms: Sequence[str]) -> dict[str, Any]:
@@ -1051,6 +1104,8 @@ def summarise(by_run: list[dict[str, Any]], arms: Sequence[str]) -> dict[str, An
         metrics = dict(METRICS)
         if all("dirt_bound" in r for r in results):
             metrics.update(BOUND_METRICS)
+        if all(r.get("localization") for r in results):
+            metrics.update(LOC_METRICS)
         for key, (_, get) in metrics.items():
             v = np.array([get(r) for r in results], dtype=np.float64)
             std = float(v.std(ddof=1)) if v.size > 1 else 0.0
@@ -1104,6 +1159,8 @@ def markdown_table(summary: dict[str, Any]) -> str:
     names = {k: v[0] for k, v in METRICS.items()}
     if summary and all("least_dirt_pct" in s for s in summary.values()):
         names["least_dirt_pct"] = "least possible dirt (%)"
+    if any("worst_loc_rmse_cm" in s for s in summary.values()):
+        names["worst_loc_rmse_cm"] = "worst robot's localization RMSE (cm)"  # fleet arms
     keys = list(names)
     head = "| arm | runs | " + " | ".join(names[k] for k in keys) + " |"
     rule = "|" + "---|" * (len(keys) + 2)
@@ -1111,6 +1168,9 @@ def markdown_table(summary: dict[str, Any]) -> str:
     for arm, s in summary.items():
         cells = []
         for k in keys:
+            if k not in s:
+                cells.append("—")
+                continue
             mean, std = s[k]["mean"], s[k]["std"]
             digits = 0 if abs(mean) >= 100 else 1
             cells.append(f"{mean:.{digits}f} ± {std:.{digits}f}")

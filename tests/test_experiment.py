@@ -134,6 +134,10 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
         assert run["arms"]["a"]["dirt"]["initial"] == b["dirt"]["initial"] == c["dirt"]["initial"]
         for res in (b, c):
             assert res["mission"]["status"] == "done"
+            # Localization audited against the truth, once a second, for every robot.
+            for name, loc in res["localization"].items():
+                assert loc["samples"] >= 0.5 * res["duration_s"], name
+                assert 0 <= loc["rmse_m"] <= loc["max_m"] < 0.5, name
             assert res["battery_used_mah"] == sum(r["battery_used_mah"] for r in res["robots"])
             plan = json.loads(
                 (out / f"run-{run['run']:02d}" / f"plan-{res['arm']}.json").read_text()
@@ -142,7 +146,9 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
     assert set(saved["targets"]) >= {"b_duration_over_a", "c_duration_s_over_b"}
     bound = saved["targets"]["b_dirt_remaining_pct"]["bound"]
     assert bound["makespan_for_2pct_s"] > 0 and bound["duration_limit_s"] > 0
-    assert "least possible dirt (%)" in markdown_table(saved["summary"])
+    table = markdown_table(saved["summary"])
+    assert "least possible dirt (%)" in table and "localization RMSE" in table
+    assert table.splitlines()[2].endswith("| — |")  # the built-in robot has no estimate
     s = saved["summary"]["a"]
     assert s["n"] == 2
     vals = s["duration_s"]["values"]
