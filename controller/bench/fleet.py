@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import tempfile
 import time
@@ -209,7 +210,12 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     if not 0 <= skip <= 9:
         raise SystemExit(f"--laser-skip must be in 0..9, got {args.laser_skip!r}")
     idle = await _probe(min(args.seconds, 3.0))
-    fleets = [await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip) for n in sizes]
+    fleets = []
+    for n in sizes:
+        fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip))
+        # Each phase on a clean heap: the cyclic GC's pass over a 32-robot fleet's leftovers
+        # stalled the next phase's loop by 28-54 ms, which was charged to planning.
+        gc.collect()
     planning = await _plan_phase(args.plan_cells)
     return {
         "bench": "fleet",
