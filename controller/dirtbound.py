@@ -47,19 +47,6 @@ def _check(dirt: F64, area: F64, tau_s: float) -> tuple[F64, F64, float]:
     return d, a, float(d.sum())
 
 
-def _allocation(d: F64, a: F64, tau_s: float, log_level: float) -> F64:
-    """Seconds of head time per cell at a water level (log density)."""
-    t = np.zeros_like(d)
-    ok = (a > 0) & (d > 0)
-    t[ok] = np.maximum(0.0, tau_s * (np.log(d[ok]) - np.log(a[ok]) - log_level))
-    return t
-
-
-def _left(d: F64, a: F64, tau_s: float, t: F64) -> float:
-    # Dirt on cells without cleanable floor stays where it is.
-    return float(np.where(a > 0, d * np.exp(-t / tau_s), d).sum())
-
-
 def least_remaining(dirt: F64, area: F64, tau_s: float, head_m2s: float) -> float:
     """The least fraction of the total dirt any even-per-cell spreading of ``head_m2s`` m² s
     of head time could leave (``dirt`` per cell, ``area`` its cleanable floor in m²)."""
@@ -71,18 +58,26 @@ def least_remaining(dirt: F64, area: F64, tau_s: float, head_m2s: float) -> floa
     ok = (a > 0) & (d > 0)
     if not ok.any() or head_m2s == 0:
         return 1.0
-    dens = np.log(d[ok]) - np.log(a[ok])
+    # Only cells with dirt on cleanable floor get time; the rest stays where it is.
+    dk, ak = d[ok], a[ok]
+    dens = np.log(dk) - np.log(ak)
+
+    def seconds(level: float) -> F64:
+        """Head time per cell at a water level (log density)."""
+        out: F64 = np.maximum(0.0, tau_s * (dens - level))
+        return out
+
     # The level lies between the top density (no time used) and far below the lowest one.
     hi = float(dens.max())
-    lo = float(dens.min()) - head_m2s / (tau_s * float(a[ok].sum())) - 1.0
+    lo = float(dens.min()) - head_m2s / (tau_s * float(ak.sum())) - 1.0
     for _ in range(100):
         mid = 0.5 * (lo + hi)
-        used = float((a * _allocation(d, a, tau_s, mid)).sum())
-        if used > head_m2s:
+        if float((ak * seconds(mid)).sum()) > head_m2s:
             lo = mid
         else:
             hi = mid
-    return _left(d, a, tau_s, _allocation(d, a, tau_s, hi)) / total
+    left = float((dk * np.exp(-seconds(hi) / tau_s)).sum()) + float(d[~ok].sum())
+    return left / total
 
 
 def head_time_for(dirt: F64, area: F64, tau_s: float, fraction: float) -> float:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from controller.lagprobe import LagProbe
+from controller.lidar.link import SCAN_PERIOD_S
 from controller.planwork import off_loop
 
 TARGET_LAG_P99_MS = 5.0
@@ -119,7 +120,7 @@ async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> 
     per_robot_hz = matched / dt / n
     return {
         "robots": n,
-        "laser_hz": 10.0 / (laser_skip + 1),
+        "laser_hz": 1.0 / (SCAN_PERIOD_S * (laser_skip + 1)),
         "connected": n - len(missing),
         "frames_per_s": (frames1 - frames0) / (wall1 - wall0),
         "stale_episodes": stale,
