@@ -101,3 +101,38 @@ def head_time_for(dirt: F64, area: F64, tau_s: float, fraction: float) -> float:
         else:
             hi = mid
     return hi
+
+
+def single_pass_remaining(
+    dirt: F64,
+    area: F64,
+    tau_s: float,
+    dwell_s: F64,
+    *,
+    cell_m: float,
+    speed_m_s: float,
+    head_depth_m: float = MAIN_HEAD_DEPTH_M,
+) -> float:
+    """The fraction of the dirt a dwell plan leaves when driven perfectly: every cleanable
+    point of every cell passes once under the head at ``speed_m_s``, the cell's dwell spread
+    evenly over its ``cell_m`` (the slow pass the controller drives), so each point spends
+    ``head_depth / speed + head_depth * dwell / cell_m`` seconds under the head.
+
+    A model of the plan, not a bound on a run: a real run's gaps and wall margins leave more,
+    its overlaps, turns in place and side brush remove more.  It says what a dwell table can
+    do at all: the paper's leaves its class-0 cells (no dwell) a single pass's share."""
+    d, a, total = _check(dirt, area, tau_s)
+    w = np.asarray(dwell_s, dtype=np.float64).ravel()
+    if w.shape != d.shape:
+        raise ValueError(f"dwell_s must have one value per cell ({d.size}), got {w.size}")
+    if np.any(~np.isfinite(w)) or np.any(w < 0):
+        raise ValueError("dwell_s must be finite and in [0, inf) s")
+    for name, v in (("cell_m", cell_m), ("speed_m_s", speed_m_s), ("head_depth_m", head_depth_m)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be in (0, inf), got {v!r}")
+    if total == 0:
+        return 0.0
+    t = head_depth_m / speed_m_s + head_depth_m * w / cell_m
+    ok = a > 0
+    left = float((d[ok] * np.exp(-t[ok] / tau_s)).sum()) + float(d[~ok].sum())
+    return left / total

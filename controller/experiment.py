@@ -41,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -58,7 +59,12 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from controller.clock import Clock, LoopClock, run_virtual
-from controller.dirtbound import HEAD_AREA_M2, head_time_for, least_remaining
+from controller.dirtbound import (
+    HEAD_AREA_M2,
+    head_time_for,
+    least_remaining,
+    single_pass_remaining,
+)
 from controller.sim.body import FOOTPRINT
 from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M
@@ -68,6 +74,7 @@ from controller.sim.worldfile import DEFAULT_WORLD, load_world
 from oi import commands
 from oi.packets import ChargingSources, ChargingState
 from oi.stream import Frame, StreamParser
+from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 
 SCHEMA = "cleanfleet.experiment/1"
 ARMS: dict[str, str] = {
@@ -254,11 +261,22 @@ class DirtBound:
         cleaning robot-seconds ``target_frac`` left needs at the least."""
         head = HEAD_AREA_M2 * cleaning_s
         need = head_time_for(self.dirt, self.area_m2, self.tau_s, target_frac) / HEAD_AREA_M2
+        # The paper's table driven perfectly, each cell's class from its true dirt: what the
+        # table can do at all on this world's floor (controller.dirtbound).
+        table = single_pass_remaining(
+            self.dirt,
+            self.area_m2,
+            self.tau_s,
+            PAPER_DWELL.dwell_seconds(self.dirt),
+            cell_m=PAPER_CELL_M,
+            speed_m_s=DEFAULT_SPEED_M_S,
+        )
         return {
             "cleaning_robot_s": cleaning_s,
             "least_remaining_frac": least_remaining(self.dirt, self.area_m2, self.tau_s, head),
             "target_frac": target_frac,
             "robot_s_for_target": need,
+            "paper_table_pass_frac": table,
         }
 
 
@@ -1083,6 +1101,11 @@ BOUND_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         "robot-s of cleaning the dirt target needs at the least",
         lambda r: float(r["dirt_bound"]["robot_s_for_target"]),
     ),
+    "paper_table_pass_pct": (
+        "dirt the paper's dwell table leaves driven perfectly (%)",
+        # Results written before this key existed summarise as NaN, not a KeyError.
+        lambda r: 100.0 * float(r["dirt_bound"].get("paper_table_pass_frac", math.nan)),
+    ),
 }
 # Fleet arms only: the worst robot's localization RMSE against the world's truth.
 LOC_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
@@ -1142,6 +1165,7 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
             need = m("b", "robot_s_for_target") / float(summary["b"].get("robots", 1))
             out["b_dirt_remaining_pct"]["bound"] = {
                 "least_possible_pct": m("b", "least_dirt_pct"),
+                "paper_table_pass_pct": m("b", "paper_table_pass_pct"),
                 "makespan_for_2pct_s": need,
                 "duration_limit_s": 0.4 * m("a", "duration_s") if "a" in summary else None,
             }
@@ -1193,4 +1217,11 @@ def targets_text(targets: dict[str, Any]) -> str:
                 "break"
                 + (f" (the duration target allows {limit:.0f} s)" if limit is not None else "")
             )
+            table = b.get("paper_table_pass_pct")
+            if table is not None and math.isfinite(table):
+                lines.append(
+                    "  - the paper's dwell table: every cleanable point passed once under the "
+                    "head at cleaning speed, with the table's dwell for its cell's true dirt, "
+                    f"would leave {table:.1f} % (its cells below 13 counts get no dwell)"
+                )
     return "\n".join(lines)

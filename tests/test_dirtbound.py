@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.dirtbound import head_time_for, least_remaining
+from controller.dirtbound import head_time_for, least_remaining, single_pass_remaining
 
 TAU = 0.5
 
@@ -94,3 +94,64 @@ def test_bad_input_names_the_argument() -> None:
         least_remaining(d, a, TAU, -1.0)
     with pytest.raises(ValueError, match="fraction"):
         head_time_for(d, a, TAU, 0.0)
+
+
+DEPTH, CELL, SPEED = 0.2, 0.4, 0.25
+
+
+@given(cells, st.lists(st.floats(0.0, 4.0), min_size=12, max_size=12))
+def test_a_driven_dwell_plan_leaves_no_less_than_the_water_filling_bound(
+    da: tuple[list[float], list[float]], dwell: list[float]
+) -> None:
+    d, a = np.array(da[0]), np.array(da[1])
+    w = np.array(dwell[: d.size])
+    got = single_pass_remaining(d, a, TAU, w, cell_m=CELL, speed_m_s=SPEED, head_depth_m=DEPTH)
+    if d.sum() <= 0:
+        assert got == 0.0
+        return
+    # The plan's head time per cell is its seconds under the head times its floor: the
+    # optimal spread of that much head time cannot leave more.
+    t = DEPTH / SPEED + DEPTH * w / CELL
+    assert got == pytest.approx(left_with(d, a, t), abs=1e-12)
+    assert least_remaining(d, a, TAU, float((a * t).sum())) <= got + 1e-9
+
+
+@given(cells, st.floats(0.0, 3.0), st.floats(0.0, 3.0))
+def test_longer_dwell_never_leaves_more(
+    da: tuple[list[float], list[float]], w1: float, w2: float
+) -> None:
+    d, a = np.array(da[0]), np.array(da[1])
+    lo, hi = sorted((w1, w2))
+
+    def left(w: float) -> float:
+        return single_pass_remaining(d, a, TAU, np.full(d.size, w), cell_m=CELL, speed_m_s=SPEED)
+
+    assert left(hi) <= left(lo) + 1e-12
+
+
+def test_single_pass_without_dwell_leaves_one_pass_share() -> None:
+    d, a = np.array([10.0, 30.0, 5.0]), np.array([0.16, 0.16, 0.0])
+    got = single_pass_remaining(d, a, TAU, np.zeros(3), cell_m=CELL, speed_m_s=SPEED)
+    # 0.8 s under the head at 0.25 m/s leaves exp(-1.6); the unreachable 5 all stays.
+    assert got == pytest.approx((40.0 * math.exp(-1.6) + 5.0) / 45.0)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"cell_m": 0.0, "speed_m_s": 0.25}, "cell_m must be"),
+        ({"cell_m": 0.4, "speed_m_s": math.nan}, "speed_m_s must be"),
+    ],
+)
+def test_single_pass_rejects_bad_geometry(kw: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        single_pass_remaining(np.ones(2), np.ones(2), TAU, np.zeros(2), **kw)
+
+
+def test_single_pass_rejects_bad_dwell() -> None:
+    with pytest.raises(ValueError, match="one value per cell"):
+        single_pass_remaining(np.ones(2), np.ones(2), TAU, np.zeros(3), cell_m=0.4, speed_m_s=0.25)
+    with pytest.raises(ValueError, match="dwell_s must be finite"):
+        single_pass_remaining(
+            np.ones(2), np.ones(2), TAU, np.array([1.0, -1.0]), cell_m=0.4, speed_m_s=0.25
+        )

@@ -21,6 +21,7 @@ from controller.experiment import (
     run_experiment,
     run_seeds,
     summarise,
+    targets_text,
 )
 from controller.experiment_plots import write_figures
 
@@ -126,6 +127,12 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             assert bound["cleaning_robot_s"] <= res["n_robots"] * res["sim_s"]
             assert 0 <= bound["least_remaining_frac"] < d["remaining_frac"]
             assert bound["robot_s_for_target"] > 0
+            # The paper's table driven perfectly: a property of the deposit, not of the arm.
+            assert (
+                bound["paper_table_pass_frac"]
+                == run["arms"]["a"]["dirt_bound"]["paper_table_pass_frac"]
+            )
+            assert 0 < bound["paper_table_pass_frac"] < 1
         b, c = run["arms"]["b"], run["arms"]["c"]
         # One survey per run, shared by both fleet arms; the same deposit for all three arms.
         assert b["survey"] == c["survey"] and b["survey"]["status"] == "done"
@@ -146,6 +153,7 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
     assert set(saved["targets"]) >= {"b_duration_over_a", "c_duration_s_over_b"}
     bound = saved["targets"]["b_dirt_remaining_pct"]["bound"]
     assert bound["makespan_for_2pct_s"] > 0 and bound["duration_limit_s"] > 0
+    assert "the paper's dwell table" in targets_text(saved["targets"])
     table = markdown_table(saved["summary"])
     assert "least possible dirt (%)" in table and "localization RMSE" in table
     assert table.splitlines()[2].endswith("| — |")  # the built-in robot has no estimate
