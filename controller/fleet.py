@@ -105,6 +105,9 @@ class FleetOptions:
     task_timeout_s: float = 3600.0
     dock_timeout_s: float = 180.0
     sweep_rounds: int = 3  # re-plan rounds for cells skipped or left by failed robots
+    #: A robot done with its tour docks at once (controller.mission.Mission.home_early)
+    #: instead of waiting for the last one; False docks them all together after the clean.
+    home_when_done: bool = True
     #: No-go rectangles (xmin, ymin, xmax, ymax) in the map frame: drop-offs the laser
     #: cannot see, marked by the operator as a Roomba's virtual walls are.
     keepout: tuple[tuple[float, float, float, float], ...] = ()
@@ -260,6 +263,37 @@ class GridRef:
     def cell_of(self, x: float, y: float) -> Cell:
         return self.require().cell_of(x, y)
 
+    def reading_cell_of(self, x: float, y: float) -> Cell:
+        """The cell a dirt reading taken at (x, y) belongs to: the cell under the point when
+        the grid holds it, else the held 4-neighbour whose edge is nearest, when the point is
+        less than half a cell past that edge.
+
+        A robot reaching past a machine-side cell (``hug_reach_m``) reads the partial cell's
+        floor as part of that cell's pass; filed under the partial cell, the reading is lost
+        to the planner, which only plans held cells.  Measured on one experiment survey:
+        53 of 840 visits and 840 of 7,788 counts (11 %) went to partial cells, the dirtiest
+        floor there is (15.8 counts a visit against 8.8 on held cells).
+        """
+        g = self.require()
+        r, c = g.cell_of(x, y)
+        if g.free[r, c]:
+            return r, c
+        cx, cy = g.center_of(r, c)
+        half = 0.5 * g.cell_size
+        best, best_d = (r, c), half - 1e-9  # the centre itself is no edge's
+        # Row index grows downwards: up (-1) is +y.
+        for dr, dc, past in (
+            (-1, 0, (cy + half) - y),
+            (1, 0, y - (cy - half)),
+            (0, -1, x - (cx - half)),
+            (0, 1, (cx + half) - x),
+        ):
+            n = (r + dr, c + dc)
+            # ``past``: how far the point is inside (r, c) from the edge shared with n.
+            if g.is_free(*n) and past < best_d:
+                best, best_d = n, past
+        return best
+
     def neighbors(self, r: int, c: int) -> list[Cell]:
         if self.grid is None:
             return []
@@ -411,7 +445,7 @@ class RobotUnit:
             reservations=fleet.reservations,
             neighbors=fleet.grid.neighbors,
             centres=CellCenters(fleet.grid.plain_center_of),
-            cell_of=fleet.grid.cell_of,
+            cell_of=fleet.grid.reading_cell_of,
             start_pose=Pose2D(*spec.dock),
             pose_source=self.pose,
             store=fleet.store,

@@ -120,6 +120,7 @@ class Mission:
         self.ended_t: float | None = None
         self.mapper: SurveyMapper | None = None
         self._round_base: dict[str, int] = {}
+        self._skip_base: dict[str, int] = {}  # cells_skipped per robot when the round began
         self._replan = asyncio.Event()
 
     # -- the live view ------------------------------------------------------------------------
@@ -543,9 +544,13 @@ class Mission:
             units = [u for u in f.active_units() if u.name in by_name]
             self._round_base = {u.name: len(u.agent.cells_done) for u in units}
             skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
+            self._skip_base = skip_base
 
             async def one(unit: RobotUnit, r: RobotPlan) -> str:
-                return await self.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
+                outcome = await self.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
+                if outcome == "done" and f.options.home_when_done:
+                    await self.home_early(unit)
+                return outcome
 
             outcomes = await asyncio.gather(*(one(u, by_name[u.name]) for u in units))
             for u in units:
@@ -610,6 +615,48 @@ class Mission:
         f.publish({"event": "clean_done", "coverage": self.summary()["coverage"]})
 
     # -- dock ---------------------------------------------------------------------------------
+    def _others_need(self, unit: RobotUnit, zone: set[Cell]) -> bool:
+        """Another robot still cleaning has a cell of ``zone`` ahead of it."""
+        for u in self.fleet.active_units():
+            if u.name == unit.name or u.agent.state is not State.CLEAN:
+                continue
+            if any(step.cell in zone for step in u.agent.remaining):
+                return True
+        return False
+
+    async def home_early(self, unit: RobotUnit) -> bool:
+        """A robot whose tour is done docks while the others still clean, instead of waiting
+        in an aisle for the last one: it charges sooner, and the fleet's docking overlaps the
+        cleaning instead of following it.  It waits first while a robot still cleaning has a
+        cell of its dock's way in ahead (a robot on its dock fills the cells in front of it);
+        a later sweep round undocks it again if it is needed.
+
+        Measured (experiment, factory): the dock phase after the last tour took 69 s of a
+        390 s clean (run 0, arm c), while the first robot home had waited ~50 s."""
+        zone = self.dock_zone(unit)
+        clock = self.fleet.clock
+
+        def stay() -> bool:
+            # Stopped, faulted or taken over meanwhile: not ours to dock.  Cells skipped this
+            # round mean a sweep round after it, and an idle robot starts it at once.
+            return (
+                unit.agent.state is not State.IDLE
+                or unit.failed is not None
+                or any(
+                    len(u.agent.cells_skipped) > self._skip_base.get(u.name, 0)
+                    for u in self.fleet.active_units()
+                )
+            )
+
+        while self._others_need(unit, zone):
+            if stay():
+                return False
+            await clock.sleep(_POLL_S)
+        if stay():
+            return False
+        log.info("home_early", robot=unit.name)
+        return await self.dock_one(unit)
+
     async def dock(self) -> None:
         f = self.fleet
         self._enter("dock")
