@@ -21,7 +21,11 @@ Where the paper is ambiguous, and what we chose:
 * Disconnection: removing a region can split what is left. The paper's code only tests that
   the split parts are connected; we keep the largest remaining piece (by cell count, ties to
   the one holding the top-left-most cell) and fold the smaller pieces into the region just
-  cut — they touch it, so it stays connected and every cell stays covered.
+  cut — they touch it, so it stays connected and every cell stays covered.  Folding can
+  swell a region, so when a cut would fold anything the cut moves to the prefix of the same
+  walk whose dirt *with what it folds* is nearest λ_s.  Folding at the paper's cut alone
+  once gave the first region 2.5 × λ_s and left the third robot no cell at all (experiment
+  surveys on the factory: 4 of 5 plans had a region of 0-19 cells, the others ~170).
 * Several free components: each is divided on its own among the robots that start in it.
 """
 
@@ -91,11 +95,73 @@ def paper_regions(
         start = int(left[np.lexsort((cells[left, 0], cells[left, 1]))[0]])
         order = snake_order(nbr, alive, start)
         region = cut_region(order, dirt, lam_s, over=(k % 2 == 0))
+        region = _balanced_cut(nbr, order, region, dirt, lam_s)
         alive[region] = False
         region_arr = np.asarray(region, dtype=np.int64)
         region_arr = np.concatenate([region_arr, _fold_small_pieces(grid, alive, cells)])
         regions.append(np.sort(region_arr))
     return regions
+
+
+def _folded_dirt(nbr: IntArray, order: list[int], dirt: FloatArray) -> FloatArray:
+    """``out[k]``: the dirt :func:`_fold_small_pieces` would fold into a region that is the
+    prefix ``order[:k]`` -- all of ``order[k:]`` but its largest 4-connected piece (0 when
+    the rest is one piece).  Union-find over the walk from its end backwards, with each
+    piece's size and dirt: every suffix in one pass."""
+    n = len(order)
+    out = np.zeros(n + 1, dtype=np.float64)
+    parent: dict[int, int] = {}
+    size: dict[int, int] = {}
+    dsum: dict[int, float] = {}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    best, best_size, total = -1, 0, 0.0
+    for k in range(n - 1, -1, -1):
+        c = int(order[k])
+        parent[c], size[c], dsum[c] = c, 1, float(dirt[c])
+        total += float(dirt[c])
+        if best_size == 0:
+            best, best_size = c, 1
+        for m in nbr[c]:
+            m = int(m)
+            if m < 0 or m not in parent:
+                continue
+            a, b = find(c), find(m)
+            if a == b:
+                continue
+            if size[a] < size[b]:
+                a, b = b, a
+            parent[b] = a
+            size[a] += size[b]
+            dsum[a] += dsum[b]
+            if best in (a, b) or size[a] > best_size:
+                best, best_size = a, size[a]
+        out[k] = total - dsum[best]
+    return out
+
+
+def _balanced_cut(
+    nbr: IntArray, order: list[int], region: list[int], dirt: FloatArray, lam_s: float
+) -> list[int]:
+    """``region`` (a prefix of ``order``, the walk over every cell still alive) when the rest
+    of the walk is one piece; else the prefix whose dirt, with the pockets its removal cuts
+    off folded in, is nearest λ_s (ties to the one nearest the paper's own cut)."""
+    if len(region) >= len(order):
+        return region
+    folded = _folded_dirt(nbr, order, dirt)
+    if folded[len(region)] == 0.0:
+        return region
+    # Prefix lengths 1 .. len(order) - 1: some cell must be left for the next regions.
+    ks = np.arange(1, len(order))
+    sums = np.cumsum(dirt[np.asarray(order, dtype=np.int64)])
+    gap = np.abs(sums[ks - 1] + folded[ks] - lam_s)
+    best = ks[np.lexsort((np.abs(ks - len(region)), gap))[0]]
+    return order[: int(best)]
 
 
 def _fold_small_pieces(grid: Grid, alive: npt.NDArray[np.bool_], cells: IntArray) -> IntArray:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from planner.grid import Grid
-from planner.paper import cut_region, paper_regions, snake_order
+from planner.paper import _folded_dirt, cut_region, paper_regions, snake_order
 from planner.partition import lower_bound, neighbour_table, partition
 
 FOUR = ndimage.generate_binary_structure(2, 1)
@@ -218,3 +218,62 @@ def test_paper_keeps_the_rest_connected_by_folding_pockets() -> None:
         mask[cells[:, 0], cells[:, 1]] = True
         assert ndimage.label(mask, structure=FOUR)[1] == 1
     assert sum(len(r) for r in regions) == grid.n_free
+
+
+# Machines in aisles, as on the factory floor: the column-wise walk wraps round them, and a
+# cut at lambda_s walls off pockets of what is left.
+AISLES = [
+    "..........................",
+    "..........................",
+    "...#####...####...####....",
+    "...#####...####...####....",
+    "...#####...####...####....",
+    "..........................",
+    "...#####...####...........",
+    "...#####...####...####....",
+    "...#####...####...####....",
+    "..........................",
+]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_paper_regions_stay_near_lambda_where_a_cut_would_fold_pockets(seed: int) -> None:
+    grid = Grid.from_strings(AISLES)
+    nbr = neighbour_table(grid)
+    rng = np.random.default_rng(seed)
+    # Dirt falls by the machines, as in the factory world.
+    d = np.where(ndimage.binary_dilation(~grid.free) & grid.free, 6.0, 1.0)
+    dirt = (d * rng.uniform(0.5, 1.5, d.shape))[grid.free]
+    regions = paper_regions(grid, nbr, np.arange(grid.n_free), dirt, 3)
+    lam = dirt.sum() / 3
+    # Folding at the paper's own cut gave [83, 93, 10] cells, 1.4 / 1.5 / 0.19 x lambda_s.
+    for reg in regions:
+        assert len(reg) > 0
+        assert 0.75 * lam <= float(dirt[reg].sum()) <= 1.25 * lam
+    assert sorted(np.concatenate(regions).tolist()) == list(range(grid.n_free))
+
+
+@given(instances())
+def test_folded_dirt_is_all_but_the_largest_piece_of_every_suffix(inst) -> None:  # type: ignore[no-untyped-def]
+    grid, starts, cost = inst
+    nbr = neighbour_table(grid)
+    members = np.ones(grid.n_free, dtype=bool)
+    start = int(grid.node_of[starts[0]])
+    order = snake_order(nbr, members, start)
+    dirt = cost[grid.free]
+    got = _folded_dirt(nbr, order, dirt)
+    cells = grid.free_cells()
+    for k in range(len(order) + 1):
+        rest = order[k:]
+        mask = np.zeros(grid.free.shape, dtype=bool)
+        mask[cells[rest, 0], cells[rest, 1]] = True
+        labels, n = ndimage.label(mask, structure=FOUR)
+        if n <= 1:
+            assert got[k] == pytest.approx(0.0, abs=1e-9)
+            continue
+        sizes = np.bincount(labels[mask])
+        piece_dirt = np.bincount(labels[mask], weights=cost[mask])
+        # The largest piece stays; when two tie for largest, either may.
+        largest = np.flatnonzero(sizes == sizes[1:].max())
+        folded = {float(cost[mask].sum() - piece_dirt[i]) for i in largest if i > 0}
+        assert any(got[k] == pytest.approx(f) for f in folded), (k, got[k], folded)
