@@ -147,6 +147,7 @@ class RobotAgent:
         self.cells_skipped: list[Cell] = []
         self.skip_reasons: list[str] = []  # one per cells_skipped entry
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
+        self.bump_count = 0  # bumper presses seen (rising edges), in any state
         self._visit: tuple[Cell, float, float] | None = None  # cell, entered t, dirt sum
         self._dwell: dict[Cell, float] = {}
         self.crashed: BaseException | None = None
@@ -222,6 +223,8 @@ class RobotAgent:
     def _on_frame(self, f: SensorFrame) -> None:
         verdict = assess(f.values, self._hazards, self.config.safety, estop=self._estop)
         self._hazards = verdict.hazards
+        if verdict.rising & Hazard.BUMP:
+            self.bump_count += 1
         if verdict.rising & _HALTING or (verdict.rising and verdict.stop):
             # Before anything else looks at the frame: this is the within-one-period stop.
             self.supervisor.stop_motors(brushes_too=verdict.brushes_off)

@@ -58,6 +58,10 @@ _DOCK_APPROACH_M = 0.7
 OBSTRUCTED_AFTER_ROUNDS = 2
 _SEEK_FROM_STAGING_S = 60.0  # the beams bring a staged robot home in ~10 s
 _SEEK_STALL_S = 15.0  # Seek Dock standing this long off the contacts is caught on the tower
+# Seek Dock bumping this many times farther than _SEEK_OWN_DOCK_M from the robot's own dock
+# is pushing into something that is not its dock (a robot charging on the next one).
+_SEEK_BUMPS = 3
+_SEEK_OWN_DOCK_M = 0.45
 _DOCK_RETRY_STEP_M = 0.3
 
 
@@ -631,8 +635,11 @@ class Mission:
         cell of its dock's way in ahead (a robot on its dock fills the cells in front of it);
         a later sweep round undocks it again if it is needed.
 
-        Measured (experiment, factory): the dock phase after the last tour took 69 s of a
-        390 s clean (run 0, arm c), while the first robot home had waited ~50 s."""
+        Measured (experiment, factory, runs 0-4 on the same surveys): the dock phase after
+        the last tour had taken 69 s of run 0's 390 s (arm c).  Docking when done, arm (c)
+        took 384/438/406/418/404 s instead of 390/437/436/436/404 and 310-374 mAh instead of
+        315-378; arm (b), whose regions are less even, 569/516/543/630 s against
+        618/572/543/629."""
         zone = self.dock_zone(unit)
         clock = self.fleet.clock
 
@@ -733,16 +740,29 @@ class Mission:
         return math.hypot(p.x - x, p.y - y) <= self.fleet.grid.require().cell_size
 
     async def _seek(self, unit: RobotUnit, limit_s: float) -> None:
-        """Wait while Seek Dock drives, at most ``limit_s``, or until the robot has stood
-        still for ``_SEEK_STALL_S`` (pressed against the tower off the contacts)."""
+        """Wait while Seek Dock drives, at most ``limit_s``, until the robot has stood still
+        for ``_SEEK_STALL_S`` (pressed against the tower off the contacts), or until it has
+        bumped ``_SEEK_BUMPS`` times away from its own dock.
+
+        Seek Dock follows whichever dock's beams it sees.  Measured (experiment run 0, arm c):
+        a robot that ended its tour between two docks homed on its neighbour's, rammed the
+        robot charging there 22 times in 20 s and only stopped when the stall rule fired."""
         clock = self.fleet.clock
         a = unit.agent
         end = clock.now() + limit_s
         mark = unit.pose()
         mark_t = clock.now()
+        dx, dy, _ = unit.spec.dock
+        bumps, seen = 0, a.bump_count
         while clock.now() < end and a.state is State.DOCKING:
             await clock.sleep(_POLL_S)
             p = unit.pose()
+            if p is not None and math.hypot(p.x - dx, p.y - dy) > _SEEK_OWN_DOCK_M:
+                bumps += a.bump_count - seen  # the tower's own bumps happen at the dock
+            seen = a.bump_count
+            if bumps >= _SEEK_BUMPS:
+                log.info("dock_blocked", robot=unit.name, bumps=bumps)
+                return
             if p is None or mark is None or math.hypot(p.x - mark.x, p.y - mark.y) > 0.05:
                 mark, mark_t = p, clock.now()
             elif clock.now() - mark_t >= _SEEK_STALL_S:
