@@ -22,10 +22,10 @@ stop (a bump) the robot heads straight for the centre of the cell it was going t
 ``max_recoveries`` such retries end in a bump too it gives that cell up (reported skipped,
 the coordinator sweeps it later) instead of pushing into the same obstacle until it is
 declared stuck.  Where ``geometry`` moves a cell's point off its centre (towards a wall, see
-controller/sweep.py) and ``centres`` gives the plain centres, the retries run out first on
-the moved point and the cell is then tried once more at its centre, where the cleaning grid
-says the robot fits, before it is given up: a point squeezed against a machine that the map
-or the pose is a few centimetres off about is not worth losing the cell for.
+controller/sweep.py) and ``centres`` gives the plain centres, the moved point gets one
+straight retry and the cell is then tried at its centre, where the cleaning grid says the
+robot fits, before it is given up: a point squeezed against a machine that the map or the
+pose is a few centimetres off about is not worth losing the cell for, nor worth ramming.
 
 :class:`CellReservations` is shared by every agent of a fleet (one event loop, so plain dicts
 are atomic).  A robot may only head for a cell it has reserved, so two robots never head for
@@ -557,6 +557,24 @@ class CellPathFollower:
             return self.centres.center_of(r, c)
         return self.geometry.center_of(r, c)
 
+    def _moved(self, i: int) -> bool:
+        """Step ``i`` is headed for a point moved off its cell's plain centre (wall hugging),
+        with the centre still to fall back on."""
+        cell = self._steps[i].cell
+        if self.centres is None or cell in self._plain:
+            return False
+        return math.dist(self.geometry.center_of(*cell), self.centres.center_of(*cell)) >= 0.01
+
+    def _recovery_limit(self, i: int) -> int:
+        """Straight retries after safety stops before step ``i``'s point is given up: one on a
+        moved point, whose centre is tried next, ``max_recoveries`` on a plain centre.
+
+        Measured (experiment runs 0 and 1, arm c): bumps at moved points came in fours at one
+        spot, the first and three retries none of which got there.  With one retry the two
+        runs bumped 58 times instead of 78, with the same dirt left (26.1 / 25.0 %) and
+        +4 / -5 s."""
+        return min(1, self.max_recoveries) if self._moved(i) else self.max_recoveries
+
     def _retry_at_centre(self, i: int) -> bool:
         """The bounded retries ran out on the way to step ``i``'s moved (wall-hugging) point:
         aim at the cell's plain centre instead, with the retries counted afresh; False when
@@ -809,7 +827,7 @@ class CellPathFollower:
             # a point moved towards a wall; else go round it, or give it up.
             if (
                 self._halted
-                and self._recoveries >= self.max_recoveries
+                and self._recoveries >= self._recovery_limit(self._next)
                 and not self._retry_at_centre(self._next)
             ):
                 self._route_around(self._next, give_up=True, why="bumps")

@@ -89,6 +89,31 @@ def test_unreachable_hug_point_falls_back_to_the_cell_centre() -> None:
     assert not [e for e in events if e[0] == "skipped"], events
 
 
+def test_a_hug_point_gets_one_straight_retry_before_the_centre() -> None:
+    # Retrying a point the body cannot reach only rams the wall again: the first bump and
+    # one straight retry, then the centre (measured: bumps came in fours at one spot).
+    cell = (0, 1)
+    follow = CellPathFollower(
+        "r1",
+        [PathStep((0, 0)), PathStep(cell, 1.0)],
+        _hugging(cell, (0.75, 0.2)),
+        limits=MotionLimits(),
+        centres=CellCenters(_centre),
+    )
+    halts = 0
+    halt = follow.halt
+
+    def counted() -> None:
+        nonlocal halts
+        halts += 1
+        halt()
+
+    follow.halt = counted  # type: ignore[method-assign]
+    events = _run(follow, 0.85, Pose2D(0.2, 0.2, 0.0))
+    assert ("done", cell) in events, events
+    assert halts == 2, halts
+
+
 def test_without_centres_the_cell_is_given_up_for_bumps() -> None:
     # The failure mode as it was: bounded retries on the hug point, then the cell is lost.
     cell = (0, 1)
