@@ -170,12 +170,20 @@ class _VirtualSelector(selectors.BaseSelector):
         return self._real.get_map()
 
 
+def on_virtual_time() -> bool:
+    """The running loop is a :class:`VirtualTimeLoop` (tests, the experiment's arms)."""
+    return bool(getattr(asyncio.get_running_loop(), "virtual_time", False))
+
+
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An event loop on virtual time: sleeping costs nothing, ordering is deterministic.
 
     Only for in-memory transports: real sockets and ptys still work, but any wait on them
     with a pending timer jumps the clock instead of waiting.
     """
+
+    #: Read by :func:`on_virtual_time`: work that only makes sense in real time skips itself.
+    virtual_time = True
 
     def __init__(self, start: float = 0.0) -> None:
         self._virtual_now = float(start)

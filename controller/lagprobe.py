@@ -13,6 +13,8 @@ from collections import deque
 
 import numpy as np
 
+from controller.clock import on_virtual_time
+
 
 class LagProbe:
     """Sleeps ``interval`` seconds over and over and records how late each wake-up was."""
@@ -27,6 +29,10 @@ class LagProbe:
         self._task: asyncio.Task[None] | None = None
 
     def start(self) -> None:
+        if on_virtual_time():
+            # Virtual time jumps to each timer: every lag would read 0, and the fleet's probe
+            # alone was 200 wake-ups per simulated second in the experiment's arms.
+            return
         self._task = asyncio.get_running_loop().create_task(self._run(), name="lag-probe")
 
     async def _run(self) -> None:

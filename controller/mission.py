@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 import structlog
 
+from controller.clock import on_virtual_time
 from controller.explore import SurveyMapper, cleaning_grid, next_frontier
 from controller.lagprobe import LagProbe
 from controller.motion import Cell, PathStep, steps_from
@@ -172,8 +173,12 @@ class Mission:
         )
         for u in f.units.values():
             u.agent.mission_id = self.mission_id
-        # The planner's worker process starts now, on a thread, not inside the first plan.
-        warming = asyncio.create_task(asyncio.to_thread(warm_up), name="plan-worker-warm-up")
+        # The planner's worker process starts now, on a thread, not inside the first plan
+        # (on virtual time plans run on a thread: no worker to start).
+        warming = asyncio.create_task(
+            asyncio.to_thread(warm_up) if not on_virtual_time() else asyncio.sleep(0),
+            name="plan-worker-warm-up",
+        )
         self._enter("connecting")
         for name in await f.wait_connected():
             self._fail(f.units[name], "never connected")

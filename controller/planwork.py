@@ -25,6 +25,8 @@ from typing import Any, TypeVar
 
 import structlog
 
+from controller.clock import on_virtual_time
+
 log = structlog.get_logger("cleanfleet.planwork")
 
 T = TypeVar("T")
@@ -90,8 +92,14 @@ def warm_up() -> None:
 
 
 async def off_loop(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
-    """``fn(*args, **kwargs)`` in the worker process (``fn`` and its arguments must pickle)."""
+    """``fn(*args, **kwargs)`` in the worker process (``fn`` and its arguments must pickle).
+
+    On virtual time it runs on a thread: the loop's clock stands still until the work
+    reports back, so there is no rhythm to keep, and the worker would cost each experiment
+    arm a spawned process importing numpy, scipy and the planner again."""
     loop = asyncio.get_running_loop()
+    if on_virtual_time():
+        return await loop.run_in_executor(None, _call, fn, args, kwargs)
     pool = _executor()
     if pool is not None:
         try:

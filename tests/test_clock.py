@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -40,7 +41,10 @@ def test_virtual_wakeups_in_time_order(delays: list[float]) -> None:
 
     woke = run_virtual(main)
     assert woke == sorted(woke)
-    assert max(woke) == max(delays)
+    # asyncio runs every timer due within its clock resolution (1 ns) at once: two delays
+    # closer than that wake together, at the earlier one (seen once: the last wake-up at
+    # 2.225... s was not exactly the largest delay).
+    assert max(woke) == pytest.approx(max(delays), rel=0.0, abs=2e-9)
 
 
 def test_time_stands_still_while_a_thread_works() -> None:
@@ -105,3 +109,16 @@ def test_fixed_wall_offset_and_bad_skip() -> None:
         return LoopClock(wall_offset=0.0).wall() - asyncio.get_running_loop().time()
 
     assert run_virtual(main) == 0.0
+
+
+def test_lag_probe_does_not_run_on_virtual_time() -> None:
+    from controller.lagprobe import LagProbe
+
+    async def main() -> tuple[dict[str, float], bool]:
+        probe = LagProbe(interval=0.005)
+        probe.start()
+        await LoopClock().sleep(1.0)
+        return probe.stats(), probe.healthy()
+
+    stats, healthy = run_virtual(main)
+    assert stats["n"] == 0 and healthy

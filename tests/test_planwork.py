@@ -60,3 +60,14 @@ def test_warm_up_starts_the_worker_so_the_first_plan_does_not() -> None:
     grid, dirt, starts = _inputs()
     asyncio.run(off_loop(plan, grid, dirt, starts))
     assert planwork._pool is pool  # the same worker, not a new one
+
+
+def test_on_virtual_time_the_plan_runs_in_this_process() -> None:
+    import os
+
+    async def main() -> int:
+        return await off_loop(os.getpid)
+
+    # No worker to spawn: the clock stands still while the thread works anyway.
+    assert run_virtual(main) == os.getpid()
+    assert asyncio.run(off_loop(os.getpid)) != os.getpid()  # real time: the worker process
