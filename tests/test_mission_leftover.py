@@ -74,16 +74,24 @@ def _hugging(cell: tuple[int, int], point: tuple[float, float]) -> CellCenters:
     return CellCenters(lambda r, c: point if (r, c) == cell else _centre(r, c))
 
 
-def test_unreachable_hug_point_falls_back_to_the_cell_centre() -> None:
-    cell = (0, 1)  # centre (0.6, 0.2); a wall at x = 0.85 leaves the centre 0.08 m to spare
-    point = (0.75, 0.2)  # the hug point: the body would have to be inside the wall
-    follow = CellPathFollower(
+# Cell (0, 1) has its centre at (0.6, 0.2); a wall at x = 0.85 leaves the centre 0.08 m to
+# spare, and its hug point (0.75, 0.2) would put the body inside the wall.
+_HUG_CELL = (0, 1)
+
+
+def _hug_follower(with_centres: bool) -> CellPathFollower:
+    return CellPathFollower(
         "r1",
-        [PathStep((0, 0)), PathStep(cell, 1.0)],
-        _hugging(cell, point),
+        [PathStep((0, 0)), PathStep(_HUG_CELL, 1.0)],
+        _hugging(_HUG_CELL, (0.75, 0.2)),
         limits=MotionLimits(),
-        centres=CellCenters(_centre),
+        centres=CellCenters(_centre) if with_centres else None,
     )
+
+
+def test_unreachable_hug_point_falls_back_to_the_cell_centre() -> None:
+    cell = _HUG_CELL
+    follow = _hug_follower(with_centres=True)
     events = _run(follow, 0.85, Pose2D(0.2, 0.2, 0.0))
     assert ("done", cell) in events, events
     assert not [e for e in events if e[0] == "skipped"], events
@@ -92,14 +100,8 @@ def test_unreachable_hug_point_falls_back_to_the_cell_centre() -> None:
 def test_a_hug_point_gets_one_straight_retry_before_the_centre() -> None:
     # Retrying a point the body cannot reach only rams the wall again: the first bump and
     # one straight retry, then the centre (measured: bumps came in fours at one spot).
-    cell = (0, 1)
-    follow = CellPathFollower(
-        "r1",
-        [PathStep((0, 0)), PathStep(cell, 1.0)],
-        _hugging(cell, (0.75, 0.2)),
-        limits=MotionLimits(),
-        centres=CellCenters(_centre),
-    )
+    cell = _HUG_CELL
+    follow = _hug_follower(with_centres=True)
     halts = 0
     halt = follow.halt
 
@@ -116,13 +118,8 @@ def test_a_hug_point_gets_one_straight_retry_before_the_centre() -> None:
 
 def test_without_centres_the_cell_is_given_up_for_bumps() -> None:
     # The failure mode as it was: bounded retries on the hug point, then the cell is lost.
-    cell = (0, 1)
-    follow = CellPathFollower(
-        "r1",
-        [PathStep((0, 0)), PathStep(cell, 1.0)],
-        _hugging(cell, (0.75, 0.2)),
-        limits=MotionLimits(),
-    )
+    cell = _HUG_CELL
+    follow = _hug_follower(with_centres=False)
     events = _run(follow, 0.85, Pose2D(0.2, 0.2, 0.0))
     assert ("skipped", cell, "bumps") in events, events
     assert ("done", cell) not in events
