@@ -246,7 +246,7 @@ def test_paper_regions_stay_near_lambda_where_a_cut_would_fold_pockets(seed: int
     dirt = (d * rng.uniform(0.5, 1.5, d.shape))[grid.free]
     regions = paper_regions(grid, nbr, np.arange(grid.n_free), dirt, 3)
     lam = dirt.sum() / 3
-    # Folding at the paper's own cut gave [83, 93, 10] cells, 1.4 / 1.5 / 0.19 x lambda_s.
+    # Folding at the paper's own cut gave [83, 93, 10] cells, 1.35 / 1.47 / 0.18 x lambda_s.
     for reg in regions:
         assert len(reg) > 0
         assert 0.75 * lam <= float(dirt[reg].sum()) <= 1.25 * lam
