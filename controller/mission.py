@@ -552,8 +552,8 @@ class Mission:
             by_name = {r.name: r for r in current.robots}
             units = [u for u in f.active_units() if u.name in by_name]
             self._round_base = {u.name: len(u.agent.cells_done) for u in units}
-            skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
-            self._skip_base = skip_base
+            # Also read by home_early: skips this round keep an idle robot out for the sweep.
+            self._skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
 
             async def one(unit: RobotUnit, r: RobotPlan) -> str:
                 outcome = await self.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
@@ -576,8 +576,8 @@ class Mission:
             new_skips = {
                 u.name: list(
                     zip(
-                        u.agent.cells_skipped[skip_base[u.name] :],
-                        u.agent.skip_reasons[skip_base[u.name] :],
+                        u.agent.cells_skipped[self._skip_base[u.name] :],
+                        u.agent.skip_reasons[self._skip_base[u.name] :],
                         strict=True,
                     )
                 )

@@ -573,7 +573,7 @@ class CellPathFollower:
         spot, the first and three retries none of which got there.  With one retry the two
         runs bumped 58 times instead of 78, with the same dirt left (26.1 / 25.0 %) and
         +4 / -5 s."""
-        return min(1, self.max_recoveries) if self._moved(i) else self.max_recoveries
+        return 1 if self._moved(i) else self.max_recoveries
 
     def _retry_at_centre(self, i: int) -> bool:
         """The bounded retries ran out on the way to step ``i``'s moved (wall-hugging) point:

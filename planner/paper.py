@@ -148,9 +148,10 @@ def _folded_dirt(nbr: IntArray, order: list[int], dirt: FloatArray) -> FloatArra
 def _balanced_cut(
     nbr: IntArray, order: list[int], region: list[int], dirt: FloatArray, lam_s: float
 ) -> list[int]:
-    """``region`` (a prefix of ``order``, the walk over every cell still alive) when the rest
-    of the walk is one piece; else the prefix whose dirt, with the pockets its removal cuts
-    off folded in, is nearest λ_s (ties to the one nearest the paper's own cut)."""
+    """``region`` (a prefix of ``order``, the walk over every cell still alive) when cutting
+    it folds no dirt (the rest is one piece, or its pockets are clean); else the prefix whose
+    dirt, with the pockets its removal cuts off folded in, is nearest λ_s (ties to the one
+    nearest the paper's own cut)."""
     if len(region) >= len(order):
         return region
     folded = _folded_dirt(nbr, order, dirt)
