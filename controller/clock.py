@@ -127,12 +127,18 @@ class ScaledClock:
         return seconds / self.speed
 
 
+# With nothing but the self-pipe to watch, the real selector is polled on every this many
+# turns of the loop (it still drains the pipe).
+_SELF_PIPE_POLL_EVERY = 64
+
+
 class _VirtualSelector(selectors.BaseSelector):
     """Wraps the real selector: a wait that would block advances virtual time instead."""
 
     def __init__(self, loop: VirtualTimeLoop, real: selectors.BaseSelector) -> None:
         self._loop = loop
         self._real = real
+        self._polls = 0
 
     def register(self, fileobj: Any, events: int, data: Any = None) -> selectors.SelectorKey:
         return self._real.register(fileobj, events, data)
@@ -148,7 +154,14 @@ class _VirtualSelector(selectors.BaseSelector):
             # Work is running in a thread (a plan, a scan match): time stands still until
             # it reports back, so results never depend on how fast this machine is.
             return self._real.select(timeout)
-        ready = self._real.select(0)
+        self._polls += 1
+        if len(self._real.get_map()) <= 1 and self._polls % _SELF_PIPE_POLL_EVERY:
+            # Only the loop's self-pipe is registered (in-memory links): a thread's
+            # call_soon_threadsafe queues its callback whether or not the pipe is read, so
+            # the poll -- a system call on every turn of the loop -- can wait a few turns.
+            ready = []
+        else:
+            ready = self._real.select(0)
         if ready or timeout is None:
             return ready if ready or timeout is not None else self._real.select(None)
         now = self._loop._virtual_now

@@ -520,8 +520,6 @@ SURVEY_PHASES = ("survey", "dock")
 CLEAN_PHASES = ("plan", "clean", "dock")
 METHODS = {"b": "paper", "c": "default"}
 SURVEY_FILE = "survey.json"
-# Mission bookkeeping polls at 0.2 s; the battery watch looks at every stream frame period.
-WATCH_S = 0.015
 # Bounds on a fleet that gets stuck (a tour that never ends, a dock never found), so that an
 # experiment always finishes and says so instead of hanging.
 TASK_TIMEOUT_S = 1200.0
@@ -607,11 +605,6 @@ class _DockWatch:
                 # The last arrival counts: brushing past a dock mid-clean is not the end.
                 self.arrival[u.name] = (f.t, int(f.values[25]))
             self.home[u.name] = home
-
-    async def run(self, clock: Clock) -> None:
-        while True:
-            self.poll()
-            await clock.sleep(WATCH_S)
 
     def report(self, t0: float) -> tuple[float, list[dict[str, Any]]]:
         robots = []
@@ -827,8 +820,17 @@ def _timed_clean(
     # after its survey, so its dirt model predicts the dirt that is really there.
     start = float(survey["end_wall"]) + settings.initial_cycles * settings.cycle_s
 
+    # The battery watch looks at the fleet's latest frames once per world tick (one stream
+    # period), from the world's own tick hook rather than from a timer task of its own.
+    watches: list[_DockWatch] = []
+
+    def on_tick(s: SimWorld) -> None:
+        tracker.on_tick(s)
+        for w in watches:
+            w.poll()
+
     async def main() -> dict[str, Any]:
-        async with _fleet_on_sim(sim, state, options, tracker.on_tick) as fleet:
+        async with _fleet_on_sim(sim, state, options, on_tick) as fleet:
             missing = await fleet.wait_connected()
             if missing:
                 raise RuntimeError(f"robots never connected: {missing}")
@@ -837,13 +839,13 @@ def _timed_clean(
             fleet.set_localizers(fleet.active_units())
             watch = _DockWatch(list(fleet.units.values()))
             watch.mark_start()
-            watcher = asyncio.create_task(watch.run(fleet.clock))
+            watches.append(watch)
             audit = _PoseAudit(list(fleet.units.values()), sim)
             auditor = asyncio.create_task(audit.run(fleet.clock))
             try:
                 mission, summary = await _mission(fleet, CLEAN_PHASES, MISSION_MAX_S)
             finally:
-                watcher.cancel()
+                watches.clear()
                 auditor.cancel()
             watch.poll()
             t0 = float(summary["phases"]["plan"]["start"])

@@ -362,11 +362,11 @@ class PoseTracker:
 
     def pose(self, odom: Pose2D) -> Pose2D:
         # Scalar math: this runs on every frame and motion step, numpy would cost 10x.
-        ax, ay, ath = (float(v) for v in self.anchor_odom)
+        ax, ay, ath = self.anchor_odom.tolist()
         dx, dy = odom.x - ax, odom.y - ay
         c, s = math.cos(ath), math.sin(ath)
         ix, iy = c * dx + s * dy, -s * dx + c * dy
-        mx, my, mth = (float(v) for v in self.anchor_map)
+        mx, my, mth = self.anchor_map.tolist()
         c, s = math.cos(mth), math.sin(mth)
         th = (mth + odom.theta - ath + math.pi) % (2.0 * math.pi) - math.pi
         return Pose2D(mx + c * ix - s * iy, my + s * ix + c * iy, th)

@@ -163,6 +163,11 @@ class Twist:
         self.v = self.omega = 0.0
 
 
+def arc_lengths(points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Arc length from the first point to every point of a polyline (n x 2)."""
+    return np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))))
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -182,41 +187,63 @@ class PurePursuit:
 
     @staticmethod
     def progress(
-        points: npt.NDArray[np.float64], x: float, y: float, start_seg: int, window: int = 12
+        points: npt.NDArray[np.float64],
+        x: float,
+        y: float,
+        start_seg: int,
+        window: int = 12,
+        cum: npt.NDArray[np.float64] | None = None,
     ) -> tuple[int, float]:
         """Closest segment and arc length of the closest point, searching forward only.
 
         Progress is monotonic (from ``start_seg``, at most ``window`` segments on) so that a
-        path that doubles back past itself is never short-cut.
+        path that doubles back past itself is never short-cut.  ``cum`` (the arc length at
+        every point, as :func:`arc_lengths` gives) spares measuring the path on every call.
         """
         n = len(points) - 1
         if n <= 0:
             return 0, 0.0
         lo, hi = min(start_seg, n - 1), min(start_seg + window, n)
-        a, b = points[lo:hi], points[lo + 1 : hi + 1]
-        ab = b - a
-        l2 = np.einsum("ij,ij->i", ab, ab)
-        ap = np.array([x, y]) - a
-        t = np.clip(np.einsum("ij,ij->i", ap, ab) / np.where(l2 > 0, l2, 1.0), 0.0, 1.0)
-        foot = a + t[:, None] * ab
-        d = np.hypot(foot[:, 0] - x, foot[:, 1] - y)
-        k = int(np.argmin(d))
-        seglen = np.sqrt(l2)
-        before = float(np.sum(np.hypot(*np.diff(points[: lo + 1], axis=0).T))) if lo else 0.0
-        return lo + k, before + float(np.sum(seglen[:k])) + float(t[k] * seglen[k])
+        if cum is not None:
+            along = float(cum[lo])
+        else:
+            along = float(arc_lengths(points[: lo + 1])[-1]) if lo else 0.0
+        # Plain floats over the few segments of the window: this runs on every motion step,
+        # and a dozen numpy calls on a dozen segments cost more than the loop.
+        pts = points[lo : hi + 1].tolist()
+        ax, ay = pts[0]
+        best_d, best_k, best_s = math.inf, 0, along
+        for k in range(hi - lo):
+            bx, by = pts[k + 1]
+            abx, aby = bx - ax, by - ay
+            l2 = abx * abx + aby * aby
+            t = ((x - ax) * abx + (y - ay) * aby) / l2 if l2 > 0 else 0.0
+            t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+            seg = math.sqrt(l2)
+            d = math.hypot(ax + t * abx - x, ay + t * aby - y)
+            if d < best_d:  # the first of equals, as argmin
+                best_d, best_k, best_s = d, k, along + t * seg
+            along += seg
+            ax, ay = bx, by
+        return lo + best_k, best_s
 
     @staticmethod
-    def point_at(points: npt.NDArray[np.float64], s: float) -> tuple[float, float]:
+    def point_at(
+        points: npt.NDArray[np.float64], s: float, cum: npt.NDArray[np.float64] | None = None
+    ) -> tuple[float, float]:
+        """The point ``s`` metres along the path (its end beyond it); ``cum`` as for
+        :meth:`progress`."""
         if len(points) == 1:
             return float(points[0, 0]), float(points[0, 1])
-        seglen = np.hypot(*np.diff(points, axis=0).T)
-        cum = np.concatenate(([0.0], np.cumsum(seglen)))
+        if cum is None:
+            cum = arc_lengths(points)
         if s >= cum[-1]:
             return float(points[-1, 0]), float(points[-1, 1])
         i = int(np.searchsorted(cum, s, side="right") - 1)
-        t = 0.0 if seglen[i] == 0 else (s - cum[i]) / seglen[i]
-        p = points[i] + t * (points[i + 1] - points[i])
-        return float(p[0]), float(p[1])
+        seg = float(cum[i + 1] - cum[i])
+        t = 0.0 if seg == 0 else (s - float(cum[i])) / seg
+        (x0, y0), (x1, y1) = points[i], points[i + 1]
+        return float(x0 + t * (x1 - x0)), float(y0 + t * (y1 - y0))
 
     @staticmethod
     def heading_error(pose: Pose2D, target: tuple[float, float]) -> float:
@@ -637,7 +664,7 @@ class CellPathFollower:
                 end += 1
         pts = [(pose.x, pose.y)] + [self._centre(k) for k in range(self._next, end + 1)]
         self._leg = np.array(pts, dtype=np.float64)
-        self._leg_cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(self._leg, axis=0).T))))
+        self._leg_cum = arc_lengths(self._leg)
         self._leg_first = self._next
         self._leg_end = end
         self._seg = 0
@@ -834,7 +861,7 @@ class CellPathFollower:
                 return self._coast(dt, Phase.DRIVE)
             self._make_leg(pose, now)
         assert self._leg is not None
-        self._seg, s = PurePursuit.progress(self._leg, pose.x, pose.y, self._seg)
+        self._seg, s = PurePursuit.progress(self._leg, pose.x, pose.y, self._seg, cum=self._leg_cum)
         # Transit cells whose centre is behind the robot along the leg are done.
         while self._next < self._leg_end and self._leg_cum[self._next - self._leg_first + 1] <= s:
             self._cell_finished()
@@ -855,7 +882,7 @@ class CellPathFollower:
             dt, 1e-3
         ):
             return self._arrive(now)
-        target = PurePursuit.point_at(self._leg, s + self.pursuit.lookahead)
+        target = PurePursuit.point_at(self._leg, s + self.pursuit.lookahead, self._leg_cum)
         self._phase = Phase.DRIVE
         if self._align:
             err = PurePursuit.heading_error(pose, target)

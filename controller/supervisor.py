@@ -155,6 +155,10 @@ class SupervisorConfig:
         return self.stale_periods * STREAM_PERIOD_S
 
 
+#: The longest the watchdog sleeps between looks at a healthy link.
+WATCH_MAX_WAIT_S = 4 * STREAM_PERIOD_S
+
+
 def _flat(ids: Sequence[int]) -> set[int]:
     out: set[int] = set()
     for pid in ids:
@@ -411,8 +415,10 @@ class LinkSupervisor:
         period = STREAM_PERIOD_S
         await self._handshake(link)
         quiet_restarts = 0
+        wait = period
         while not self._closing:
-            await self.clock.sleep(period)
+            await self.clock.sleep(wait)
+            wait = period
             if reader.done() or writer.done():
                 self.log.warning("link_lost", state=self.state.value)
                 raise _Reopen
@@ -420,6 +426,10 @@ class LinkSupervisor:
             if silent <= self.config.stale_after_s:
                 if self.state is LinkState.STREAMING:
                     quiet_restarts = 0
+                # Next look when the stream would go stale (a period after it at worst, as
+                # before), not every period: on a healthy link that is a third of the
+                # wake-ups.  Capped, so that a closed reader is still noticed quickly.
+                wait = min(max(period, self.config.stale_after_s - silent), WATCH_MAX_WAIT_S)
                 continue
             if self.state is not LinkState.STALE:
                 self.stats.stale_episodes += 1

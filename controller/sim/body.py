@@ -54,7 +54,8 @@ FOOTPRINT = tuple(
 _POS_BINS = 8
 _HEADING_BINS = 128
 _Offsets = npt.NDArray[np.intp]
-_FOOTPRINT_CACHE: dict[tuple[float, int, int, int, int], tuple[_Offsets, _Offsets]] = {}
+# (head, side, both): both is head then side, for one pick when the side brush runs at full.
+_FOOTPRINT_CACHE: dict[tuple[float, int, int, int, int], tuple[_Offsets, _Offsets, _Offsets]] = {}
 IR_PERIOD_S = 0.06
 PROXIMITY_EVERY = 2
 WHEEL_DROP_DEPTH_M = 0.06  # a wheel this far over an edge falls in
@@ -76,9 +77,11 @@ def _cache_heading(res: float, ncols: int, qh: int) -> None:
     heads, sides = head.reshape(len(qx), -1), side.reshape(len(qx), -1)
     for i in range(len(qx)):
         # Row-major order, as footprint_cells lists them.
+        head, side = flat[heads[i]], flat[sides[i]]
         _FOOTPRINT_CACHE[(res, ncols, int(qx[i]), int(qy[i]), qh)] = (
-            flat[heads[i]],
-            flat[sides[i]],
+            head,
+            side,
+            np.concatenate((head, side)),
         )
 
 
@@ -439,9 +442,13 @@ class SimBody:
         # The footprint is inside the padded grid, so no bounds checks.
         base = row * ncols + col
         frac = pickup_fraction(dt, self.pickup_tau_s, eff)
-        got = w.dirt.pick_at(offsets[0] + base, frac)
-        if side:
-            got += w.dirt.pick_at(offsets[1] + base, frac * abs(side) / 127.0)
+        if abs(side) == 127:
+            # Head and side brush take the same fraction: their (distinct) cells in one pick.
+            got = w.dirt.pick_at(offsets[2] + base, frac)
+        else:
+            got = w.dirt.pick_at(offsets[0] + base, frac)
+            if side:
+                got += w.dirt.pick_at(offsets[1] + base, frac * abs(side) / 127.0)
         self.dirt_picked += got
         # One dirt unit is one expected count; the piezo saturates at 255.
         return int(min(255, self.np_rng.poisson(got))) if got > 0 else 0
