@@ -56,6 +56,7 @@ from oi.odometry import Pose2D, wrap_angle
 from oi.packets import ChargingSources, ChargingState, OIMode, PacketId
 
 _HALTING = Hazard.ESTOP | Hazard.CLIFF | Hazard.WHEEL_DROP
+_HOME_BASE = int(ChargingSources.HOME_BASE)
 
 
 @dataclass(frozen=True)
@@ -223,16 +224,18 @@ class RobotAgent:
     def _on_frame(self, f: SensorFrame) -> None:
         verdict = assess(f.values, self._hazards, self.config.safety, estop=self._estop)
         self._hazards = verdict.hazards
-        if verdict.rising & Hazard.BUMP:
-            self.bump_count += 1
-        if verdict.rising & _HALTING or (verdict.rising and verdict.stop):
-            # Before anything else looks at the frame: this is the within-one-period stop.
-            self.supervisor.stop_motors(brushes_too=verdict.brushes_off)
-        elif verdict.rising & (Hazard.BRUSH_OVERCURRENT | Hazard.WHEEL_OVERCURRENT):
-            self.supervisor.send_priority(commands.pwm_motors(0, 0, 0))
-        for event in verdict.events:
-            self._handle(event)
-        on_dock = bool(f.get(PacketId.CHARGING_SOURCES) & ChargingSources.HOME_BASE)
+        rising = verdict.rising
+        if rising:  # Flag arithmetic is slow, and nearly every frame raises nothing
+            if rising & Hazard.BUMP:
+                self.bump_count += 1
+            if rising & _HALTING or verdict.stop:
+                # Before anything else looks at the frame: this is the within-one-period stop.
+                self.supervisor.stop_motors(brushes_too=verdict.brushes_off)
+            elif rising & (Hazard.BRUSH_OVERCURRENT | Hazard.WHEEL_OVERCURRENT):
+                self.supervisor.send_priority(commands.pwm_motors(0, 0, 0))
+            for event in verdict.events:
+                self._handle(event)
+        on_dock = bool(f.get(PacketId.CHARGING_SOURCES) & _HOME_BASE)
         if on_dock and not self._on_dock:
             self._handle(Event.DOCKED)
             if self.state is State.CHARGING and self.reservations is not None:
@@ -427,7 +430,7 @@ class RobotAgent:
         sup = self.supervisor
         if not sup.connected or self.state not in DRIVING_STATES:
             return
-        if self._hazards & _HALTING:
+        if self._hazards and self._hazards & _HALTING:
             return
         now = self.clock.now()
         still_docked = (

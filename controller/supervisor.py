@@ -115,7 +115,10 @@ def _mode(raw: int | None, offset: int = 0) -> OIMode | None:
     if raw is None:
         return None
     v = int(raw) - offset
-    return OIMode(v) if 0 <= v <= 3 else None
+    return _MODES[v] if 0 <= v <= 3 else None
+
+
+_MODES = tuple(OIMode(v) for v in range(4))  # by value: an enum lookup per frame is slow
 
 
 @dataclass(frozen=True)

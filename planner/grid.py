@@ -211,16 +211,18 @@ class Grid:
     # -- world coordinates ----------------------------------------------------------------
     def cell_of(self, x: float, y: float) -> tuple[int, int]:
         """The cell containing world point (x, y) metres; ValueError outside the map."""
-        width = self.cols * self.cell_size
-        height = self.rows * self.cell_size
+        rows, cols = self.free.shape  # once: this runs on every frame of every robot
+        size = self.cell_size
+        width = cols * size
+        height = rows * size
         ox, oy = self.origin
         if not ox <= x < ox + width:
             raise ValueError(f"x must be in [{ox}, {ox + width}) m, got {x}")
         if not oy <= y < oy + height:
             raise ValueError(f"y must be in [{oy}, {oy + height}) m, got {y}")
-        c = min(int((x - ox) // self.cell_size), self.cols - 1)
-        k = min(int((y - oy) // self.cell_size), self.rows - 1)
-        return (self.rows - 1 - k, c)
+        c = min(int((x - ox) // size), cols - 1)
+        k = min(int((y - oy) // size), rows - 1)
+        return (rows - 1 - k, c)
 
     def center_of(self, r: int, c: int) -> tuple[float, float]:
         """World (x, y) metres of the centre of cell (r, c)."""

@@ -141,7 +141,6 @@ class SimBody:
         self._prox_t = 0
         self._round: list[tuple[float, float, float]] = []
         self._prox: tuple[tuple[int, int, int, int, int, int], int] = ((0, 0, 0, 0, 0, 0), 0)
-        self._percept = Percept()
         nan = (math.nan, math.nan, (0.0, math.nan))
         self._clear_memo: list[tuple[float, float, tuple[float, float]]] = [nan, nan]
         self._update_sensors(blocked=False, moved=0.0, dt=0.0, cleaning=(0, 0, 0))
@@ -176,11 +175,11 @@ class SimBody:
     def _wheel_commands(
         self, dt: float, cmd: Actuators
     ) -> tuple[float, float, tuple[int, int, int]]:
-        kind = Behaviour(cmd.behaviour)
-        if kind == Behaviour.NONE:
-            self._behaviour, self._behaviour_kind, self._done = None, kind, False
+        if cmd.behaviour == Behaviour.NONE:  # the host drives: no enum lookup per tick
+            self._behaviour, self._behaviour_kind, self._done = None, Behaviour.NONE, False
             motors = (cmd.main_brush, cmd.side_brush, cmd.vacuum)
             return float(cmd.left_mm_s), float(cmd.right_mm_s), motors
+        kind = Behaviour(cmd.behaviour)
         if kind != self._behaviour_kind or self._behaviour is None:
             self._behaviour_kind, self._done = kind, False
             if kind == Behaviour.SEEK_DOCK:
@@ -192,7 +191,7 @@ class SimBody:
                 self._behaviour = Clean(duration)
         if self._done:
             return 0.0, 0.0, (0, 0, 0)
-        d: Drive = self._behaviour.update(dt, self._percept, self.rng)
+        d: Drive = self._behaviour.update(dt, self._perceive(), self.rng)
         if d.done:
             self._done = True
             return 0.0, 0.0, (0, 0, 0)
@@ -388,7 +387,7 @@ class SimBody:
         s.wall_signal = wall
         s.wall = wall > 200
         self._ir_update(dt)
-        omni, left, right, bearing = self._ir
+        omni, left, right, _ = self._ir
         s.ir_omni, s.ir_left, s.ir_right = omni, left, right
         docked = False
         for d in self.docks:
@@ -407,15 +406,20 @@ class SimBody:
         s.extra_current_ma = 0.0
         s.behaviour_done = self._done
         s.extra["x_m"], s.extra["y_m"], s.extra["theta"] = self.x, self.y, self.theta
-        self._percept = Percept(
+
+    def _perceive(self) -> Percept:
+        """What a built-in behaviour senses: the last tick's sensors (read at the next step,
+        before they change, so only a running behaviour pays for it)."""
+        s = self._sense
+        return Percept(
             bump_left=s.bump_left,
             bump_right=s.bump_right,
             cliff_left=s.cliff_left or s.cliff_front_left,
             cliff_right=s.cliff_right or s.cliff_front_right,
-            light=light,
-            wall_signal=wall,
-            ir_code=omni & 0x0F,
-            dock_bearing=bearing,
+            light=s.light_bumper_signals,
+            wall_signal=s.wall_signal,
+            ir_code=s.ir_omni & 0x0F,
+            dock_bearing=self._ir[3],
             on_home_base=s.on_home_base,
         )
 
