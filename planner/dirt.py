@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -221,7 +221,9 @@ class DirtModel:
         if not 0.0 < q < 1.0:
             raise ValueError(f"q must be in (0, 1), got {q}")
         a, b = self.posterior(prior)
-        bound: FloatArray = stats.gamma.ppf(q, a, scale=1.0 / b)
+        # The gamma quantile (scipy.stats.gamma.ppf is this same function; scipy.stats costs a
+        # third of a second to import in every process that plans).
+        bound: FloatArray = special.gammaincinv(a, q) / b
         return bound
 
     def upper(self, t: float, q: float = 0.9, prior: GammaPrior | None = None) -> FloatArray:
