@@ -356,7 +356,8 @@ class PoseTracker:
         self.matcher: Any = None
         self.confidence = 1.0
         self.stats = TrackerStats()
-        self.trace: list[tuple[float, float, float, float]] = []  # t, x, y, theta (matched)
+        # Matched poses: t, x, y, theta, and the scan's time on the laser's clock (nan if none).
+        self.trace: list[tuple[float, float, float, float, float]] = []
         self._busy = False
         self._last_odom: F64 | None = None
 
@@ -415,7 +416,8 @@ class PoseTracker:
         self.anchor_odom = od
         self._last_odom = od
         self.confidence = conf
-        self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2])))
+        dev = math.nan if scan.device_t is None else float(scan.device_t)
+        self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
         if len(self.trace) > 200_000:
             del self.trace[:100_000]
 

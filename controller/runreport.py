@@ -102,6 +102,42 @@ def align_offset(
     return best
 
 
+def _laser_trace(trace: F64) -> F64:
+    """The matched poses of a trace (t, x, y, theta, laser t) stamped with the laser's own
+    clock instead of the controller's: rows whose scan had no sensor time are dropped."""
+    ok = np.isfinite(trace[:, 4])
+    out: F64 = trace[ok][:, [4, 1, 2, 3]]
+    return out
+
+
+def localization_scores(
+    traces: Mapping[str, F64], tracks: Mapping[str, F64], clock_offset: float | None
+) -> tuple[dict[str, F64], dict[str, F64], float | None]:
+    """Per robot the position error of every matched pose against the truth: on the laser's
+    clock, and on the controller's clock aligned by :func:`align_offset`.
+
+    A simulated laser counts the world's own time, so the first needs no alignment between
+    the two processes: it stays right when the world falls behind its schedule for a while,
+    which shifts the controller's clock against the truth's and makes a well-localized robot
+    that is moving look centimetres off.  Returns (laser errors, host errors, offset used).
+    """
+    laser = {
+        n: localization_errors(_laser_trace(traces[n]), tracks[n], 0.0)
+        for n in traces
+        if n in tracks
+    }
+    host: dict[str, F64] = {}
+    offset = None
+    if clock_offset is not None:
+        offset = align_offset(traces, tracks, clock_offset)
+        host = {n: localization_errors(traces[n], tracks[n], offset) for n in traces if n in tracks}
+    return laser, host, offset
+
+
+def _rmse(err: F64 | None) -> float | None:
+    return float(np.sqrt(np.mean(err**2))) if err is not None and err.size else None
+
+
 def _truth_at(truth: Sequence[Mapping[str, Any]], t: float) -> Mapping[str, Any] | None:
     if not truth:
         return None
@@ -256,21 +292,19 @@ def build_report(
     t_start = mission.started_t
     t_end = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
     tracks = _truth_tracks(truth)
-    traces = {
-        u.name: np.array(u.tracker.trace, dtype=np.float64).reshape(-1, 4)
-        for u in fleet.units.values()
-    }
+    traces = _traces(fleet)
+    laser_err: dict[str, F64] = {}
+    host_err: dict[str, F64] = {}
     offset = None
-    if tracks and clock_offset is not None:
-        offset = align_offset(traces, tracks, clock_offset)
+    if tracks:
+        laser_err, host_err, offset = localization_scores(traces, tracks, clock_offset)
     robots = []
     total_mah = 0.0
     total_pct = 0.0
     for u in fleet.units.values():
-        rmse = None
-        if offset is not None and u.name in tracks:
-            err = localization_errors(traces[u.name], tracks[u.name], offset)
-            rmse = float(np.sqrt(np.mean(err**2))) if err.size else None
+        laser_rmse = _rmse(laser_err.get(u.name))
+        host_rmse = _rmse(host_err.get(u.name))
+        rmse = laser_rmse if laser_rmse is not None else host_rmse
         cap = u.battery_capacity_mah
         used_pct = 100.0 * u.battery_used_mah / cap if cap else None
         total_mah += u.battery_used_mah
@@ -285,7 +319,15 @@ def build_report(
                 "battery_capacity_mah": cap,
                 "cells_done": len(u.agent.cells_done),
                 "cells_skipped": len(u.agent.cells_skipped),
+                # Scored on the laser's clock where its scans carry one (see
+                # localization_scores); the controller's aligned clock as well, for comparison.
                 "localization_rmse_m": rmse,
+                "localization_rmse_host_clock_m": host_rmse,
+                "localization_max_m": (
+                    float(laser_err[u.name].max())
+                    if laser_err.get(u.name) is not None and laser_err[u.name].size
+                    else None
+                ),
                 "scans_matched": u.tracker.stats.matched,
                 "match_ms_mean": (
                     1000.0 * u.tracker.stats.match_seconds / u.tracker.stats.matched
@@ -410,12 +452,58 @@ def write_run_dir(
         files += write_plan_pictures(out, mission.plan, mission.expected)
     t1 = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
     files.append(write_timelines(out, fleet, mission.started_t, t1))
+    files += write_localization(out, fleet, truth)
     report = build_report(fleet, mission, truth=truth, clock_offset=clock_offset, wall_s=wall_s)
     if extra:
         report.update(extra)
     report["files"] = [*files, "report.json"]
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     return report
+
+
+def _traces(fleet: Fleet) -> dict[str, F64]:
+    return {
+        u.name: np.array(u.tracker.trace, dtype=np.float64).reshape(-1, 5)
+        for u in fleet.units.values()
+    }
+
+
+def write_localization(out: Path, fleet: Fleet, truth: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``localization.csv`` (every matched pose, its truth and error on both clocks' terms)
+    and ``localization.png`` (each robot's error over time): what a lost robot, or a
+    scoring artefact, looks like."""
+    tracks = _truth_tracks(truth)
+    traces = _traces(fleet)
+    if not tracks or not any(len(t) for t in traces.values()):
+        return []
+    lines = ["robot,t_controller_s,t_laser_s,x_m,y_m,theta_rad,truth_x_m,truth_y_m,error_m"]
+    fig = Figure(figsize=(10, 3.2), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for i, (name, tr) in enumerate(traces.items()):
+        track = tracks.get(name)
+        if track is None or len(track) < 2 or not len(tr):
+            continue
+        dev = tr[:, 4]
+        ok = np.isfinite(dev) & (dev >= track[0, 0]) & (dev <= track[-1, 0])
+        tx = np.interp(dev[ok], track[:, 0], track[:, 1])
+        ty = np.interp(dev[ok], track[:, 0], track[:, 2])
+        err = np.hypot(tr[ok, 1] - tx, tr[ok, 2] - ty)
+        for row, x, y, e in zip(tr[ok], tx, ty, err, strict=True):
+            lines.append(
+                f"{name},{row[0]:.3f},{row[4]:.3f},{row[1]:.4f},{row[2]:.4f},{row[3]:.4f},"
+                f"{x:.4f},{y:.4f},{e:.4f}"
+            )
+        if err.size:
+            ax.plot(dev[ok] - dev[ok][0], 100.0 * err, color=_COLOURS[i % len(_COLOURS)],
+                    linewidth=0.7, label=name)  # fmt: skip
+    (out / "localization.csv").write_text("\n".join(lines) + "\n")
+    ax.set_xlabel("laser time since the robot's first match (s)")
+    ax.set_ylabel("position error (cm)")
+    ax.set_title("localization error against the world's truth, on the laser's clock")
+    ax.legend(loc="upper right", fontsize=8)
+    _save(fig, out / "localization.png")
+    return ["localization.csv", "localization.png"]
 
 
 def _json_default(v: Any) -> Any:

@@ -259,6 +259,31 @@ def test_device_time_is_unwrapped_across_the_24_bit_wrap() -> None:
     run_virtual(lambda: with_urg(body, urg))
 
 
+def test_scans_carry_the_laser_clock_of_their_front_beam() -> None:
+    urg = VirtualURG04LX(square_room)
+    urg.step(((1 << 24) - 450) / 1000)  # across the 24-bit wrap, too
+
+    async def body(client: LaserClient, _: VirtualURG04LX, __: MemoryLink) -> None:
+        await client.start(reset=False)
+        got: list[tuple[Scan, int]] = []
+        async for scan in client.scans():
+            got.append((scan, client.device_ms))
+            if len(got) == 10:
+                break
+        await client.stop()
+        dev = np.array([s.device_t for s, _ in got], dtype=np.float64)
+        stamps = np.array([ms for _, ms in got], dtype=np.float64)
+        # The front beam (step AFRT) passes AFRT steps of a 100 ms, 1024-step turn after the
+        # step-0 stamp; one scan a turn; no jump at the wrap.
+        assert np.allclose(dev - stamps / 1000.0, AFRT * 0.1 / 1024)
+        assert np.allclose(np.diff(dev), 0.1) and dev[-1] > (1 << 24) / 1000
+        # In virtual time nothing lags: the controller's stamp is the laser's plus one offset.
+        host = np.array([s.t for s, _ in got])
+        assert np.ptp(host - dev) < 1e-6
+
+    run_virtual(lambda: with_urg(body, urg))
+
+
 def test_scaled_clock_runs_the_laser_faster() -> None:
     async def body(client: LaserClient, _: VirtualURG04LX, __: MemoryLink) -> None:
         loop = asyncio.get_running_loop()

@@ -307,6 +307,7 @@ class LaserClient:
             ranges=ranges,
             max_range=params.dmax_mm / 1000.0,
             min_range=params.dmin_mm / 1000.0,
+            device_t=self.device_ms / 1000.0 + params.afrt * step_s,
         )
 
     def _stamp(self, stamp: int) -> None:

@@ -14,7 +14,10 @@ class Scan:
 
     ``angles`` are radians in the robot frame, counter-clockwise, 0 straight ahead;
     ``ranges`` are metres with ``nan`` where the beam had no return (or an error code).
-    ``t`` is the scan's time stamp in the clock's time base (or the log's).
+    ``t`` is the scan's time stamp in the clock's time base (or the log's).  ``device_t`` is
+    the same moment on the sensor's own clock (s, unwrapped), when the sensor has one: for
+    scoring against a simulator, whose lasers count its own time, it needs no clock
+    alignment between processes.
     """
 
     t: float
@@ -22,6 +25,7 @@ class Scan:
     ranges: npt.NDArray[np.float64]
     max_range: float = 5.6
     min_range: float = 0.02
+    device_t: float | None = None
 
     def __post_init__(self) -> None:
         if self.angles.shape != self.ranges.shape or self.angles.ndim != 1:

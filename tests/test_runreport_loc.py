@@ -1,0 +1,107 @@
+"""Scoring localization against the simulator's truth: on the laser's clock, and the files."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.runreport import localization_scores, write_localization
+
+F64 = npt.NDArray[np.float64]
+
+
+def _truth(n: int = 400, dt: float = 0.25) -> list[dict[str, Any]]:
+    """One robot driving a 2 m circle at 0.3 m/s, as truth lines of the world's time."""
+    out = []
+    for k in range(n):
+        t = k * dt
+        a = 0.15 * t
+        out.append(
+            {"t": t, "robots": [{"name": "r1", "pose": [2 * math.cos(a), 2 * math.sin(a), a]}]}
+        )
+    return out
+
+
+def _on_circle(t: F64) -> tuple[F64, F64]:
+    a = 0.15 * t
+    return 2 * np.cos(a), 2 * np.sin(a)
+
+
+def _trace(laser_t: F64, host_t: F64, bias_m: float = 0.0) -> F64:
+    x, y = _on_circle(laser_t)
+    return np.column_stack((host_t, x + bias_m, y, 0.15 * laser_t, laser_t))
+
+
+@given(
+    lag=st.lists(st.floats(0.0, 1.5), min_size=2, max_size=6),
+    offset=st.floats(-5000.0, 5000.0),
+)
+@settings(max_examples=30, deadline=None)
+def test_a_world_falling_behind_does_not_look_like_a_lost_robot(
+    lag: list[float], offset: float
+) -> None:
+    """The controller's clock runs ahead of the world's by a lag that changes during the
+    run (the world caught up, fell behind): perfect estimates score zero on the laser's
+    clock, and are off on the host clock however it is aligned."""
+    from controller.runreport import _truth_tracks
+
+    laser_t = np.arange(1.0, 95.0, 0.2)
+    # Piecewise-constant lag over the run.
+    pieces = np.array_split(np.arange(laser_t.size), len(lag))
+    shift = np.concatenate([np.full(p.size, v) for p, v in zip(pieces, lag, strict=True)])
+    host_t = laser_t - offset + shift
+    tracks = _truth_tracks(_truth())
+    laser, host, used = localization_scores({"r1": _trace(laser_t, host_t)}, tracks, offset)
+    assert laser["r1"].size == laser_t.size
+    assert float(laser["r1"].max()) < 1e-3  # the truth interpolated between 0.25 s lines
+    spread = max(lag) - min(lag)
+    if spread > 0.1:
+        # 0.3 m/s: a constant offset cannot fit lags that differ by more than 0.1 s.
+        assert float(np.sqrt(np.mean(host["r1"] ** 2))) > 0.003
+    assert used is not None
+
+
+def test_a_robot_really_off_is_off_on_both_clocks() -> None:
+    from controller.runreport import _truth_tracks
+
+    laser_t = np.arange(1.0, 95.0, 0.2)
+    tracks = _truth_tracks(_truth())
+    laser, host, _ = localization_scores(
+        {"r1": _trace(laser_t, laser_t + 100.0, bias_m=0.2)}, tracks, -100.0
+    )
+    assert np.allclose(laser["r1"], 0.2, atol=1e-3)
+    assert float(np.sqrt(np.mean(host["r1"] ** 2))) > 0.19
+
+
+def test_scans_without_a_laser_clock_are_scored_on_the_host_clock_only() -> None:
+    from controller.runreport import _truth_tracks
+
+    laser_t = np.arange(1.0, 95.0, 0.2)
+    tr = _trace(laser_t, laser_t)
+    tr[:, 4] = np.nan  # e.g. scans from a log
+    laser, host, _ = localization_scores({"r1": tr}, _truth_tracks(_truth()), 0.0)
+    assert laser["r1"].size == 0 and host["r1"].size == laser_t.size
+
+
+def test_write_localization_writes_the_csv_and_the_picture(tmp_path: Path) -> None:
+    laser_t = np.arange(1.0, 95.0, 0.5)
+    tr = _trace(laser_t, laser_t + 7.0, bias_m=0.05)
+    unit = SimpleNamespace(name="r1", tracker=SimpleNamespace(trace=[tuple(r) for r in tr]))
+    fleet: Any = SimpleNamespace(units={"r1": unit})
+    files = write_localization(tmp_path, fleet, _truth())
+    assert files == ["localization.csv", "localization.png"]
+    assert (tmp_path / "localization.png").stat().st_size > 1000
+    rows = list(csv.DictReader((tmp_path / "localization.csv").open()))
+    assert len(rows) == laser_t.size
+    assert {r["robot"] for r in rows} == {"r1"}
+    assert all(abs(float(r["error_m"]) - 0.05) < 1e-3 for r in rows)
+    # Without truth there is nothing to score and nothing is written.
+    assert write_localization(tmp_path / "none", fleet, []) == []
