@@ -102,29 +102,88 @@ def align_offset(
     return best
 
 
-def _laser_trace(trace: F64) -> F64:
-    """The matched poses of a trace (t, x, y, theta, laser t) stamped with the laser's own
-    clock instead of the controller's: rows whose scan had no sensor time are dropped."""
-    ok = np.isfinite(trace[:, 4])
-    out: F64 = trace[ok][:, [4, 1, 2, 3]]
+def laser_origins(
+    truth: Sequence[Mapping[str, Any]],
+) -> dict[str, list[tuple[float, float, float]]]:
+    """Per robot, each laser time-stamp origin the truth lines report (world s), with the
+    first and last world time it was reported at: ``(origin, t_first, t_last)``."""
+    out: dict[str, list[tuple[float, float, float]]] = {}
+    for line in truth:
+        t = float(line["t"])
+        for r in line.get("robots", []):
+            o = r.get("laser_timer_origin_s")
+            if o is None:
+                continue
+            spans = out.setdefault(r["name"], [])
+            if spans and spans[-1][0] == float(o):
+                spans[-1] = (spans[-1][0], spans[-1][1], t)
+            else:
+                spans.append((float(o), t, t))
     return out
 
 
+def world_times(
+    trace: F64, origins: Sequence[tuple[float, float, float]], clock_offset: float | None = None
+) -> F64:
+    """The world time of each matched pose of a trace (t, x, y, theta, laser t), through
+    its scan's laser stamp: stamp + the origin in force then (a laser counts from its last
+    reset).  NaN where the scan had no stamp, or no origin explains it.
+
+    After a reset the stamps start again from zero, so one stamp may fit two origins; the
+    controller's own clock (``t + clock_offset``, right to within the world's lag) picks the
+    nearer.  Without it the first origin that fits wins."""
+    lt = trace[:, 4]
+    world = np.full(lt.shape, np.nan)
+    best = np.full(lt.shape, np.inf)
+    approx = None if clock_offset is None else trace[:, 0] + clock_offset
+    for k, (o, t0, _) in enumerate(origins):
+        t_next = origins[k + 1][1] if k + 1 < len(origins) else math.inf
+        w = lt + o
+        fits = (w >= t0 - _ORIGIN_SLACK_S) & (w < t_next)
+        if approx is None:
+            take = fits & np.isnan(world)
+        else:
+            miss = np.abs(w - approx)
+            take = fits & (miss < best)
+            best[take] = miss[take]
+        world[take] = w[take]
+    return world
+
+
+def _laser_trace(
+    trace: F64, origins: Sequence[tuple[float, float, float]], clock_offset: float | None
+) -> F64:
+    """The trace's rows on the world's clock (see :func:`world_times`), unexplained dropped."""
+    world = world_times(trace, origins, clock_offset)
+    keep = np.isfinite(world)
+    out: F64 = np.column_stack((world[keep], trace[keep][:, 1:4]))
+    return out
+
+
+# A laser's reset is seen in the next truth line: this much before its first sighting counts.
+_ORIGIN_SLACK_S = 2.0
+
+
 def localization_scores(
-    traces: Mapping[str, F64], tracks: Mapping[str, F64], clock_offset: float | None
+    traces: Mapping[str, F64],
+    tracks: Mapping[str, F64],
+    clock_offset: float | None,
+    origins: Mapping[str, Sequence[tuple[float, float, float]]] | None = None,
 ) -> tuple[dict[str, F64], dict[str, F64], float | None]:
     """Per robot the position error of every matched pose against the truth: on the laser's
-    clock, and on the controller's clock aligned by :func:`align_offset`.
+    clock (when the truth says where its stamps count from), and on the controller's clock
+    aligned by :func:`align_offset`.
 
     A simulated laser counts the world's own time, so the first needs no alignment between
     the two processes: it stays right when the world falls behind its schedule for a while,
     which shifts the controller's clock against the truth's and makes a well-localized robot
     that is moving look centimetres off.  Returns (laser errors, host errors, offset used).
     """
+    origins = origins or {}
     laser = {
-        n: localization_errors(_laser_trace(traces[n]), tracks[n], 0.0)
+        n: localization_errors(_laser_trace(traces[n], origins[n], clock_offset), tracks[n], 0.0)
         for n in traces
-        if n in tracks
+        if n in tracks and origins.get(n)
     }
     host: dict[str, F64] = {}
     offset = None
@@ -297,7 +356,9 @@ def build_report(
     host_err: dict[str, F64] = {}
     offset = None
     if tracks:
-        laser_err, host_err, offset = localization_scores(traces, tracks, clock_offset)
+        laser_err, host_err, offset = localization_scores(
+            traces, tracks, clock_offset, laser_origins(truth)
+        )
     robots = []
     total_mah = 0.0
     total_pct = 0.0
@@ -452,7 +513,7 @@ def write_run_dir(
         files += write_plan_pictures(out, mission.plan, mission.expected)
     t1 = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
     files.append(write_timelines(out, fleet, mission.started_t, t1))
-    files += write_localization(out, fleet, truth)
+    files += write_localization(out, fleet, truth, clock_offset)
     report = build_report(fleet, mission, truth=truth, clock_offset=clock_offset, wall_s=wall_s)
     if extra:
         report.update(extra)
@@ -468,37 +529,43 @@ def _traces(fleet: Fleet) -> dict[str, F64]:
     }
 
 
-def write_localization(out: Path, fleet: Fleet, truth: Sequence[Mapping[str, Any]]) -> list[str]:
-    """``localization.csv`` (every matched pose, its truth and error on both clocks' terms)
-    and ``localization.png`` (each robot's error over time): what a lost robot, or a
-    scoring artefact, looks like."""
+def write_localization(
+    out: Path,
+    fleet: Fleet,
+    truth: Sequence[Mapping[str, Any]],
+    clock_offset: float | None = None,
+) -> list[str]:
+    """``localization.csv`` (every matched pose on both clocks, its truth and its error by
+    the laser's stamps) and ``localization.png`` (each robot's error over world time): what
+    a lost robot looks like, told apart from a clock that slipped."""
     tracks = _truth_tracks(truth)
+    origins = laser_origins(truth)
     traces = _traces(fleet)
-    if not tracks or not any(len(t) for t in traces.values()):
+    if not tracks or not origins or not any(len(t) for t in traces.values()):
         return []
-    lines = ["robot,t_controller_s,t_laser_s,x_m,y_m,theta_rad,truth_x_m,truth_y_m,error_m"]
+    lines = ["robot,t_controller_s,t_world_s,x_m,y_m,theta_rad,truth_x_m,truth_y_m,error_m"]
     fig = Figure(figsize=(10, 3.2), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     for i, (name, tr) in enumerate(traces.items()):
         track = tracks.get(name)
-        if track is None or len(track) < 2 or not len(tr):
+        if track is None or len(track) < 2 or not len(tr) or not origins.get(name):
             continue
-        dev = tr[:, 4]
-        ok = np.isfinite(dev) & (dev >= track[0, 0]) & (dev <= track[-1, 0])
-        tx = np.interp(dev[ok], track[:, 0], track[:, 1])
-        ty = np.interp(dev[ok], track[:, 0], track[:, 2])
+        wt = world_times(tr, origins[name], clock_offset)
+        ok = np.isfinite(wt) & (wt >= track[0, 0]) & (wt <= track[-1, 0])
+        tx = np.interp(wt[ok], track[:, 0], track[:, 1])
+        ty = np.interp(wt[ok], track[:, 0], track[:, 2])
         err = np.hypot(tr[ok, 1] - tx, tr[ok, 2] - ty)
-        for row, x, y, e in zip(tr[ok], tx, ty, err, strict=True):
+        for row, w, x, y, e in zip(tr[ok], wt[ok], tx, ty, err, strict=True):
             lines.append(
-                f"{name},{row[0]:.3f},{row[4]:.3f},{row[1]:.4f},{row[2]:.4f},{row[3]:.4f},"
+                f"{name},{row[0]:.3f},{w:.3f},{row[1]:.4f},{row[2]:.4f},{row[3]:.4f},"
                 f"{x:.4f},{y:.4f},{e:.4f}"
             )
         if err.size:
-            ax.plot(dev[ok] - dev[ok][0], 100.0 * err, color=_COLOURS[i % len(_COLOURS)],
+            ax.plot(wt[ok], 100.0 * err, color=_COLOURS[i % len(_COLOURS)],
                     linewidth=0.7, label=name)  # fmt: skip
     (out / "localization.csv").write_text("\n".join(lines) + "\n")
-    ax.set_xlabel("laser time since the robot's first match (s)")
+    ax.set_xlabel("world time (s), from the scans' laser stamps")
     ax.set_ylabel("position error (cm)")
     ax.set_title("localization error against the world's truth, on the laser's clock")
     ax.legend(loc="upper right", fontsize=8)

@@ -13,20 +13,24 @@ import numpy.typing as npt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.runreport import localization_scores, write_localization
+from controller.runreport import laser_origins, localization_scores, write_localization
 
 F64 = npt.NDArray[np.float64]
 
 
-def _truth(n: int = 400, dt: float = 0.25) -> list[dict[str, Any]]:
+ORIGIN_S = 3.36  # the laser was reset (its stamps start) this long into the world's time
+
+
+def _truth(n: int = 400, dt: float = 0.25, origin: float | None = ORIGIN_S) -> list[dict[str, Any]]:
     """One robot driving a 2 m circle at 0.3 m/s, as truth lines of the world's time."""
     out = []
     for k in range(n):
         t = k * dt
         a = 0.15 * t
-        out.append(
-            {"t": t, "robots": [{"name": "r1", "pose": [2 * math.cos(a), 2 * math.sin(a), a]}]}
-        )
+        robot: dict[str, Any] = {"name": "r1", "pose": [2 * math.cos(a), 2 * math.sin(a), a]}
+        if origin is not None:
+            robot["laser_timer_origin_s"] = origin
+        out.append({"t": t, "robots": [robot]})
     return out
 
 
@@ -35,9 +39,11 @@ def _on_circle(t: F64) -> tuple[F64, F64]:
     return 2 * np.cos(a), 2 * np.sin(a)
 
 
-def _trace(laser_t: F64, host_t: F64, bias_m: float = 0.0) -> F64:
-    x, y = _on_circle(laser_t)
-    return np.column_stack((host_t, x + bias_m, y, 0.15 * laser_t, laser_t))
+def _trace(world_t: F64, host_t: F64, bias_m: float = 0.0) -> F64:
+    """Matched poses at world times ``world_t``, stamped by the controller at ``host_t`` and
+    by the laser at its own clock (counting from ORIGIN_S)."""
+    x, y = _on_circle(world_t)
+    return np.column_stack((host_t, x + bias_m, y, 0.15 * world_t, world_t - ORIGIN_S))
 
 
 @given(
@@ -58,8 +64,10 @@ def test_a_world_falling_behind_does_not_look_like_a_lost_robot(
     pieces = np.array_split(np.arange(laser_t.size), len(lag))
     shift = np.concatenate([np.full(p.size, v) for p, v in zip(pieces, lag, strict=True)])
     host_t = laser_t - offset + shift
-    tracks = _truth_tracks(_truth())
-    laser, host, used = localization_scores({"r1": _trace(laser_t, host_t)}, tracks, offset)
+    truth = _truth()
+    laser, host, used = localization_scores(
+        {"r1": _trace(laser_t, host_t)}, _truth_tracks(truth), offset, laser_origins(truth)
+    )
     assert laser["r1"].size == laser_t.size
     assert float(laser["r1"].max()) < 1e-3  # the truth interpolated between 0.25 s lines
     spread = max(lag) - min(lag)
@@ -73,9 +81,12 @@ def test_a_robot_really_off_is_off_on_both_clocks() -> None:
     from controller.runreport import _truth_tracks
 
     laser_t = np.arange(1.0, 95.0, 0.2)
-    tracks = _truth_tracks(_truth())
+    truth = _truth()
     laser, host, _ = localization_scores(
-        {"r1": _trace(laser_t, laser_t + 100.0, bias_m=0.2)}, tracks, -100.0
+        {"r1": _trace(laser_t, laser_t + 100.0, bias_m=0.2)},
+        _truth_tracks(truth),
+        -100.0,
+        laser_origins(truth),
     )
     assert np.allclose(laser["r1"], 0.2, atol=1e-3)
     assert float(np.sqrt(np.mean(host["r1"] ** 2))) > 0.19
@@ -87,8 +98,34 @@ def test_scans_without_a_laser_clock_are_scored_on_the_host_clock_only() -> None
     laser_t = np.arange(1.0, 95.0, 0.2)
     tr = _trace(laser_t, laser_t)
     tr[:, 4] = np.nan  # e.g. scans from a log
-    laser, host, _ = localization_scores({"r1": tr}, _truth_tracks(_truth()), 0.0)
+    truth = _truth()
+    laser, host, _ = localization_scores(
+        {"r1": tr}, _truth_tracks(truth), 0.0, laser_origins(truth)
+    )
     assert laser["r1"].size == 0 and host["r1"].size == laser_t.size
+    # A world that does not say where its lasers count from: host clock only.
+    plain = _truth(origin=None)
+    laser, host, _ = localization_scores(
+        {"r1": _trace(laser_t, laser_t)}, _truth_tracks(plain), 0.0, laser_origins(plain)
+    )
+    assert laser == {} and host["r1"].size == laser_t.size
+
+
+def test_a_laser_reset_mid_run_moves_the_origin() -> None:
+    """The laser restarts at world time 50 s and counts from there: both halves of the trace
+    map to the right world times."""
+    from controller.runreport import _truth_tracks
+
+    truth = _truth()
+    for line in truth:
+        if line["t"] >= 50.0:
+            line["robots"][0]["laser_timer_origin_s"] = 50.0
+    world_t = np.arange(1.0, 95.0, 0.2)
+    tr = _trace(world_t, world_t)
+    late = world_t >= 50.0
+    tr[late, 4] = world_t[late] - 50.0
+    laser, _, _ = localization_scores({"r1": tr}, _truth_tracks(truth), 0.0, laser_origins(truth))
+    assert laser["r1"].size == world_t.size and float(laser["r1"].max()) < 1e-3
 
 
 def test_write_localization_writes_the_csv_and_the_picture(tmp_path: Path) -> None:

@@ -706,6 +706,11 @@ class ScipServer:
         return (self.uptime_ms - self._timer_origin_ms) & TIMER_MASK
 
     @property
+    def timer_origin_ms(self) -> int:
+        """The uptime at the last reset (RS): the time stamps count from here."""
+        return self._timer_origin_ms
+
+    @property
     def streaming(self) -> bool:
         return self._stream is not None
 

@@ -263,6 +263,9 @@ class SimWorld:
                     "odometer_m": b.odometer_m,
                     "dirt_picked": b.dirt_picked,
                     "fallen": b.fallen,
+                    # Where the laser's time stamps count from, in world time: scoring the
+                    # controller's matched poses by their scans' stamps needs no clock alignment.
+                    "laser_timer_origin_s": u.laser.server.timer_origin_ms / 1000.0,
                 }
             )
         out: dict[str, Any] = {
