@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import math
 from collections import deque
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ from typing import Any
 import structlog
 
 from controller.clock import Clock, LoopClock
-from controller.timesync import PoseHistory
+from controller.timesync import MinDelaySync, PoseHistory
 from oi import commands
 from oi.commands import Opcode
 from oi.link import Link, LinkError, open_link
@@ -244,6 +245,15 @@ class LinkSupervisor:
         self.latest: SensorFrame | None = None
         # A few seconds of odometry, so that a laser scan pairs with its own moment's pose.
         self.odom_history = PoseHistory(span_s=3.0)
+        # The stream is the robot's clock: frame k of a run of unbroken frames was sent k
+        # periods after the first.  Mapped onto the host clock by the least delay seen, as
+        # the laser's stamps are, the history's times do not take in the read's lag (a busy
+        # host, bytes bunched by a USB latency timer, a simulator catching up), which the
+        # scan's own time does not take in either; stamped on arrival they did, and a scan
+        # paired with odometry that much older.
+        self._frame_sync = MinDelaySync()
+        self._frame_k = 0
+        self._frame_t = -math.inf
         self.odometry = config.odometry()
         #: The mode the robot should be in; Safe while driving, Passive on the dock.
         self.desired_mode: OIMode = OIMode.SAFE
@@ -396,6 +406,7 @@ class LinkSupervisor:
     async def _handshake(self, link: Link) -> None:
         self._set_state(LinkState.STARTING)
         self._parser.reset()
+        self._frame_k = 0  # a new stream: its frames count from here
         # Odometry restarts from the pose it had: counts may have moved while we were away.
         self.odometry.reset(self.odometry.pose)
         self._mode_confirmed = False
@@ -499,8 +510,10 @@ class LinkSupervisor:
         now = self.clock.now()
         self.stats.frames += 1
         skipped = self._parser.stats.skipped_bytes
-        if skipped != self._skipped_at_last_frame and self.stats.frames > 1:
-            self.stats.resyncs += 1
+        if skipped != self._skipped_at_last_frame:
+            if self.stats.frames > 1:
+                self.stats.resyncs += 1
+            self._frame_k = 0  # frames may have been lost: count afresh
         self._skipped_at_last_frame = skipped
         self._last_frame_t = now
         try:
@@ -511,7 +524,11 @@ class LinkSupervisor:
             pose = self.odometry.pose
         sf = SensorFrame(self.stats.frames, now, frame, pose)
         self.latest = sf
-        self.odom_history.add(now, pose)
+        # (A count restarted at 0 makes the sync forget its offset; never back in time.)
+        sent = self._frame_sync.observe(self._frame_k * STREAM_PERIOD_S, now)
+        self._frame_k += 1
+        self._frame_t = max(self._frame_t, sent)
+        self.odom_history.add(self._frame_t, pose)
         if self.state is not LinkState.STREAMING:
             self._backoff.reset()
             self._set_state(LinkState.STREAMING)
