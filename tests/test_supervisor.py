@@ -41,6 +41,9 @@ class DevicePump:
         self.rng = random.Random(seed)
         self.links = 0
         self.link: MemoryLink | None = None
+        self.bunch = 1  # deliver the output of this many ticks at once (a USB latency timer)
+        self._held = b""
+        self._ticks = 0
 
     async def opener(self, url: str, baudrate: int) -> Link:
         host, dev = memory_link_pair(name=url)
@@ -64,6 +67,11 @@ class DevicePump:
                     # Splice the garbage into the middle of the output, as line noise would.
                     k = len(out) // 2
                     out, self.garbage = out[:k] + self.garbage + out[k:], b""
+                self._held += out
+                self._ticks += 1
+                if self._ticks % self.bunch:
+                    continue
+                out, self._held = self._held, b""
                 with contextlib.suppress(Exception):
                     await link.write(out)
         finally:
@@ -305,3 +313,48 @@ def test_open_failures_back_off_and_never_raise() -> None:
     gaps = [b - a for a, b in itertools.pairwise(calls)]
     assert gaps[:5] == pytest.approx([0.05, 0.1, 0.2, 0.4, 0.8])
     assert max(gaps) == pytest.approx(1.0)
+
+
+def test_odometry_history_keeps_the_streams_own_rhythm_when_bytes_arrive_bunched() -> None:
+    """Frames reach the host four at a time (60 ms), as through a USB latency timer or from a
+    simulator catching up: stamped on arrival, four poses would share one time and a scan
+    would pair with odometry up to 45 ms old.  The history keeps them 15 ms apart."""
+    seen: dict[str, list[float]] = {}
+
+    async def scenario(
+        sup: LinkSupervisor, pump: DevicePump, dev: VirtualCreate2, body: OpenFloorBody
+    ) -> None:
+        pump.bunch = 4
+        await until(lambda: sup.connected, sup.clock)
+        sup.drive_direct(200, 200)
+        await sup.clock.sleep(2.0)
+        seen["t"] = list(sup.odom_history._t)
+        seen["now"] = [sup.clock.now()]
+
+    # Frames 60 ms apart would trip the default 45 ms watchdog: a link like this needs a
+    # longer one, as a real adapter with a long latency timer does.
+    run_scenario(scenario, stale_periods=8)
+    t = seen["t"][-100:]
+    gaps = [b - a for a, b in itertools.pairwise(t)]
+    assert min(gaps) == pytest.approx(TICK, abs=1e-6) and max(gaps) == pytest.approx(TICK, abs=1e-6)
+    assert t[-1] <= seen["now"][0]  # never later than the frame arrived
+
+
+def test_a_resync_restarts_the_stream_clock_and_time_never_goes_back() -> None:
+    seen: dict[str, list[float]] = {}
+
+    async def scenario(
+        sup: LinkSupervisor, pump: DevicePump, dev: VirtualCreate2, body: OpenFloorBody
+    ) -> None:
+        pump.bunch = 2
+        await until(lambda: sup.connected, sup.clock)
+        await sup.clock.sleep(0.5)
+        pump.garbage = bytes([19, 7, 1, 2, 3, 250])  # a false header and noise
+        await sup.clock.sleep(0.6)
+        seen["t"] = list(sup.odom_history._t)
+
+    sup, _ = run_scenario(scenario)
+    assert sup.stats.resyncs >= 1
+    t = seen["t"]
+    assert all(b >= a for a, b in itertools.pairwise(t))
+    assert len(t) >= 60  # the history kept filling across the resync
