@@ -20,6 +20,7 @@ import numpy.typing as npt
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
+from scipy import ndimage
 
 from planner.grid import Grid
 from planner.plan import Plan
@@ -27,6 +28,7 @@ from planner.plan import Plan
 if TYPE_CHECKING:
     from controller.fleet import Fleet
     from controller.mission import Mission
+    from controller.sim.world import World
 
 F64 = npt.NDArray[np.float64]
 _WALL = "#3b3b3b"
@@ -196,6 +198,34 @@ def localization_scores(
 
 def _rmse(err: F64 | None) -> float | None:
     return float(np.sqrt(np.mean(err**2))) if err is not None and err.size else None
+
+
+def map_error(
+    occ: npt.NDArray[np.int8], resolution: float, origin: Sequence[float], world: World
+) -> dict[str, float | int]:
+    """How far the fleet's map is from the world: for every occupied map pixel (``occ`` row 0
+    at the bottom, 100 = occupied), the distance from its centre to the nearest solid cell of
+    the world.  A map bent by mapping drift shows here, and every robot localized against it
+    inherits the bend, however well it matches its scans."""
+    truth_free = ~world.occupied
+    dist = ndimage.distance_transform_edt(truth_free) * world.resolution
+    rr, cc = np.nonzero(occ == 100)
+    x = origin[0] + (cc + 0.5) * resolution
+    y = origin[1] + (rr + 0.5) * resolution
+    gx, gy = world.origin
+    ti = np.floor((y - gy) / world.resolution).astype(np.intp)
+    tj = np.floor((x - gx) / world.resolution).astype(np.intp)
+    inside = (ti >= 0) & (ti < dist.shape[0]) & (tj >= 0) & (tj < dist.shape[1])
+    e = dist[ti[inside], tj[inside]]
+    if not e.size:
+        return {"occupied_px": 0}
+    return {
+        "occupied_px": int(e.size),
+        "outside_world_px": int((~inside).sum()),
+        "mean_m": float(e.mean()),
+        "p90_m": float(np.percentile(e, 90)),
+        "over_10cm_frac": float((e > 0.10).mean()),
+    }
 
 
 def _truth_at(truth: Sequence[Mapping[str, Any]], t: float) -> Mapping[str, Any] | None:

@@ -13,7 +13,12 @@ import numpy.typing as npt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.runreport import laser_origins, localization_scores, write_localization
+from controller.runreport import (
+    laser_origins,
+    localization_scores,
+    map_error,
+    write_localization,
+)
 
 F64 = npt.NDArray[np.float64]
 
@@ -142,3 +147,17 @@ def test_write_localization_writes_the_csv_and_the_picture(tmp_path: Path) -> No
     assert all(abs(float(r["error_m"]) - 0.05) < 1e-3 for r in rows)
     # Without truth there is nothing to score and nothing is written.
     assert write_localization(tmp_path / "none", fleet, []) == []
+
+
+def test_map_error_is_zero_for_the_world_itself_and_shows_a_shifted_map() -> None:
+    from controller.sim.worldfile import load_world
+
+    world, _ = load_world()  # the shipped factory floor
+    occ = np.where(world.occupied, 100, 0).astype(np.int8)
+    same = map_error(occ, world.resolution, (*world.origin, 0.0), world)
+    assert same["mean_m"] == 0.0 and same["over_10cm_frac"] == 0.0
+    assert same["occupied_px"] == int(world.occupied.sum())
+    # The same map placed 20 cm east: the faces of walls and machines are 20 cm off (most of
+    # the world's solid is deep inside the padded border and still lands on solid).
+    shifted = map_error(occ, world.resolution, (world.origin[0] + 0.2, world.origin[1], 0.0), world)
+    assert shifted["over_10cm_frac"] > 0.03 and shifted["mean_m"] > 0.005

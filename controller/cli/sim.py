@@ -325,6 +325,13 @@ async def _control(
             "summary": summary,
         },
     )
+    if fleet.occupancy is not None:
+        from controller.runreport import map_error
+        from controller.sim.worldfile import load_world
+
+        # The map against the world it was made of: a bent map is every robot's error.
+        occ, res, origin = fleet.occupancy
+        report["map_error"] = map_error(occ, res, origin, load_world(args.world)[0])
     await store.aclose()
     fleet.executor.shutdown(wait=True)
     return report
@@ -391,5 +398,11 @@ def run(args: argparse.Namespace) -> int:
         f"({(cpu['controller'] + cpu['world']) / max(report['duration_s'], 1e-9):.3f} CPU-s per "
         "simulated s)"
     )
+    me = report.get("map_error") or {}
+    if "mean_m" in me:
+        print(
+            f"map: its walls lie {100 * me['mean_m']:.1f} cm from the world's on average, "
+            f"{100 * me['over_10cm_frac']:.1f} % of them more than 10 cm off"
+        )
     print(f"run directory: {out}")
     return 0 if report["status"] == "done" and report["coverage"] >= 1.0 else 1
