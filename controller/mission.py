@@ -80,6 +80,9 @@ class MissionStats:
     failures: dict[str, str] = field(default_factory=dict)
     sweep_rounds: int = 0
     explore_targets: int = 0
+    # The mapping run: SLAM's counts and the mapping robot's tracker, to tell a bent map's
+    # cause (scans skipped while SLAM was busy, rejected matches, closures) from the report.
+    mapping: dict[str, Any] = field(default_factory=dict)
 
 
 def _mask(grid: Grid, cells: set[Cell]) -> npt.NDArray[np.bool_]:
@@ -227,6 +230,7 @@ class Mission:
             "plans": list(self.stats.plans),
             "replans": self.stats.replans,
             "sweep_rounds": self.stats.sweep_rounds,
+            "mapping": dict(self.stats.mapping),
             "failures": dict(self.stats.failures),
             "blocked_cells": sorted(self.blocked),
             "unreachable_cells": sorted(self.unreachable),
@@ -376,6 +380,13 @@ class Mission:
             # frontier that the last leg already resolved.
             tried.update(fr.path)
         occ_final, res, origin = await asyncio.to_thread(mapper.final_map)
+        self.stats.mapping = {
+            "robot": unit.name,
+            "explore_targets": self.stats.explore_targets,
+            "slam": dict(mapper.slam.stats.__dict__),
+            "tracker": unit.tracker.stats.as_dict(),
+        }
+        log.info("map_built", **self.stats.mapping)
         set_map(f, occ_final, res, origin)
         await save_map(f, None)
         f.publish({"event": "map", "rows": f.grid.require().rows, "cols": f.grid.require().cols})
