@@ -757,9 +757,19 @@ def run_survey(
         out = run_virtual(main)
     finally:
         sim.close()
+    map_err = None
+    if explore:
+        from controller.maps import load_ros_map
+        from controller.runreport import map_error
+
+        # The fleet's own map against the world (see runreport.map_error), turned about the
+        # mapping robot's dock.
+        occ, res, origin = load_ros_map(state / "maps" / "map.yaml")
+        map_err = map_error(occ[::-1], res, origin, sim.world, sim.robots[0].dock_pose or (0, 0))
     info = {
         "seed": seed,
         "survey_seed": survey_seed(seed),
+        "map_error": map_err,
         "world": world,
         "robots": robots,
         "explore": explore,

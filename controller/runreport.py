@@ -201,8 +201,12 @@ def _rmse(err: F64 | None) -> float | None:
 
 
 def map_error(
-    occ: npt.NDArray[np.int8], resolution: float, origin: Sequence[float], world: World
-) -> dict[str, float | int]:
+    occ: npt.NDArray[np.int8],
+    resolution: float,
+    origin: Sequence[float],
+    world: World,
+    pivot: Sequence[float] = (0.0, 0.0),
+) -> dict[str, Any]:
     """How far the fleet's map is from the world: for every occupied map pixel (``occ`` row 0
     at the bottom, 100 = occupied), the distance from its centre to the nearest solid cell of
     the world.  A map bent by mapping drift shows here, and every robot localized against it
@@ -219,13 +223,66 @@ def map_error(
     e = dist[ti[inside], tj[inside]]
     if not e.size:
         return {"occupied_px": 0}
+    rot, shift, residual = _rigid_fit(np.column_stack((x, y)), dist, world, pivot)
     return {
         "occupied_px": int(e.size),
         "outside_world_px": int((~inside).sum()),
         "mean_m": float(e.mean()),
         "p90_m": float(np.percentile(e, 90)),
         "over_10cm_frac": float((e > 0.10).mean()),
+        # The rotation (about ``pivot``) and shift that lay the map best onto the world, and
+        # the mean distance left: a map that is only turned as a whole leaves what a good
+        # one does (~2.3 cm here), a bent one more.
+        "rigid_fit": {
+            "rotation_deg": float(np.degrees(rot)),
+            "shift_m": [float(shift[0]), float(shift[1])],
+            "mean_after_m": residual,
+        },
     }
+
+
+def _rigid_fit(
+    pts: F64, dist: F64, world: World, pivot: Sequence[float]
+) -> tuple[float, F64, float]:
+    """Least mean (capped) distance of ``pts`` to the world's walls over a rotation about
+    ``pivot`` and a shift: Nelder-Mead from a few starting turns."""
+    from scipy import optimize
+
+    gx, gy = world.origin
+    c = np.asarray(pivot[:2], dtype=np.float64)
+
+    def cost(p: F64) -> float:
+        th, tx, ty = (float(v) for v in p)
+        co, si = math.cos(th), math.sin(th)
+        d = pts - c
+        qx = c[0] + co * d[:, 0] - si * d[:, 1] + tx
+        qy = c[1] + si * d[:, 0] + co * d[:, 1] + ty
+        ij = np.vstack(((qy - gy) / world.resolution - 0.5, (qx - gx) / world.resolution - 0.5))
+        near = ndimage.map_coordinates(dist, ij, order=1, mode="nearest")
+        return float(np.mean(np.minimum(near, _FIT_CAP_M)))
+
+    best: Any = None
+    for start in np.radians([-3.0, -1.5, 0.0, 1.5, 3.0]):
+        r = optimize.minimize(
+            cost, np.array([start, 0.0, 0.0]), method="Nelder-Mead",
+            options={"xatol": 1e-4, "fatol": 1e-6},
+        )  # fmt: skip
+        if best is None or r.fun < best.fun:
+            best = r
+    th, tx, ty = (float(v) for v in best.x)
+    # The residual of the fit itself, uncapped, so that it reads like ``mean_m``.
+    co, si = math.cos(th), math.sin(th)
+    d = pts - c
+    qx = c[0] + co * d[:, 0] - si * d[:, 1] + tx
+    qy = c[1] + si * d[:, 0] + co * d[:, 1] + ty
+    ij = np.vstack(((qy - gy) / world.resolution - 0.5, (qx - gx) / world.resolution - 0.5))
+    residual = float(np.mean(ndimage.map_coordinates(dist, ij, order=1, mode="nearest")))
+    return th, np.array([tx, ty]), residual
+
+
+# Walls farther than this from the map's count as this far in the fit (outliers: furniture
+# the world has and the map does not, or the reverse).
+_FIT_CAP_M = 0.3
 
 
 def _truth_at(truth: Sequence[Mapping[str, Any]], t: float) -> Mapping[str, Any] | None:

@@ -161,3 +161,10 @@ def test_map_error_is_zero_for_the_world_itself_and_shows_a_shifted_map() -> Non
     # the world's solid is deep inside the padded border and still lands on solid).
     shifted = map_error(occ, world.resolution, (world.origin[0] + 0.2, world.origin[1], 0.0), world)
     assert shifted["over_10cm_frac"] > 0.03 and shifted["mean_m"] > 0.005
+    # The rigid fit finds the shift back (and no turn), and what is left is what the
+    # unshifted map had.
+    fit = shifted["rigid_fit"]
+    assert abs(fit["rotation_deg"]) < 0.1
+    assert abs(fit["shift_m"][0] + 0.2) < 0.02 and abs(fit["shift_m"][1]) < 0.02
+    assert fit["mean_after_m"] < 0.005
+    assert abs(same["rigid_fit"]["rotation_deg"]) < 0.1

@@ -329,9 +329,12 @@ async def _control(
         from controller.runreport import map_error
         from controller.sim.worldfile import load_world
 
-        # The map against the world it was made of: a bent map is every robot's error.
+        # The map against the world it was made of: a map off the world is every robot's
+        # error.  Turned about the dock of the robot that mapped (where the map starts).
         occ, res, origin = fleet.occupancy
-        report["map_error"] = map_error(occ, res, origin, load_world(args.world)[0])
+        mapper = (mission.stats.mapping or {}).get("robot")
+        pivot = fleet.units[mapper].spec.dock if mapper in fleet.units else specs[0].dock
+        report["map_error"] = map_error(occ, res, origin, load_world(args.world)[0], pivot)
     await store.aclose()
     fleet.executor.shutdown(wait=True)
     return report
@@ -398,11 +401,14 @@ def run(args: argparse.Namespace) -> int:
         f"({(cpu['controller'] + cpu['world']) / max(report['duration_s'], 1e-9):.3f} CPU-s per "
         "simulated s)"
     )
-    me = report.get("map_error") or {}
-    if "mean_m" in me:
+    merr: dict[str, Any] = report.get("map_error") or {}
+    if "mean_m" in merr:
+        fit = merr["rigid_fit"]
         print(
-            f"map: its walls lie {100 * me['mean_m']:.1f} cm from the world's on average, "
-            f"{100 * me['over_10cm_frac']:.1f} % of them more than 10 cm off"
+            f"map: its walls lie {100 * merr['mean_m']:.1f} cm from the world's on average, "
+            f"{100 * merr['over_10cm_frac']:.1f} % of them more than 10 cm off; turned "
+            f"{fit['rotation_deg']:+.2f} deg as a whole, {100 * fit['mean_after_m']:.1f} cm "
+            "once turned back"
         )
     print(f"run directory: {out}")
     return 0 if report["status"] == "done" and report["coverage"] >= 1.0 else 1
