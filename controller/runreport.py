@@ -245,21 +245,25 @@ def _rigid_fit(
     pts: F64, dist: F64, world: World, pivot: Sequence[float]
 ) -> tuple[float, F64, float]:
     """Least mean (capped) distance of ``pts`` to the world's walls over a rotation about
-    ``pivot`` and a shift: Nelder-Mead from a few starting turns."""
+    ``pivot`` and a shift: Nelder-Mead from a few starting turns.  Returns the turn (rad),
+    the shift (m) and the mean distance left (uncapped, to read like ``mean_m``)."""
     from scipy import optimize
 
     gx, gy = world.origin
     c = np.asarray(pivot[:2], dtype=np.float64)
 
-    def cost(p: F64) -> float:
+    def near(p: F64) -> F64:
         th, tx, ty = (float(v) for v in p)
         co, si = math.cos(th), math.sin(th)
         d = pts - c
         qx = c[0] + co * d[:, 0] - si * d[:, 1] + tx
         qy = c[1] + si * d[:, 0] + co * d[:, 1] + ty
         ij = np.vstack(((qy - gy) / world.resolution - 0.5, (qx - gx) / world.resolution - 0.5))
-        near = ndimage.map_coordinates(dist, ij, order=1, mode="nearest")
-        return float(np.mean(np.minimum(near, _FIT_CAP_M)))
+        out: F64 = ndimage.map_coordinates(dist, ij, order=1, mode="nearest")
+        return out
+
+    def cost(p: F64) -> float:
+        return float(np.mean(np.minimum(near(p), _FIT_CAP_M)))
 
     best: Any = None
     for start in np.radians([-3.0, -1.5, 0.0, 1.5, 3.0]):
@@ -270,14 +274,7 @@ def _rigid_fit(
         if best is None or r.fun < best.fun:
             best = r
     th, tx, ty = (float(v) for v in best.x)
-    # The residual of the fit itself, uncapped, so that it reads like ``mean_m``.
-    co, si = math.cos(th), math.sin(th)
-    d = pts - c
-    qx = c[0] + co * d[:, 0] - si * d[:, 1] + tx
-    qy = c[1] + si * d[:, 0] + co * d[:, 1] + ty
-    ij = np.vstack(((qy - gy) / world.resolution - 0.5, (qx - gx) / world.resolution - 0.5))
-    residual = float(np.mean(ndimage.map_coordinates(dist, ij, order=1, mode="nearest")))
-    return th, np.array([tx, ty]), residual
+    return th, np.array([tx, ty]), float(np.mean(near(best.x)))
 
 
 # Walls farther than this from the map's count as this far in the fit (outliers: furniture
