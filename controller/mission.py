@@ -80,8 +80,8 @@ class MissionStats:
     failures: dict[str, str] = field(default_factory=dict)
     sweep_rounds: int = 0
     explore_targets: int = 0
-    # The mapping run: SLAM's counts and the mapping robot's tracker, to tell a bent map's
-    # cause (scans skipped while SLAM was busy, rejected matches, closures) from the report.
+    # The mapping run: SLAM's counts and the mapping robot's tracker, to look in the report
+    # for why a map came out turned (scans skipped while SLAM was busy, closures, rejections).
     mapping: dict[str, Any] = field(default_factory=dict)
 
 

@@ -180,7 +180,7 @@ def localization_scores(
     so the first needs no alignment between the two processes and stays right when the world
     falls behind its schedule for a while; one offset for the whole run cannot follow that,
     and a moving robot could then look off while it is not.  (In this session's runs the two
-    agreed within 0.1 cm, lost robots included.)  Returns (laser errors, host errors, offset).
+    agreed within 0.2 cm, bad runs included.)  Returns (laser errors, host errors, offset).
     """
     origins = origins or {}
     laser = {
@@ -209,8 +209,9 @@ def map_error(
 ) -> dict[str, Any]:
     """How far the fleet's map is from the world: for every occupied map pixel (``occ`` row 0
     at the bottom, 100 = occupied), the distance from its centre to the nearest solid cell of
-    the world.  A map bent by mapping drift shows here, and every robot localized against it
-    inherits the bend, however well it matches its scans."""
+    the world, and the rigid turn and shift that fit it best.  A map off the world shows here
+    (the ones seen so far were turned as a whole by 1-2 degrees), and every robot localized
+    against it inherits the error, however well it matches its scans."""
     truth_free = ~world.occupied
     dist = ndimage.distance_transform_edt(truth_free) * world.resolution
     rr, cc = np.nonzero(occ == 100)

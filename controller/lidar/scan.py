@@ -15,9 +15,9 @@ class Scan:
     ``angles`` are radians in the robot frame, counter-clockwise, 0 straight ahead;
     ``ranges`` are metres with ``nan`` where the beam had no return (or an error code).
     ``t`` is the scan's time stamp in the clock's time base (or the log's).  ``device_t`` is
-    the same moment on the sensor's own clock (s, unwrapped), when the sensor has one: for
-    scoring against a simulator, whose lasers count its own time, it needs no clock
-    alignment between processes.
+    the same moment on the sensor's own clock (s, unwrapped, counted from its last reset),
+    when the sensor has one: a simulator that reports where its lasers' clocks start can
+    score poses against its truth without aligning two processes' clocks.
     """
 
     t: float
