@@ -8,8 +8,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.localization.field import LikelihoodField
-from controller.localization.matcher import SearchWindow, correlative, match
-from controller.localization.se2 import compose
+from controller.localization.matcher import (
+    PRIOR_MIN_RESIDUAL,
+    SearchWindow,
+    correlative,
+    match,
+    prior_information,
+)
+from controller.localization.se2 import compose, transform_points
 from controller.localization.submap import Submap
 from controller.localization.synthetic import cast, office
 
@@ -70,3 +76,40 @@ def test_match_composes_with_frames() -> None:
     m = match(shifted, POINTS, compose([1.0, 0.0, 0.0], TRUE), WINDOW)
     assert m is not None
     assert m.pose[0] == pytest.approx(TRUE[0] + 1.0, abs=0.03)
+
+
+def test_prior_information_is_the_search_penalty_in_refinement_units() -> None:
+    # I = 2 n r̄ diag(w_t, w_t, w_r), r̄ the mean residual at the pose, floored.
+    w = (5.0, 6.5)
+    r_mean = float(np.mean(1.0 - FIELD.bilinear(transform_points(TRUE, POINTS))[0]))
+    info = prior_information(FIELD, POINTS, TRUE, w)
+    n = POINTS.shape[0]
+    assert info == pytest.approx(np.diag([5.0, 5.0, 6.5]) * 2.0 * n * r_mean)
+    # A worse fit leans more on the prior, a perfect one keeps the floor.
+    off = TRUE + np.array([0.04, 0.0, 0.02])
+    assert prior_information(FIELD, POINTS, off, w)[2, 2] > info[2, 2]
+    perfect = LikelihoodField(np.ones_like(FIELD.values), FIELD.origin, FIELD.resolution)
+    floor = prior_information(perfect, POINTS, TRUE, w)
+    assert floor == pytest.approx(np.diag([5.0, 5.0, 6.5]) * 2.0 * n * PRIOR_MIN_RESIDUAL)
+    assert not prior_information(FIELD, POINTS[:0], TRUE, w).any()
+    with pytest.raises(ValueError, match="prior_weight"):
+        prior_information(FIELD, POINTS, TRUE, (-1.0, 6.5))
+
+
+def test_odometry_prior_keeps_little_of_a_heading_error() -> None:
+    # What a match keeps of the prediction's heading error goes, in SLAM, into the map, and
+    # the next scan is matched against that map.  With the prior at n·w the refinement kept
+    # 13 % of it here (median over these offsets; 14 % in the factory survey, whose maps then
+    # came out turned by up to 2°).  With the search's own trade-off it keeps about 7 %.
+    rng = np.random.default_rng(0)
+    kept = []
+    for _ in range(24):
+        off = np.array([*rng.uniform(-0.05, 0.05, 2), np.radians(rng.uniform(-3.0, 3.0))])
+        guess = TRUE + off
+        free = match(FIELD, POINTS, guess, WINDOW)
+        pulled = match(FIELD, POINTS, guess, WINDOW, prior_weight=(5.0, 6.5), refine_prior="search")
+        assert free is not None and pulled is not None
+        kept.append(float(pulled.pose[2] - free.pose[2]) / float(guess[2] - free.pose[2]))
+    assert float(np.median(kept)) < 0.10, kept
+    with pytest.raises(ValueError, match="refine_prior"):
+        match(FIELD, POINTS, TRUE, WINDOW, refine_prior="odometry")  # type: ignore[arg-type]

@@ -10,6 +10,7 @@ on the bilinearly interpolated field, with an optional odometry prior.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -229,6 +230,41 @@ def _children(a: I64, tx: I64, ty: I64, k: int, size: int) -> tuple[I64, I64, I6
     return oa[ok], ox[ok], oy[ok]
 
 
+#: Floor of the mean residual in :func:`prior_information`.
+PRIOR_MIN_RESIDUAL = 0.01
+
+
+def prior_information(
+    field: LikelihoodField, points: F64, pose: F64, prior_weight: tuple[float, float]
+) -> F64:
+    """The refinement's prior information (3×3) that trades fit for distance from the prior
+    as the correlative search's score penalty does (see :func:`correlative_top`).
+
+    The search maximises mean M − w·|Δ|²; at its optimum ∇ mean M = 2w·Δ.  The refinement
+    minimises Σ (1 − M)² + Δᵀ I Δ, whose gradient in the fit is −2 Σ (1 − M) ∇M
+    ≈ −2 n·r̄·∇ mean M, with r̄ = mean (1 − M) at ``pose``.  The two agree for
+    I = 2·n·r̄·diag(w_t, w_t, w_r).
+
+    Measured, why it matters: a plain n·w is 1 / (2 r̄) ≈ 7 times stronger at the scores a
+    mapping robot gets (mean M ≈ 0.93).  With it every local SLAM match kept 14 % of the
+    odometry's heading error and half its translation error, and over a survey those
+    leftovers added up: a factory map built on odometry that drifted 17° came out turned by
+    2° (the bad `cleanfleet sim` runs); with this one a match keeps 3 % and 15-18 %.  ``r̄``
+    is floored at 0.01 so a scan that fits perfectly still has a prior along directions the
+    walls leave open.
+    """
+    wt, wr = (float(v) for v in prior_weight)
+    if not (wt >= 0 and wr >= 0 and np.isfinite(wt) and np.isfinite(wr)):
+        raise ValueError(f"prior_weight must be two finite weights >= 0, got {prior_weight!r}")
+    n = points.shape[0]
+    if n == 0:
+        return np.zeros((3, 3))
+    r_mean = float(np.mean(1.0 - field.bilinear(transform_points(pose, points))[0]))
+    scale = 2.0 * n * max(r_mean, PRIOR_MIN_RESIDUAL)
+    info: F64 = np.diag([wt, wt, wr]) * scale
+    return info
+
+
 def refine(
     field: LikelihoodField,
     points: F64,
@@ -239,7 +275,8 @@ def refine(
 ) -> Match:
     """Gauss–Newton on Σ (1 − M(T·p))² (+ an odometry prior), bilinear M (Hector SLAM).
 
-    ``prior`` is a pose the result is pulled towards with information ``prior_info`` (3×3).
+    ``prior`` is a pose the result is pulled towards with information ``prior_info`` (3×3;
+    :func:`prior_information` gives the one that matches a search's ``prior_weight``).
     The returned covariance is the inverse Gauss–Newton Hessian scaled by the residual variance.
     """
     pose = np.array(guess, dtype=np.float64)
@@ -305,14 +342,21 @@ def match(
     min_score: float = 0.0,
     prior_weight: tuple[float, float] | None = None,
     ang_step: float | None = None,
+    refine_prior: Literal["points", "search"] = "points",
 ) -> Match | None:
     """Correlative search then Gauss–Newton refinement; ``None`` if the search found nothing.
 
     With ``prior_weight`` (see :func:`correlative`) both stages are pulled towards ``guess``
-    (the odometry prediction); the refinement weighs the prior as n·w so that it keeps the
-    same balance against the n squared residuals.  A refinement that wanders off the
-    searched cell keeps the correlative pose.  The score is the unpenalised mean field value.
+    (the odometry prediction).  ``refine_prior`` says how hard the refinement is pulled:
+    ``"points"`` weighs the prior as n·w, a firm hold that suits tracking on a fixed map,
+    where what the prior keeps of odometry's error is gone at the next scan; ``"search"``
+    uses :func:`prior_information`, the search's own balance between fit and prior, which
+    SLAM needs because what a match keeps goes into the map it is matched against next.
+    A refinement that wanders off the searched cell keeps the correlative pose.  The score
+    is the unpenalised mean field value.
     """
+    if refine_prior not in ("points", "search"):
+        raise ValueError(f"refine_prior must be 'points' or 'search', got {refine_prior!r}")
     found = correlative(
         field,
         points,
@@ -327,8 +371,10 @@ def match(
     pose0 = found[0]
     info = None
     if prior_weight is not None:
-        n = points.shape[0]
-        info = np.diag([prior_weight[0], prior_weight[0], prior_weight[1]]) * n
+        if refine_prior == "search":
+            info = prior_information(field, points, pose0, prior_weight)
+        else:
+            info = np.diag([prior_weight[0], prior_weight[0], prior_weight[1]]) * points.shape[0]
     m = refine(field, points, pose0, prior=guess if info is not None else None, prior_info=info)
     moved = np.hypot(*(m.pose[:2] - pose0[:2]))
     if moved > 2.0 * field.resolution:

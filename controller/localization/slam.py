@@ -75,9 +75,16 @@ class SlamConfig:
     )
     closure_every: int = 4  # try loop closure on every n-th node
     closure_radius: float = 5.0  # m between the node and a submap's centre
-    closure_max_candidates: int = 2
+    # The nearest frozen submaps are mostly the robot's own recent past, which carries the
+    # same drift as the node: closing against them confirms the drift instead of removing it.
+    # Four candidates at least four submaps back reach the older, straighter ones.  Measured
+    # on 26 factory surveys (`cleanfleet experiment --survey-only --explore`): with 2 and 2,
+    # 7 maps came out turned by 0.9-2.0°; with 4 and 4, none by more than 0.61°, at the same
+    # CPU (with the refinement prior of :func:`~controller.localization.matcher.prior_information`;
+    # without it one map of 10 still bent, 17 % of its walls > 10 cm off).
+    closure_max_candidates: int = 4
     closure_min_score: float = 0.55
-    closure_min_gap: int = 2  # submaps this close in index are never closure candidates
+    closure_min_gap: int = 4  # submaps this close in index are never closure candidates
     optimize_every: int = 25  # nodes between optimisations (when closures arrived)
     seq_sigma: tuple[float, float] = (0.02, np.radians(0.5))  # m, rad of a matched increment
     closure_sigma: tuple[float, float] = (0.05, np.radians(1.0))
@@ -263,6 +270,7 @@ class Slam:
             cfg.local_window,
             cfg.local_min_score,
             prior_weight=cfg.local_prior,
+            refine_prior="search",
         )
         ok = m is not None
         if m is not None:
