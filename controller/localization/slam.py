@@ -79,9 +79,11 @@ class SlamConfig:
     # same drift as the node: closing against them confirms the drift instead of removing it.
     # Four candidates at least four submaps back reach the older, straighter ones.  Measured
     # on 26 factory surveys (`cleanfleet experiment --survey-only --explore`): with 2 and 2,
-    # 7 maps came out turned by 0.9-2.0°; with 4 and 4, none by more than 0.61°, at the same
-    # CPU (with the refinement prior of :func:`~controller.localization.matcher.prior_information`;
-    # without it one map of 10 still bent, 17 % of its walls > 10 cm off).
+    # 7 maps came out turned by 0.9-2.0°; with 4 and 4, none by more than 0.61° (with the
+    # refinement prior of :func:`~controller.localization.matcher.prior_information`; without
+    # it one map of 10 still bent, 17 % of its walls > 10 cm off).  The price: about twice the
+    # closure searches, so SLAM takes 1.2 x the CPU on the Intel log and the mapping robot of
+    # `bench slam --sim` 1.36 x; a whole survey costs about the same.
     closure_max_candidates: int = 4
     closure_min_score: float = 0.55
     closure_min_gap: int = 4  # submaps this close in index are never closure candidates
