@@ -193,13 +193,21 @@ class PurePursuit:
         start_seg: int,
         window: int = 12,
         cum: npt.NDArray[np.float64] | None = None,
+        horizon: float | None = None,
     ) -> tuple[int, float]:
         """Closest segment and arc length of the closest point, searching forward only.
 
         Progress is monotonic (from ``start_seg``, at most ``window`` segments on) so that a
-        path that doubles back past itself is never short-cut.  ``cum`` (the arc length at
-        every point, as :func:`arc_lengths` gives) spares measuring the path on every call.
+        path that doubles back past itself is never short-cut.  ``horizon`` (m) also stops
+        the search at segments that begin more than that far along the path beyond the
+        closest point on ``start_seg``: a path that comes back to where the robot stands
+        within the window (a tour up one aisle lane and back down the next, 12 cells later)
+        would otherwise jump to the return and count the loop as driven.  ``cum`` (the arc
+        length at every point, as :func:`arc_lengths` gives) spares measuring the path on
+        every call.
         """
+        if horizon is not None and not (horizon >= 0):
+            raise ValueError(f"horizon must be in [0, inf) m, got {horizon!r}")
         n = len(points) - 1
         if n <= 0:
             return 0, 0.0
@@ -213,7 +221,10 @@ class PurePursuit:
         pts = points[lo : hi + 1].tolist()
         ax, ay = pts[0]
         best_d, best_k, best_s = math.inf, 0, along
+        limit = math.inf
         for k in range(hi - lo):
+            if along > limit:
+                break
             bx, by = pts[k + 1]
             abx, aby = bx - ax, by - ay
             l2 = abx * abx + aby * aby
@@ -223,6 +234,8 @@ class PurePursuit:
             d = math.hypot(ax + t * abx - x, ay + t * aby - y)
             if d < best_d:  # the first of equals, as argmin
                 best_d, best_k, best_s = d, k, along + t * seg
+            if k == 0 and horizon is not None:
+                limit = along + t * seg + horizon
             along += seg
             ax, ay = bx, by
         return lo + best_k, best_s
@@ -487,6 +500,10 @@ class CellPathFollower:
         self._given_up: set[Cell] = set()  # cells skipped: never part of a detour again
         self._plain: set[Cell] = set()  # cells driven to their plain centre (``centres``)
         self._cell_len = self._typical_step()
+        # How far along the leg the closest point may move in one update: the lookahead
+        # (pure pursuit cuts corners by up to that) plus a cell.  A loop back to the same
+        # point is at least four cells long, so its return is never taken for progress.
+        self._horizon = self.pursuit.lookahead + self._cell_len
 
     # --- public ---------------------------------------------------------------------------
 
@@ -861,7 +878,9 @@ class CellPathFollower:
                 return self._coast(dt, Phase.DRIVE)
             self._make_leg(pose, now)
         assert self._leg is not None
-        self._seg, s = PurePursuit.progress(self._leg, pose.x, pose.y, self._seg, cum=self._leg_cum)
+        self._seg, s = PurePursuit.progress(
+            self._leg, pose.x, pose.y, self._seg, cum=self._leg_cum, horizon=self._horizon
+        )
         # Transit cells whose centre is behind the robot along the leg are done.
         while self._next < self._leg_end and self._leg_cum[self._next - self._leg_first + 1] <= s:
             self._cell_finished()

@@ -281,3 +281,32 @@ def test_head_on_robots_resolve_the_deadlock() -> None:
     assert fa.phase is Phase.DONE and fb.phase is Phase.DONE
     assert fa.stats.reroutes + fb.stats.reroutes >= 1
     assert _min_separation(log) > 0.2
+
+
+def test_a_loop_back_to_where_the_robot_stands_is_driven_not_skipped() -> None:
+    # Found in experiment run 0, arm (c): a robot stood at (7, 9) after its dwell, and its
+    # next leg went up one aisle lane, across and back down the lane beside it to (7, 9)
+    # again, 12 cells later.  The closest point of the leg was then a tie between the leg's
+    # start and the return's end, and a few millimetres of localization jitter picked the
+    # return: 11 cells reported done that the robot never drove.
+    loop = [(7, 10), (6, 10), (5, 10), (4, 10), (3, 10), (2, 10), (2, 9)]
+    loop += [(3, 9), (4, 9), (5, 9), (6, 9), (7, 9), (8, 9)]
+    f = CellPathFollower("a", steps_from(loop), GEOM)
+    body = Unicycle(Pose2D(*centre(7, 9), theta=-math.pi / 2))  # came down from (6, 9)
+    dt = 1.0 / RATE_HZ
+    nearest = {c: math.inf for c in loop}
+    t = 0.0
+    for k in range(int(60 * RATE_HZ)):
+        jitter = 0.003 if k % 2 == 0 else -0.003  # the estimate wobbles along the lane
+        out = f.update(Pose2D(body.x, body.y + jitter, body.th), t)
+        for c in out.cells_done:
+            # Every cell reported done was reached first (or cut past by pure pursuit).
+            assert nearest[c] <= 0.5 * CELL, (c, nearest[c])
+        body.step(out.wheels, dt)
+        for c in loop:
+            nearest[c] = min(nearest[c], math.dist((body.x, body.y), centre(*c)))
+        t += dt
+        if f.phase is Phase.DONE:
+            break
+    assert f.phase is Phase.DONE
+    assert max(nearest.values()) <= 0.5 * CELL

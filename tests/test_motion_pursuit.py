@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import numpy.typing as npt
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -69,3 +70,42 @@ def test_point_at_walks_the_path(points: npt.NDArray[np.float64], s: float) -> N
     a = points[i]
     assert math.hypot(p[0] - a[0], p[1] - a[1]) <= max(0.0, s - cum[i]) + 1e-9
     assert math.dist(p, points[i + 1]) <= cum[i + 1] - max(s, cum[i]) + 1e-9
+
+
+@given(polyline, coord, coord, st.integers(0, 40), st.floats(0.0, 3.0, allow_nan=False))
+def test_progress_stops_at_the_horizon(
+    points: npt.NDArray[np.float64], x: float, y: float, start: int, horizon: float
+) -> None:
+    # With a horizon, only segments that begin within it of the closest point on the start
+    # segment count: a path that returns to the robot later is not taken for progress.
+    cum = arc_lengths(points)
+    seg, s = PurePursuit.progress(points, x, y, start, window=12, cum=cum, horizon=horizon)
+    n = len(points) - 1
+    if n <= 0:
+        assert (seg, s) == (0, 0.0)
+        return
+    lo = min(start, n - 1)
+    _, s0 = _distance_to_segments(points, x, y, lo, lo + 1)
+
+    def end(slack: float) -> int:  # one past the last segment that begins in the horizon
+        hi = lo + 1
+        while hi < min(start + 12, n) and cum[hi] <= s0 + horizon + slack:
+            hi += 1
+        return hi
+
+    # (Float sums of the lengths may differ in the last bits: a segment that begins just at
+    # the horizon may go either way.)
+    assert lo <= seg < end(1e-9)
+    best, _ = _distance_to_segments(points, x, y, lo, end(-1e-9))
+    px, py = PurePursuit.point_at(points, s)
+    assert math.hypot(px - x, py - y) <= best + 1e-7
+    # No horizon is the same as an endless one.
+    assert PurePursuit.progress(points, x, y, start, cum=cum, horizon=1e9) == (
+        PurePursuit.progress(points, x, y, start, cum=cum)
+    )
+
+
+def test_progress_rejects_a_negative_horizon() -> None:
+    pts = np.array([(0.0, 0.0), (1.0, 0.0)])
+    with pytest.raises(ValueError, match=r"horizon must be in \[0, inf\) m, got -0.1"):
+        PurePursuit.progress(pts, 0.0, 0.0, 0, horizon=-0.1)
