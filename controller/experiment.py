@@ -220,12 +220,16 @@ class DirtLedger:
         d = sim.world.dirt
         return cls(d.remaining, d.deposited, d.picked, float(d.amount[~cleanable].sum()))
 
-    def report(self, sim: SimWorld) -> dict[str, float]:
+    def report(
+        self, sim: SimWorld, unpassed: npt.NDArray[np.bool_] | None = None
+    ) -> dict[str, float]:
+        """The phase's dirt; with ``unpassed`` (the cleanable fine cells no inlet passed
+        over) also how much of what is left lies there, which no dwell could have reached."""
         d = sim.world.dirt
         fell = d.deposited - self.deposited0
         removed = d.picked - self.picked0
         total = self.remaining0 + fell
-        return {
+        out = {
             "initial": self.remaining0,
             "deposited_during": fell,
             "removed": removed,
@@ -234,6 +238,11 @@ class DirtLedger:
             "out_of_reach": self.out_of_reach0,
             "removed_frac": removed / total if total > 0 else 0.0,
         }
+        if unpassed is not None:
+            left = float(d.amount[unpassed].sum())
+            out["remaining_unpassed"] = left
+            out["remaining_unpassed_frac"] = left / total if total > 0 else 0.0
+        return out
 
 
 @dataclass
@@ -501,7 +510,7 @@ def run_builtin(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[An
         "n_robots": 1,
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
-        "dirt": ledger.report(sim),
+        "dirt": ledger.report(sim, tracker.cleanable & ~tracker.covered),
         "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
@@ -883,7 +892,7 @@ def _timed_clean(
         "method": method,
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
-        "dirt": ledger.report(sim),
+        "dirt": ledger.report(sim, tracker.cleanable & ~tracker.covered),
         "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
@@ -1100,6 +1109,12 @@ METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
     "battery_used_mah": ("total battery (mAh)", lambda r: float(r["battery_used_mah"])),
     "dirt_removed": ("dirt removed (units)", lambda r: float(r["dirt"]["removed"])),
     "dirt_remaining_pct": ("dirt remaining (%)", lambda r: 100.0 * r["dirt"]["remaining_frac"]),
+    # Of what is left, the share on floor the inlet never passed over: what coverage, not
+    # dwell, has to answer for.  Results written before this key summarise as NaN.
+    "dirt_unpassed_pct": (
+        "of it on floor never passed (%)",
+        lambda r: 100.0 * float(r["dirt"].get("remaining_unpassed_frac", math.nan)),
+    ),
     "coverage_pct": ("coverage (%)", lambda r: 100.0 * float(r["coverage"])),
 }
 # Reported where an arm has it (controller.dirtbound): not in the table's every row.
@@ -1208,6 +1223,9 @@ def markdown_table(summary: dict[str, Any]) -> str:
                 cells.append("—")
                 continue
             mean, std = s[k]["mean"], s[k]["std"]
+            if math.isnan(mean):
+                cells.append("—")  # results from before the metric existed
+                continue
             digits = 0 if abs(mean) >= 100 else 1
             cells.append(f"{mean:.{digits}f} ± {std:.{digits}f}")
         rows.append(f"| ({arm}) {s['label']} | {s['n']} | " + " | ".join(cells) + " |")

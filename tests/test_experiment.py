@@ -120,6 +120,12 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             assert d["deposited_during"] == 0  # the deposit only, by default
             assert d["initial"] == pytest.approx(d["removed"] + d["remaining"])
             assert 0 < d["remaining_frac"] < 1
+            # Of what is left, the share no inlet passed over: part of it, and more than
+            # none on a floor this size (the bands along the walls, the lanes' strips).
+            assert 0 < d["remaining_unpassed_frac"] < d["remaining_frac"]
+            assert d["remaining_unpassed"] == pytest.approx(
+                d["remaining_unpassed_frac"] * (d["initial"] + d["deposited_during"])
+            )
             assert 0 < res["coverage"] <= 1
             assert "--replay" in run["replay"][arm]
             # The physics' floor for this arm's own cleaning time, and what 2 % would take.
@@ -265,6 +271,8 @@ def test_table_and_targets() -> None:
     ]
     table = markdown_table(summary)
     assert table.count("\n") == 4 and "370 ± 28" in table
+    # No dirt split in these results: the column says so instead of "nan".
+    assert "nan" not in table and "| — |" in table
 
 
 def test_floor_plan_holds_the_dock_towers(tmp_path: Path) -> None:
