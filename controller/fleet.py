@@ -181,6 +181,16 @@ class KeepOpenLink:
 
     def __init__(self, inner: Link) -> None:
         self.inner = inner
+        self.url = inner.url
+
+    @property
+    def dropped_bytes(self) -> int:
+        """The cable's count: detaching and re-attaching does not reset it."""
+        return self.inner.dropped_bytes
+
+    @dropped_bytes.setter
+    def dropped_bytes(self, n: int) -> None:
+        self.inner.dropped_bytes = n
 
     async def read(self, max_bytes: int = 4096) -> bytes:
         return await self.inner.read(max_bytes)

@@ -45,6 +45,7 @@ from planner.grid import Grid
 from planner.plan import Plan, RobotPlan, plan_remaining
 
 if TYPE_CHECKING:
+    from controller.agent import RobotAgent
     from controller.fleet import Fleet, RobotUnit
 
 log = structlog.get_logger("cleanfleet.mission")
@@ -83,6 +84,13 @@ class MissionStats:
     # The mapping run: SLAM's counts and the mapping robot's tracker, to look in the report
     # for why a map came out turned (scans skipped while SLAM was busy, closures, rejections).
     mapping: dict[str, Any] = field(default_factory=dict)
+
+
+def _state_now(agent: RobotAgent) -> State:
+    """The agent's state as it is now.  A call, because the state changes while the mission
+    awaits, and a type checker would otherwise carry a comparison made before the await
+    over it."""
+    return agent.state
 
 
 def _mask(grid: Grid, cells: set[Cell]) -> npt.NDArray[np.bool_]:
@@ -273,7 +281,7 @@ class Mission:
         while True:
             await clock.sleep(_POLL_S)
             now = clock.now()
-            s = a.state
+            s = _state_now(a)
             if len(a.cells_done) != progress_n or s is not event_state:
                 progress_t, progress_n = now, len(a.cells_done)
             elif now - progress_t > self.fleet.options.stuck_after_s:
@@ -807,7 +815,7 @@ class Mission:
                         outcome = await self.drive(unit, steps_from(path), Event.SURVEY)
                         if outcome in ("failed", "unavailable"):
                             return False
-                        if outcome == "docked" and a.state is State.CHARGING:
+                        if outcome == "docked" and _state_now(a) is State.CHARGING:
                             return True
                     staged = self._near_staging(unit, distance)
                     here = self.current_cell(unit)
@@ -831,7 +839,7 @@ class Mission:
                 if staged:
                     limit = min(limit, _SEEK_FROM_STAGING_S)
                 await self._seek(unit, limit)
-                if a.state is State.CHARGING:
+                if _state_now(a) is State.CHARGING:
                     return True
                 log.warning("dock_retry", robot=unit.name, attempt=attempt, state=a.state.value)
                 if a.state is State.DOCKING:

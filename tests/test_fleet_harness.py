@@ -15,11 +15,11 @@ import numpy as np
 
 from controller.clock import LoopClock, run_virtual
 from controller.explore import cleaning_grid, next_frontier
-from controller.fleet import Fleet, FleetOptions, RobotSpec, memory_openers
+from controller.fleet import Fleet, FleetOptions, KeepOpenLink, RobotSpec, memory_openers
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import load_world
 from controller.store import Store
-from oi.link import Link
+from oi.link import Link, memory_link_pair
 
 RES = 0.05
 W_M, H_M = 4.4, 3.2  # a small hall: 11 x 8 cleaning cells inside a 0.1 m wall
@@ -270,3 +270,22 @@ def truth_dirt_on(
     sub = mask[np.clip(gr, 0, grid.rows - 1)][:, np.clip(gx, 0, grid.cols - 1)]
     inside = sub & ok_r[:, None] & ok_c[None, :]
     return float(w.dirt.amount[inside].sum())
+
+
+def test_a_kept_open_link_is_the_cable_it_wraps() -> None:
+    # The in-process simulator's links, as the supervisor sees them: the cable's URL, and its
+    # count of bytes dropped, which a detach and re-open must not reset.
+    host, device = memory_link_pair(64, host_overflow="drop", name="r1")
+    link = KeepOpenLink(host)
+    assert link.url == host.url == "r1://host"
+
+    async def main() -> None:
+        await link.write(b"x" * 80)  # more than the cable holds: dropped and counted
+        assert link.dropped_bytes == host.dropped_bytes == 80
+        link.close()  # detaches only
+        await link.write(b"ok")
+        assert await device.read() == b"ok"
+        link.dropped_bytes = 0
+        assert host.dropped_bytes == 0
+
+    asyncio.run(main())

@@ -178,7 +178,7 @@ class Progress:
     def lines(self) -> list[str]:
         f = self.fleet
         m = f.mission
-        prog = (
+        prog: dict[str, Any] = (
             m.progress()
             if m is not None
             else {"phase": "starting", "fraction": 0.0, "cells_done": 0, "cells_total": 0}
@@ -246,10 +246,7 @@ async def _control(
     from controller.runreport import read_truth, write_run_dir
 
     clock = ScaledClock(args.speed)
-    specs = [
-        RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"]))  # type: ignore[arg-type]
-        for r in world["robots"]
-    ]
+    specs = [RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"])) for r in world["robots"]]
     # The watchdogs count clock (simulated) seconds; at N x real time a few ms of wall-clock
     # jitter would look like a dead link, so they get JITTER_S of wall time at least.
     stale = max(3, math.ceil(JITTER_S * args.speed / STREAM_PERIOD_S))

@@ -68,8 +68,8 @@ def _cache_heading(res: float, ncols: int, qh: int) -> None:
     """Footprint offsets of every sub-cell position at one heading bin, in one numpy pass
     (a position at a time costs a dozen numpy calls each)."""
     q = np.arange(_POS_BINS)
-    qx, qy = np.meshgrid(q, q, indexing="ij")
-    qx, qy = qx.ravel(), qy.ravel()
+    gx, gy = np.meshgrid(q, q, indexing="ij")
+    qx, qy = gx.ravel(), gy.ravel()
     (dr, dc), head, side = footprint_masks(
         (qx + 0.5) / _POS_BINS, (qy + 0.5) / _POS_BINS, qh * math.tau / _HEADING_BINS, res
     )
