@@ -181,12 +181,20 @@ class KeepOpenLink:
 
     def __init__(self, inner: Link) -> None:
         self.inner = inner
-        self.url = inner.url
+
+    # The cable's own URL and count (a detach and re-attach resets neither).  Read through,
+    # not copied: a laser's byte link need not carry them, and then they read as blank.
+    @property
+    def url(self) -> str:
+        return str(getattr(self.inner, "url", ""))
+
+    @url.setter
+    def url(self, value: str) -> None:
+        self.inner.url = value
 
     @property
     def dropped_bytes(self) -> int:
-        """The cable's count: detaching and re-attaching does not reset it."""
-        return self.inner.dropped_bytes
+        return int(getattr(self.inner, "dropped_bytes", 0))
 
     @dropped_bytes.setter
     def dropped_bytes(self, n: int) -> None:

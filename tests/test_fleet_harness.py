@@ -214,6 +214,8 @@ class FaultyLink:
 
     def __init__(self, inner: Link) -> None:
         self.inner = inner
+        self.url = inner.url  # a Link like any other (the supervisor logs and counts by it)
+        self.dropped_bytes = 0
         self.stalled = False
         self.garbage = b""
 
