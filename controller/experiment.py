@@ -189,6 +189,11 @@ class CoverageTracker:
         return self._covered
 
     @property
+    def unpassed(self) -> npt.NDArray[np.bool_]:
+        """Cleanable fine cells the inlet has not passed over."""
+        return self.cleanable & ~self.covered
+
+    @property
     def cleaning_s(self) -> float:
         """Robot-seconds with the vacuum or the main brush running."""
         return self.cleaning_ticks * TICK_S
@@ -510,7 +515,7 @@ def run_builtin(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[An
         "n_robots": 1,
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
-        "dirt": ledger.report(sim, tracker.cleanable & ~tracker.covered),
+        "dirt": ledger.report(sim, tracker.unpassed),
         "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
@@ -892,7 +897,7 @@ def _timed_clean(
         "method": method,
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
-        "dirt": ledger.report(sim, tracker.cleanable & ~tracker.covered),
+        "dirt": ledger.report(sim, tracker.unpassed),
         "dirt_bound": bound.report(tracker.cleaning_s),
         "coverage": tracker.coverage,
         "all_docked": all(r["docked"] for r in out["robots"]),
