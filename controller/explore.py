@@ -26,7 +26,7 @@ from controller.lidar.scan import Scan
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.se2 import compose
 from controller.localization.slam import Slam, SlamConfig
-from planner.grid import Grid, from_occupancy
+from planner.grid import Grid, from_occupancy, from_occupancy_placements
 
 F64 = npt.NDArray[np.float64]
 I8 = npt.NDArray[np.int8]
@@ -129,12 +129,43 @@ def cleaning_grid(
     cell_size: float = 0.4,
     robot_radius: float = 0.17,
     keepout: Iterable[Rect] = (),
+    align: bool = False,
 ) -> Grid:
     """Cleaning cells of a ROS int8 map (row 0 bottom): free where the robot fits, minus the
-    no-go rectangles."""
+    no-go rectangles.
+
+    The cells start at the map's lower-left corner, unless ``align``: then the lattice goes
+    where it holds the most free cells, of every whole-pixel placement (first of equals, in
+    planner.grid's order).  A mapping survey's map starts wherever its scans reached, so its
+    lattice falls at random against the walls and machines; half a cell off, every machine
+    side loses a band of cells.  Measured on a `cleanfleet sim` map: 273 cells at the corner,
+    334 at the best of 64 placements (the floor plan has 344 at its corner).  Exploration
+    keeps the corner (its grid is read block by block against the map's pixels).
+    """
     free_px = (np.asarray(occupancy) == 0)[::-1]  # planner grids count rows from the top
-    g = from_occupancy(free_px, resolution, origin, cell_size=cell_size, robot_radius=robot_radius)
-    rects = list(keepout)
+    rects = [_check_rect(r) for r in keepout]
+    if not align:
+        g = from_occupancy(
+            free_px, resolution, origin, cell_size=cell_size, robot_radius=robot_radius
+        )
+        return _without_keepout(g, rects, robot_radius)
+    placed = from_occupancy_placements(
+        free_px, resolution, origin, cell_size=cell_size, robot_radius=robot_radius
+    )
+    grids = [_without_keepout(g, rects, robot_radius) for _, g in placed]
+    return max(grids, key=lambda g: int(g.free.sum()))  # max keeps the first of equals
+
+
+def _check_rect(rect: Rect) -> Rect:
+    xmin, ymin, xmax, ymax = (float(v) for v in rect)
+    if not (xmin < xmax and ymin < ymax):
+        raise ValueError(
+            f"keepout rectangle must have xmin < xmax and ymin < ymax, got {(xmin, ymin, xmax, ymax)}"
+        )
+    return xmin, ymin, xmax, ymax
+
+
+def _without_keepout(g: Grid, rects: list[Rect], robot_radius: float) -> Grid:
     if not rects:
         return g
     free = g.free.copy()
@@ -144,11 +175,6 @@ def cleaning_grid(
     x0 = ox + np.arange(cols) * cs
     y0 = oy + (rows - 1 - np.arange(rows)) * cs  # bottom edge of each grid row
     for xmin, ymin, xmax, ymax in rects:
-        if not (xmin < xmax and ymin < ymax):
-            raise ValueError(
-                f"keepout rectangle must have xmin < xmax and ymin < ymax, got "
-                f"{(xmin, ymin, xmax, ymax)}"
-            )
         # A robot centred in a cell reaches robot_radius beyond it, and its cliff sensors a
         # little further: keep whole cells that far from the zone.
         m = robot_radius + KEEPOUT_MARGIN_M

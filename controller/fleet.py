@@ -98,6 +98,10 @@ class FleetOptions:
     #: left 24.6 % of the dirt instead of 27.6 % in the same time (402 vs 409 s) and battery
     #: (349 vs 349 mAh); 0.15 m left 22 % but took 29 % longer (run 0).
     hug_reach_m: float = 0.08
+    #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
+    #: at its lower-left corner (controller.explore.cleaning_grid).  The grid is a function of
+    #: the map either way, so a stored map gives the same cells after a restart.
+    align_grid: bool = True
     match_every_m: float = 0.10  # scan-match whenever the robot moved this far ...
     match_every_rad: float = math.radians(5.0)  # ... or turned this much
     fail_after_s: float = 8.0  # a robot silent (stale link) this long mid-task has failed

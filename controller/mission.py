@@ -395,7 +395,8 @@ class Mission:
             "tracker": unit.tracker.stats.as_dict(),
         }
         log.info("map_built", **self.stats.mapping)
-        set_map(f, occ_final, res, origin)
+        cells = await asyncio.to_thread(map_cells, f, occ_final, res, origin)
+        adopt_map(f, occ_final, res, origin, *cells)
         await save_map(f, None)
         f.publish({"event": "map", "rows": f.grid.require().rows, "cols": f.grid.require().cols})
 
@@ -858,8 +859,18 @@ def set_map(
     fleet: Fleet, occupancy: I8, resolution: float, origin: tuple[float, float, float]
 ) -> Grid:
     """Adopt a map (ROS int8, row 0 at the bottom): the localizers' and the cleaning grid."""
+    grid, points = map_cells(fleet, occupancy, resolution, origin)
+    adopt_map(fleet, occupancy, resolution, origin, grid, points)
+    return grid
+
+
+def map_cells(
+    fleet: Fleet, occupancy: I8, resolution: float, origin: tuple[float, float, float]
+) -> tuple[Grid, F64 | None]:
+    """The cleaning grid of a map and where each cell is driven through (None: the centres).
+    Reads the fleet's options and docks only, so a worker thread may run it (the grid's
+    placement search and the sweep points take ~80 ms on a factory map)."""
     opts = fleet.options
-    fleet.occupancy = (np.asarray(occupancy, dtype=np.int8), float(resolution), origin)
     grid = cleaning_grid(
         occupancy,
         resolution,
@@ -867,23 +878,37 @@ def set_map(
         cell_size=opts.cell_size_m,
         robot_radius=opts.robot_radius_m,
         keepout=opts.keepout,
+        align=opts.align_grid,
     )
+    if opts.hug_margin_m <= 0:
+        return grid, None
+    points = sweep_points(
+        grid,
+        occupancy,
+        resolution,
+        origin,
+        robot_radius=opts.robot_radius_m,
+        margin=opts.hug_margin_m,
+        avoid=[u.spec.dock[:2] for u in fleet.units.values()],
+        keepout=opts.keepout,
+        reach=opts.hug_reach_m,
+    )
+    return grid, points
+
+
+def adopt_map(
+    fleet: Fleet,
+    occupancy: I8,
+    resolution: float,
+    origin: tuple[float, float, float],
+    grid: Grid,
+    points: F64 | None,
+) -> None:
+    """Make ``map_cells``' result the fleet's map and cleaning grid (on the event loop)."""
+    fleet.occupancy = (np.asarray(occupancy, dtype=np.int8), float(resolution), origin)
     fleet.grid.grid = grid
-    if opts.hug_margin_m > 0:
-        fleet.grid.set_points(
-            sweep_points(
-                grid,
-                occupancy,
-                resolution,
-                origin,
-                robot_radius=opts.robot_radius_m,
-                margin=opts.hug_margin_m,
-                avoid=[u.spec.dock[:2] for u in fleet.units.values()],
-                keepout=opts.keepout,
-                reach=opts.hug_reach_m,
-            )
-        )
-    return grid
+    if points is not None:
+        fleet.grid.set_points(points)
 
 
 async def save_map(fleet: Fleet, path: str | None) -> dict[str, Any]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.maps import load_grid, load_ros_map, save_ros_map
@@ -16,6 +16,8 @@ from planner.grid import (
     Grid,
     RosMapMeta,
     from_occupancy,
+    from_occupancy_placements,
+    lattice_offsets,
     occupancy_from_pgm,
     parse_movingai,
     parse_pgm,
@@ -254,3 +256,72 @@ def test_real_maps_load(shared_dir: Path) -> None:
     for name in ("lab_ipa.png", "Freiburg79_scan.png", "office_a.png"):
         fp = load_grid(maps / "ipa_png" / name)
         assert fp.n_free > 500, name
+
+
+# -- where the lattice of cells lies -----------------------------------------------------------
+@st.composite
+def rasters(draw: st.DrawFn) -> np.ndarray:
+    h = draw(st.integers(8, 30))
+    w = draw(st.integers(8, 30))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    px = rng.random((h, w)) >= draw(st.sampled_from([0.0, 0.02, 0.1]))
+    # A few solid blocks, like machines, at any pixel position.
+    for _ in range(draw(st.integers(0, 3))):
+        r, c = int(rng.integers(0, h)), int(rng.integers(0, w))
+        px[r : r + int(rng.integers(2, 9)), c : c + int(rng.integers(2, 9))] = False
+    return px
+
+
+@settings(deadline=None)
+@given(rasters(), st.sampled_from([0.0, 0.1, 0.17]))
+def test_every_placement_keeps_the_rule(px: np.ndarray, radius: float) -> None:
+    res, cs, origin = 0.05, 0.4, (1.0, -2.0)
+    h, w = px.shape
+    placed = from_occupancy_placements(px, res, origin, cell_size=cs, robot_radius=radius)
+    assert [o for o, _ in placed] == [
+        (dx, dy) for dy in range(8) for dx in range(8) if h - dy >= 8 and w - dx >= 8
+    ]
+    assert placed[0][0] == (0, 0)
+    assert placed[0][1] == from_occupancy(px, res, origin, cell_size=cs, robot_radius=radius)
+    # Pixel centres in metres (row 0 is the top of the image).
+    xs = origin[0] + (np.arange(w) + 0.5) * res
+    ys = origin[1] + (h - 1 - np.arange(h) + 0.5) * res
+    for (dx, dy), g in placed:
+        assert g == from_occupancy(px, res, origin, cs, radius, offset_px=(dx, dy))
+        assert g.origin == pytest.approx((origin[0] + dx * res, origin[1] + dy * res))
+        assert (g.rows, g.cols) == ((h - dy) // 8, (w - dx) // 8)
+        for r, c in np.argwhere(g.free):
+            # Every pixel whose centre lies in a free cell is free.
+            x0 = g.origin[0] + c * cs
+            y0 = g.origin[1] + (g.rows - 1 - r) * cs
+            inside = ((xs > x0) & (xs < x0 + cs))[None, :] & ((ys > y0) & (ys < y0 + cs))[:, None]
+            assert inside.sum() == 64 and px[inside].all()
+
+
+def test_the_lattice_can_be_placed_against_the_machines() -> None:
+    # A 2.1 x 1.2 m room whose one machine spans 0.5-0.9 m: at the map's corner the lattice
+    # cuts it across two cell columns; placed 2 px (0.1 m) right, it fills exactly one.
+    px = np.ones((24, 42), dtype=bool)
+    px[:, 10:18] = False
+    corner = from_occupancy(px, 0.05, (0.0, 0.0), 0.4, 0.0)
+    moved = from_occupancy(px, 0.05, (0.0, 0.0), 0.4, 0.0, offset_px=(2, 0))
+    assert corner.free.shape == moved.free.shape == (3, 5)
+    assert corner.free[:, [0, 3, 4]].all() and not corner.free[:, [1, 2]].any()
+    assert moved.free[:, [0, 2, 3, 4]].all() and not moved.free[:, 1].any()
+    assert moved.origin == pytest.approx((0.1, 0.0))
+    counts = {o: int(g.free.sum()) for o, g in from_occupancy_placements(px, 0.05, cell_size=0.4)}
+    assert counts[(0, 0)] == 9 and counts[(2, 0)] == 12
+    assert max(counts, key=lambda o: counts[o]) == (2, 0)
+    assert sorted(counts.values())[-2] < 12  # the only placement this good
+
+
+def test_placement_arguments() -> None:
+    px = np.ones((16, 16), dtype=bool)
+    with pytest.raises(ValueError, match=r"offset_px must be two whole pixels in 0\.\.7"):
+        from_occupancy(px, 0.05, offset_px=(8, 0))
+    with pytest.raises(ValueError, match="offset_px"):
+        from_occupancy(px, 0.05, offset_px=(0, -1))
+    with pytest.raises(ValueError, match="less than one whole"):
+        from_occupancy(np.ones((10, 16), dtype=bool), 0.05, offset_px=(0, 3))
+    assert lattice_offsets(0.05, 0.4) == 8 and lattice_offsets(0.03, 0.4) == 14
+    assert lattice_offsets(0.4, 0.4) == 1

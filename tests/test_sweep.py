@@ -29,12 +29,14 @@ def _room(box: tuple[int, int, int, int], shift: tuple[int, int]) -> np.ndarray:
 @given(
     st.tuples(st.integers(15, 45), st.integers(15, 60), st.integers(6, 25), st.integers(6, 25)),
     st.tuples(st.integers(0, 7), st.integers(0, 7)),
+    st.booleans(),
 )
 def test_points_stay_in_their_cell_fit_the_robot_and_come_closer(
-    box: tuple[int, int, int, int], shift: tuple[int, int]
+    box: tuple[int, int, int, int], shift: tuple[int, int], align: bool
 ) -> None:
     occ = _room(box, shift)
-    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    # Aligned, the grid's origin is not the map's: the points must still land in their cells.
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), align=align)
     pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.05)
     clear = ndimage.distance_transform_edt(occ == 0) * RES
 
