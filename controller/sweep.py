@@ -104,7 +104,7 @@ def sweep_points(
         # Row r - 1 is north (+y), column c + 1 east (+x).
         north, south, west, east = held(r - 1, c), held(r + 1, c), held(r, c - 1), held(r, c + 1)
         if north and south and west and east:
-            continue  # open floor on every side: the lanes either side cover it
+            continue  # open floor on every side: no wall or machine to come closer to
         if reach > 0:
             lo_x, hi_x = -(half if west else far), half if east else far
             lo_y, hi_y = -(half if south else far), half if north else far
