@@ -149,7 +149,8 @@ class RobotAgent:
         self.skip_reasons: list[str] = []  # one per cells_skipped entry
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
         self.bump_count = 0  # bumper presses seen (rising edges), in any state
-        self._visit: tuple[Cell, float, float] | None = None  # cell, entered t, dirt sum
+        # cell, entered t, dirt sum, the cell's centre (x, y) or None
+        self._visit: tuple[Cell, float, float, tuple[float, float] | None] | None = None
         self._dwell: dict[Cell, float] = {}
         self.crashed: BaseException | None = None
 
@@ -268,10 +269,20 @@ class RobotAgent:
             return  # off the map (localization still settling)
         reading = float(f.get(PacketId.DIRT_DETECT))
         if self._visit is not None and self._visit[0] == cell:
-            self._visit = (cell, self._visit[1], self._visit[2] + reading)
+            self._visit = (cell, self._visit[1], self._visit[2] + reading, self._visit[3])
             return
         self._end_visit()
-        self._visit = (cell, f.t, reading)
+        self._visit = (cell, f.t, reading, self._centre_xy(cell))
+
+    def _centre_xy(self, cell: Cell) -> tuple[float, float] | None:
+        """The cell's plain centre in the map frame, stored beside (row, col): the grid of a
+        later map may lay its cells elsewhere, and the reading must find its floor again."""
+        if self.centres is None:
+            return None
+        try:
+            return self.centres.center_of(*cell)
+        except ValueError:
+            return None  # a cell of a grid just replaced
 
     def _end_visit(self) -> None:
         # One observation per cell visit: the sum of the dirt detector over the visit.
@@ -283,10 +294,10 @@ class RobotAgent:
             and self._cleaning
             and self.state in (State.SURVEY, State.CLEAN)
         ):
-            cell, t, total = self._visit
+            cell, t, total, xy = self._visit
             # The store keeps calendar time; the visit began at loop time t.
             wall_t = t + (self.clock.wall() - self.clock.now())
-            self.store.add_dirt(self.name, cell, wall_t, total, self.mission_id)
+            self.store.add_dirt(self.name, cell, wall_t, total, self.mission_id, xy=xy)
             self.dirt_observations += 1
         self._visit = None
 
@@ -458,7 +469,12 @@ class RobotAgent:
             self.cells_done.append(cell)
             if self.store is not None and self.state is State.CLEAN:
                 self.store.add_cleaning(
-                    self.name, cell, self.clock.wall(), self._dwell.get(cell, 0.0), self.mission_id
+                    self.name,
+                    cell,
+                    self.clock.wall(),
+                    self._dwell.get(cell, 0.0),
+                    self.mission_id,
+                    xy=self._centre_xy(cell),
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)

@@ -47,6 +47,7 @@ from planner.plan import Plan, RobotPlan, plan_remaining
 if TYPE_CHECKING:
     from controller.agent import RobotAgent
     from controller.fleet import Fleet, RobotUnit
+    from controller.store import CellSeries
 
 log = structlog.get_logger("cleanfleet.mission")
 
@@ -451,7 +452,7 @@ class Mission:
         """The dirt model from every observation in the store (the fleet's whole memory)."""
         grid = self.fleet.grid.require()
         series = await self.fleet.store.dirt_history()
-        cells = series.cells
+        cells = history_cells(grid, series)
         ok = (
             (
                 (cells[:, 0] >= 0)
@@ -853,6 +854,32 @@ class Mission:
 
 
 # --- maps ------------------------------------------------------------------------------------
+
+
+def history_cells(grid: Grid, series: CellSeries) -> npt.NDArray[np.int64]:
+    """The cell of ``grid`` each stored observation belongs to: the one holding the centre
+    it was recorded at (``series.xy``), so readings follow the floor when a new map lays its
+    cells elsewhere; (row, col) as stored where no centre was recorded (schema 1 rows).
+    (-1, -1) for a centre off this grid."""
+    cells = np.array(series.cells, dtype=np.int64).reshape(-1, 2)
+    if series.xy is None or not len(cells):
+        return cells
+    xy = np.asarray(series.xy, dtype=np.float64)
+    has = np.isfinite(xy).all(axis=1)
+    if not has.any():
+        return cells
+    ox, oy = grid.origin
+    cs = grid.cell_size
+    # Floor division as Grid.cell_of does it (a centre on a new cell's edge, half a cell
+    # off, goes where cell_of puts it), vectorised: a store holds every reading ever made.
+    dx, dy = xy[has, 0] - ox, xy[has, 1] - oy
+    inside = (dx >= 0) & (dx < grid.cols * cs) & (dy >= 0) & (dy < grid.rows * cs)
+    col = np.minimum(np.floor_divide(dx, cs), grid.cols - 1).astype(np.int64)
+    k = np.minimum(np.floor_divide(dy, cs), grid.rows - 1).astype(np.int64)  # from the bottom
+    row = grid.rows - 1 - k
+    out = cells.copy()
+    out[has] = np.where(inside[:, None], np.column_stack((row, col)), -1)
+    return out
 
 
 def set_map(

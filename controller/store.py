@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import queue
 import sqlite3
 import threading
@@ -32,7 +33,7 @@ import numpy.typing as npt
 T = TypeVar("T")
 
 DB_NAME = "cleanfleet.sqlite3"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -50,7 +51,9 @@ CREATE TABLE IF NOT EXISTS dirt_observations (
     r INTEGER NOT NULL,
     c INTEGER NOT NULL,
     t REAL NOT NULL,
-    reading REAL NOT NULL
+    reading REAL NOT NULL,
+    x REAL,
+    y REAL
 );
 CREATE INDEX IF NOT EXISTS dirt_by_cell ON dirt_observations (r, c, t);
 CREATE TABLE IF NOT EXISTS cleaning_events (
@@ -60,7 +63,9 @@ CREATE TABLE IF NOT EXISTS cleaning_events (
     r INTEGER NOT NULL,
     c INTEGER NOT NULL,
     t REAL NOT NULL,
-    duration_s REAL NOT NULL
+    duration_s REAL NOT NULL,
+    x REAL,
+    y REAL
 );
 CREATE INDEX IF NOT EXISTS cleaning_by_cell ON cleaning_events (r, c, t);
 CREATE TABLE IF NOT EXISTS maps (
@@ -83,12 +88,15 @@ CREATE TABLE IF NOT EXISTS robot_events (
 
 @dataclass(frozen=True)
 class CellSeries:
-    """Per-observation arrays for rebuilding a dirt model: ``cells`` is (N, 2) of (row, col)."""
+    """Per-observation arrays for rebuilding a dirt model: ``cells`` is (N, 2) of (row, col)
+    on the grid of the time; ``xy`` (N, 2) the centre of that cell in the map frame, NaN
+    where it was not recorded (rows written before schema 2)."""
 
     cells: npt.NDArray[np.int64]
     times: npt.NDArray[np.float64]
     values: npt.NDArray[np.float64]  # dirt readings, or cleaning durations
     robots: tuple[str, ...]
+    xy: npt.NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -143,8 +151,11 @@ class Store:
         con.execute("PRAGMA synchronous=NORMAL")
         con.execute("PRAGMA foreign_keys=ON")
         con.executescript(_SCHEMA)
+        _migrate(con)
         con.execute(
-            "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
+            "INSERT INTO meta (key, value) VALUES ('schema_version', ?) "
+            "ON CONFLICT(key) DO UPDATE SET value = excluded.value "
+            "WHERE CAST(value AS INTEGER) < CAST(excluded.value AS INTEGER)",
             (str(SCHEMA_VERSION),),
         )
         return con
@@ -243,12 +254,16 @@ class Store:
         t: float,
         reading: float,
         mission_id: int | None = None,
+        xy: tuple[float, float] | None = None,
     ) -> None:
+        """One dirt reading of ``cell``; ``xy`` is the cell's centre in the map frame, so the
+        reading finds its floor again on a later grid (a new map, cells laid elsewhere)."""
         r, c = _cell(cell)
+        x, y = _xy(xy)
         self._put(
-            "INSERT INTO dirt_observations (mission_id, robot, r, c, t, reading) "
-            "VALUES (?, ?, ?, ?, ?, ?)",
-            (mission_id, robot, r, c, float(t), float(reading)),
+            "INSERT INTO dirt_observations (mission_id, robot, r, c, t, reading, x, y) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (mission_id, robot, r, c, float(t), float(reading), x, y),
         )
 
     def add_cleaning(
@@ -258,14 +273,16 @@ class Store:
         t: float,
         duration_s: float,
         mission_id: int | None = None,
+        xy: tuple[float, float] | None = None,
     ) -> None:
         r, c = _cell(cell)
         if not duration_s >= 0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
+        x, y = _xy(xy)
         self._put(
-            "INSERT INTO cleaning_events (mission_id, robot, r, c, t, duration_s) "
-            "VALUES (?, ?, ?, ?, ?, ?)",
-            (mission_id, robot, r, c, float(t), float(duration_s)),
+            "INSERT INTO cleaning_events (mission_id, robot, r, c, t, duration_s, x, y) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (mission_id, robot, r, c, float(t), float(duration_s), x, y),
         )
 
     def add_robot_event(
@@ -400,7 +417,7 @@ def _cell(cell: tuple[int, int]) -> tuple[int, int]:
 
 
 def _series(con: sqlite3.Connection, table: str, column: str, since: float | None) -> CellSeries:
-    sql = f"SELECT r, c, t, {column}, robot FROM {table}"
+    sql = f"SELECT r, c, t, {column}, robot, x, y FROM {table}"
     args: tuple[Any, ...] = ()
     if since is not None:
         sql += " WHERE t >= ?"
@@ -408,9 +425,36 @@ def _series(con: sqlite3.Connection, table: str, column: str, since: float | Non
     rows = con.execute(sql + " ORDER BY t, id", args).fetchall()
     if not rows:
         return CellSeries(
-            np.zeros((0, 2), np.int64), np.zeros(0, np.float64), np.zeros(0, np.float64), ()
+            np.zeros((0, 2), np.int64),
+            np.zeros(0, np.float64),
+            np.zeros(0, np.float64),
+            (),
+            np.zeros((0, 2), np.float64),
         )
-    cells = np.array([(r, c) for r, c, _, _, _ in rows], dtype=np.int64)
+    cells = np.array([(row[0], row[1]) for row in rows], dtype=np.int64)
     times = np.array([row[2] for row in rows], dtype=np.float64)
     values = np.array([row[3] for row in rows], dtype=np.float64)
-    return CellSeries(cells, times, values, tuple(row[4] for row in rows))
+    xy = np.array(
+        [(np.nan, np.nan) if row[5] is None else (row[5], row[6]) for row in rows],
+        dtype=np.float64,
+    )
+    return CellSeries(cells, times, values, tuple(row[4] for row in rows), xy)
+
+
+def _xy(xy: tuple[float, float] | None) -> tuple[float | None, float | None]:
+    if xy is None:
+        return None, None
+    x, y = float(xy[0]), float(xy[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"xy must be two finite metres, got {xy!r}")
+    return x, y
+
+
+def _migrate(con: sqlite3.Connection) -> None:
+    """Bring a store made by older code up to this schema: schema 1 had no cell centres
+    (x, y). Its rows keep NULL there and are read by (row, col) as before."""
+    for table in ("dirt_observations", "cleaning_events"):
+        have = {row[1] for row in con.execute(f"PRAGMA table_info({table})")}
+        for col in ("x", "y"):
+            if col not in have:
+                con.execute(f"ALTER TABLE {table} ADD COLUMN {col} REAL")

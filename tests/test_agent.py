@@ -12,7 +12,7 @@ from test_supervisor import TICK, DevicePump, until
 
 from controller.agent import AgentConfig, RobotAgent
 from controller.clock import LoopClock, run_virtual
-from controller.motion import CellReservations, steps_from
+from controller.motion import CellCenters, CellReservations, steps_from
 from controller.robot_state import Event, State
 from controller.store import Store
 from controller.supervisor import SupervisorConfig
@@ -55,6 +55,7 @@ def run_agent(
             store=store,
             opener=pump.opener,
             config=config,
+            centres=CellCenters(GRID.center_of),
         )
         agent.supervisor.writes = []
         task = asyncio.create_task(agent.run())
@@ -236,6 +237,12 @@ def test_dirt_is_read_only_with_the_vacuum_on(tmp_path: Path) -> None:
     agent = run_agent(scenario, tmp_path)
     with Store(tmp_path) as s:
         dirt = s.dirt_history_blocking()
+        cleaned = s.cleaning_history_blocking()
     assert len(dirt) == agent.dirt_observations
+    # Each row carries its cell's centre, so a later grid can find the floor it was read on.
+    for series in (dirt, cleaned):
+        assert series.xy is not None and len(series) > 0
+        for (r, c), xy in zip(series.cells, series.xy, strict=True):
+            assert tuple(xy) == GRID.center_of(int(r), int(c))
     # Calendar time: the store's stamps are Unix seconds, comparable across restarts.
     assert dirt.times.min() > 1.7e9

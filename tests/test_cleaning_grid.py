@@ -1,5 +1,6 @@
-"""The cleaning grid of a map: where its lattice of cells is laid, no-go zones, and the fleet's
-adoption of it (controller.explore.cleaning_grid, controller.mission.map_cells)."""
+"""The cleaning grid of a map: where its lattice of cells is laid, no-go zones, the fleet's
+adoption of it (controller.explore.cleaning_grid, controller.mission.map_cells), and stored
+readings finding their floor on a grid laid elsewhere (controller.mission.history_cells)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,9 @@ from hypothesis import strategies as st
 
 from controller.explore import KEEPOUT_MARGIN_M, _without_keepout, cleaning_grid
 from controller.fleet import FleetOptions
-from controller.mission import map_cells
-from planner.grid import from_occupancy_placements
+from controller.mission import history_cells, map_cells
+from controller.store import CellSeries
+from planner.grid import from_occupancy, from_occupancy_placements
 
 RES = 0.05
 # Machines (row, col, h, w) in px on a lattice 4 px from the corner.
@@ -104,3 +106,30 @@ def test_the_fleet_adopts_the_aligned_grid_unless_told_not_to() -> None:
     grid0, points0 = map_cells(fleet, occ, RES, ORIGIN)
     assert grid0 == cleaning_grid(occ, RES, ORIGIN) and grid0.origin == pytest.approx(ORIGIN[:2])
     assert points0 is None
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 7), st.integers(0, 7))
+def test_readings_follow_their_floor_to_a_grid_laid_elsewhere(dx: int, dy: int) -> None:
+    occ = _hall(BOXES, size=(72, 96), wall=4)
+    free_px = (occ == 0)[::-1]
+    old = cleaning_grid(occ, RES, ORIGIN)  # the corner, as schema-1 code laid it
+    new = from_occupancy(free_px, RES, ORIGIN, offset_px=(dx, dy))
+    cells = [tuple(int(v) for v in rc) for rc in np.argwhere(old.free)]
+    xy = np.array([old.center_of(r, c) for r, c in cells])
+    n = len(cells)
+    legacy = [(1, 2), (3, 4)]  # rows written before centres were stored
+    series = CellSeries(
+        np.array(cells + legacy + [(0, 0)], dtype=np.int64),
+        np.arange(n + 3, dtype=np.float64),
+        np.ones(n + 3),
+        ("r1",) * (n + 3),
+        np.vstack((xy, np.full((2, 2), np.nan), [[-5.0, -5.0]])),
+    )
+    got = history_cells(new, series)
+    for k, (x, y) in enumerate(xy):
+        assert tuple(got[k]) == new.cell_of(x, y)  # the new cell holding the old centre
+    assert [tuple(v) for v in got[n : n + 2]] == legacy  # kept as stored
+    assert tuple(got[-1]) == (-1, -1)  # off the new grid: dropped by the caller
+    # On the grid it was recorded on, a reading keeps its cell.
+    assert np.array_equal(history_cells(old, series)[:n], np.array(cells))

@@ -171,9 +171,11 @@ def test_restart_mid_mission_rebuilds_the_dirt_model_from_the_store(
         set_map(f, *map_from_world(world_dir))
         add = f.store.add_dirt
 
-        def spy(robot: str, cell: tuple[int, int], t: float, reading: float, mid: Any) -> None:
+        def spy(
+            robot: str, cell: tuple[int, int], t: float, reading: float, mid: Any, **kw: Any
+        ) -> None:
             observed.append((cell, t, reading))
-            add(robot, cell, t, reading, mid)
+            add(robot, cell, t, reading, mid, **kw)
 
         f.store.add_dirt = spy  # type: ignore[method-assign]
         from controller.mission import save_map

@@ -130,3 +130,62 @@ def test_survives_sigkill(tmp_path: Path) -> None:
         series = s.dirt_history_blocking()
     assert len(series) == 2300
     assert np.array_equal(series.times, np.arange(2300.0))
+
+
+# -- cell centres: readings that outlive their grid ------------------------------------------
+_SCHEMA_1 = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE missions (id INTEGER PRIMARY KEY, started_t REAL NOT NULL, ended_t REAL,
+    status TEXT NOT NULL, config TEXT NOT NULL DEFAULT '{}');
+CREATE TABLE dirt_observations (id INTEGER PRIMARY KEY, mission_id INTEGER REFERENCES
+    missions(id), robot TEXT NOT NULL, r INTEGER NOT NULL, c INTEGER NOT NULL,
+    t REAL NOT NULL, reading REAL NOT NULL);
+CREATE TABLE cleaning_events (id INTEGER PRIMARY KEY, mission_id INTEGER REFERENCES
+    missions(id), robot TEXT NOT NULL, r INTEGER NOT NULL, c INTEGER NOT NULL,
+    t REAL NOT NULL, duration_s REAL NOT NULL);
+INSERT INTO meta VALUES ('schema_version', '1');
+INSERT INTO dirt_observations (robot, r, c, t, reading) VALUES ('r1', 2, 3, 10.0, 7.0);
+INSERT INTO cleaning_events (robot, r, c, t, duration_s) VALUES ('r1', 2, 3, 11.0, 1.5);
+"""
+
+
+def test_a_store_from_schema_1_is_migrated_and_keeps_its_rows(tmp_path: Path) -> None:
+    con = sqlite3.connect(tmp_path / DB_NAME)
+    con.executescript(_SCHEMA_1)
+    con.close()
+    with Store(tmp_path) as s:
+        s.add_dirt("r2", (4, 5), 20.0, 3.0, xy=(1.8, 2.6))
+        s.add_cleaning("r2", (4, 5), 21.0, 0.5, xy=(1.8, 2.6))
+        dirt = s.dirt_history_blocking()
+        cleaned = s.cleaning_history_blocking()
+    assert dirt.cells.tolist() == [[2, 3], [4, 5]] and dirt.values.tolist() == [7.0, 3.0]
+    assert dirt.xy is not None and np.isnan(dirt.xy[0]).all()  # the old row has no centre
+    assert dirt.xy[1].tolist() == [1.8, 2.6]
+    assert cleaned.xy is not None and np.isnan(cleaned.xy[0]).all()
+    assert cleaned.xy[1].tolist() == [1.8, 2.6] and cleaned.values.tolist() == [1.5, 0.5]
+    con = sqlite3.connect(tmp_path / DB_NAME)
+    assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("2",)
+    con.close()
+
+
+def test_a_newer_schema_version_is_not_lowered(tmp_path: Path) -> None:
+    with Store(tmp_path):
+        pass
+    con = sqlite3.connect(tmp_path / DB_NAME)
+    con.execute("UPDATE meta SET value = '9' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    with Store(tmp_path):
+        pass
+    con = sqlite3.connect(tmp_path / DB_NAME)
+    assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("9",)
+    con.close()
+
+
+def test_a_centre_must_be_finite(tmp_path: Path) -> None:
+    with Store(tmp_path) as s:
+        with pytest.raises(ValueError, match="xy must be two finite metres"):
+            s.add_dirt("r1", (0, 0), 0.0, 1.0, xy=(float("nan"), 0.0))
+        with pytest.raises(ValueError, match="xy must be two finite metres"):
+            s.add_cleaning("r1", (0, 0), 0.0, 1.0, xy=(0.0, float("inf")))
+        assert len(s.dirt_history_blocking()) == 0
