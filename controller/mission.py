@@ -868,17 +868,8 @@ def history_cells(grid: Grid, series: CellSeries) -> npt.NDArray[np.int64]:
     has = np.isfinite(xy).all(axis=1)
     if not has.any():
         return cells
-    ox, oy = grid.origin
-    cs = grid.cell_size
-    # Floor division as Grid.cell_of does it (a centre on a new cell's edge, half a cell
-    # off, goes where cell_of puts it), vectorised: a store holds every reading ever made.
-    dx, dy = xy[has, 0] - ox, xy[has, 1] - oy
-    inside = (dx >= 0) & (dx < grid.cols * cs) & (dy >= 0) & (dy < grid.rows * cs)
-    col = np.minimum(np.floor_divide(dx, cs), grid.cols - 1).astype(np.int64)
-    k = np.minimum(np.floor_divide(dy, cs), grid.rows - 1).astype(np.int64)  # from the bottom
-    row = grid.rows - 1 - k
     out = cells.copy()
-    out[has] = np.where(inside[:, None], np.column_stack((row, col)), -1)
+    out[has] = grid.cells_of(xy[has, 0], xy[has, 1])
     return out
 
 

@@ -224,6 +224,25 @@ class Grid:
         k = min(int((y - oy) // size), rows - 1)
         return (rows - 1 - k, c)
 
+    def cells_of(self, x: npt.ArrayLike, y: npt.ArrayLike) -> IntArray:
+        """:meth:`cell_of` for many points at once: (N, 2) of (row, col), (-1, -1) for a
+        point outside the map instead of an error. The same comparisons and floor division,
+        so a point on a cell's edge lands where ``cell_of`` puts it."""
+        xs = np.asarray(x, dtype=np.float64).ravel()
+        ys = np.asarray(y, dtype=np.float64).ravel()
+        if xs.shape != ys.shape:
+            raise ValueError(f"x and y must hold as many values, got {xs.size} and {ys.size}")
+        rows, cols = self.free.shape
+        size = self.cell_size
+        ox, oy = self.origin
+        inside = (ox <= xs) & (xs < ox + cols * size) & (oy <= ys) & (ys < oy + rows * size)
+        c = np.minimum(np.floor_divide(xs - ox, size), cols - 1)
+        k = np.minimum(np.floor_divide(ys - oy, size), rows - 1)
+        out: IntArray = np.full((xs.size, 2), -1, dtype=np.int64)
+        out[inside, 0] = (rows - 1 - k[inside]).astype(np.int64)
+        out[inside, 1] = c[inside].astype(np.int64)
+        return out
+
     def center_of(self, r: int, c: int) -> tuple[float, float]:
         """World (x, y) metres of the centre of cell (r, c)."""
         self._check(r, c)

@@ -325,3 +325,20 @@ def test_placement_arguments() -> None:
         from_occupancy(np.ones((10, 16), dtype=bool), 0.05, offset_px=(0, 3))
     assert lattice_offsets(0.05, 0.4) == 8 and lattice_offsets(0.03, 0.4) == 14
     assert lattice_offsets(0.4, 0.4) == 1
+
+
+@given(grids(), st.lists(st.tuples(st.floats(-1.0, 6.0), st.floats(-1.0, 6.0)), max_size=30))
+def test_cells_of_is_cell_of_for_many_points(g: Grid, pts: list[tuple[float, float]]) -> None:
+    g = Grid(g.free, cell_size=0.4, origin=(-0.3, 0.1))
+    # Points on cell edges too, where floor division decides.
+    pts = pts + [(-0.3 + 0.4 * k, 0.1 + 0.4 * k) for k in range(4)]
+    got = g.cells_of([p[0] for p in pts], [p[1] for p in pts])
+    assert got.shape == (len(pts), 2)
+    for (x, y), rc in zip(pts, got, strict=True):
+        try:
+            want = g.cell_of(x, y)
+        except ValueError:
+            want = (-1, -1)
+        assert tuple(int(v) for v in rc) == want
+    with pytest.raises(ValueError, match="as many values"):
+        g.cells_of([0.0, 1.0], [0.0])
