@@ -15,6 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+# cleanfleet's cleaning cell and tour speed (controller.fleet.FleetOptions takes them from here).
+# Lanes one cell apart under the 0.30 m head: at 0.4 m cells and 0.25 m/s a quarter of the
+# open floor lay between lanes; 0.3 m cells at 0.4 m/s pass over all of it in the same time.
+# Measured on the experiment (README, "The paper's experiment"), not chosen by eye.
+DEFAULT_CELL_SIZE_M = 0.3
+DEFAULT_CLEANING_SPEED_M_S = 0.4
+
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,31}$")
 BAUDS = (115200, 19200)
 
@@ -41,7 +48,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class MotionConfig:
-    cleaning_speed_m_s: float = 0.25
+    cleaning_speed_m_s: float = DEFAULT_CLEANING_SPEED_M_S
     max_speed_m_s: float = 0.5
     max_accel_m_s2: float = 0.5
 
@@ -65,7 +72,7 @@ class FleetConfig:
     state_dir: Path
     control_socket: Path
     map: Path | None = None
-    cell_size_m: float = 0.4
+    cell_size_m: float = DEFAULT_CELL_SIZE_M
     tcp_control: tuple[str, int] | None = None
     log_level: str = "info"
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -170,7 +177,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         )
     )
     map_path = Path(c.string(fleet, "map", "fleet.map")) if "map" in fleet else None
-    cell = c.number(fleet, "cell_size_m", "fleet.cell_size_m", 0.4, 0.1, 2.0)
+    cell = c.number(fleet, "cell_size_m", "fleet.cell_size_m", DEFAULT_CELL_SIZE_M, 0.1, 2.0)
     tcp: tuple[str, int] | None = None
     if "tcp_control" in fleet:
         raw = c.string(fleet, "tcp_control", "fleet.tcp_control")
@@ -220,7 +227,9 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
     m = c.table(data, "motion")
     c.unknown(m, {"cleaning_speed_m_s", "max_speed_m_s", "max_accel_m_s2"}, "motion")
     max_speed = c.number(m, "max_speed_m_s", "motion.max_speed_m_s", 0.5, 0.01, 0.5)
-    clean_speed = c.number(m, "cleaning_speed_m_s", "motion.cleaning_speed_m_s", 0.25, 0.01, 0.5)
+    clean_speed = c.number(
+        m, "cleaning_speed_m_s", "motion.cleaning_speed_m_s", DEFAULT_CLEANING_SPEED_M_S, 0.01, 0.5
+    )
     if clean_speed > max_speed:
         raise c.fail(
             "motion.cleaning_speed_m_s",

@@ -15,11 +15,12 @@ same numbers.  Arms:
   tours, the paper's dwell table), N robots.
 * ``c`` — cleanfleet's default planner, N robots.
 
-The fleet arms share one survey per run: the :class:`~controller.fleet.Fleet` is given the
-floor plan (walls, machines, dock towers — what its laser would map; ``explore=True`` lets
-the first robot map instead), drives its dirt passes on a world with its own seed, docks, and
-leaves its store.  Each fleet arm then copies that store into a fresh world with the run's
-deposit, robots on their docks, and its clock set one dirt cycle (the deposit's age) after
+Each fleet arm surveys first, on its own grid (the paper's 0.4 m cells at 0.25 m/s,
+cleanfleet's 0.3 m at 0.4 m/s: a reading is a count per cell of the grid it was made on):
+the :class:`~controller.fleet.Fleet` is given the floor plan (walls, machines, dock towers —
+what its laser would map; ``explore=True`` lets the first robot map instead), drives its dirt
+passes on a world with the run's survey seed (the same for both arms), docks, and leaves its
+store.  The arm then copies that store into a fresh world with the run's deposit, robots on their docks, and its clock set one dirt cycle (the deposit's age) after
 the survey, so the learned model predicts the dirt that is there.  The timed phase is plan →
 clean → dock: from the plan phase's start (the planner runs on a thread, which costs no
 virtual time) to the moment the last robot is back on its dock — as arm (a) is timed from
@@ -442,7 +443,7 @@ class ArmSpec:
     robots: int = 3
     world: str = str(DEFAULT_WORLD)
     live_dirt: bool = False
-    survey_dir: str | None = None  # a shared survey of this run (fleet arms)
+    survey_dir: str | None = None  # where this fleet arm's survey of this run is kept
     explore: bool = False  # the fleet maps the world itself instead of being given the plan
 
     def __post_init__(self) -> None:
@@ -560,10 +561,18 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
     # walls inside it).  Reaching past a cell into the partial cells the grid drops decides
     # which floor is cleaned, a planning choice the paper does not make: cleanfleet's only.
     reach = 0.0 if method == "paper" else FleetOptions.hug_reach_m
+    # ... on its own 0.4 m cells (its dwell table counts dirt per 0.4 m cell), driven at the
+    # 0.25 m/s of a slow cleaning pass.  cleanfleet's default lays 0.3 m cells, driven at
+    # 0.4 m/s: lanes closer than the head, so no strip of floor lies between two of them.
+    paper = method == "paper"
+    cell = PAPER_CELL_M if paper else FleetOptions.cell_size_m
+    speed = DEFAULT_SPEED_M_S if paper else FleetOptions.clean_speed_m_s
     # One localization worker: scan matches then finish in a fixed order, so a seed replays
     # to the same numbers (two workers would race, and the fleet would see them in either order).
     return FleetOptions(
         plan_method=method,
+        cell_size_m=cell,
+        clean_speed_m_s=speed,
         hug_reach_m=reach,
         seed=seed,
         keepout=world_keepout(world),
@@ -741,11 +750,19 @@ def floor_plan(sim: SimWorld) -> tuple[npt.NDArray[np.int8], float, tuple[float,
 
 
 def run_survey(
-    world: str, robots: int, seed: int, out_dir: Path, explore: bool = False
+    world: str,
+    robots: int,
+    seed: int,
+    out_dir: Path,
+    explore: bool = False,
+    method: str = "default",
 ) -> dict[str, Any]:
     """The fleet's survey on its own world — given the floor plan (or, with ``explore``, the
     first robot maps it), dirt passes, then dock; leaves the fleet's store in
-    ``out_dir/state`` and a summary in ``out_dir/survey.json``."""
+    ``out_dir/state`` and a summary in ``out_dir/survey.json``.
+
+    ``method`` is the arm's planner: each fleet arm surveys with its own options, because the
+    readings are counts per cell of its own grid (the paper's 0.4 m, cleanfleet's 0.3 m)."""
     t, cpu = time.perf_counter(), time.process_time()
     w, settings = load_world(world)
     sim = SimWorld(w, robots, seed=survey_seed(seed), dirt=settings)
@@ -754,7 +771,7 @@ def run_survey(
         shutil.rmtree(state)
     # Survey passes a dirt cycle apart: each reads a cycle's dirt, not what the last pass
     # left behind seconds earlier (that inflated the rates ~36-fold).
-    options = replace(fleet_options(world, seed, "default"), survey_interval_s=settings.cycle_s)
+    options = replace(fleet_options(world, seed, method), survey_interval_s=settings.cycle_s)
     nights = np.random.default_rng([survey_seed(seed), 7])
 
     async def main() -> dict[str, Any]:
@@ -787,6 +804,7 @@ def run_survey(
         "world": world,
         "robots": robots,
         "explore": explore,
+        "method": method,
         "end_t": out["end_t"],
         "end_wall": out["end_wall"],
         "survey_interval_s": options.survey_interval_s,
@@ -804,21 +822,24 @@ def _cached_survey(survey_dir: Path, spec: ArmSpec) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     info: dict[str, Any] = json.loads(path.read_text())
-    key = (info["seed"], info["world"], info["robots"], info.get("explore", False))
-    same = key == (spec.seed, spec.world, spec.robots, spec.explore) and "end_wall" in info
+    key: tuple[Any, ...] = (info["seed"], info["world"], info["robots"], info.get("explore", False))
+    key += (info.get("method"),)  # a survey made before each arm had its own has none
+    want = (spec.seed, spec.world, spec.robots, spec.explore, METHODS[spec.arm])
+    same = key == want and "end_wall" in info
     return info if same and (survey_dir / "state").is_dir() else None
 
 
 def run_fleet(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]]]:
-    """Arms (b) and (c): survey (shared through ``spec.survey_dir`` when given), then the
-    timed plan -> clean -> dock on a fresh world with the run's deposit."""
+    """Arms (b) and (c): survey (kept in ``spec.survey_dir`` when given, and reused from there
+    when it is this arm's), then the timed plan -> clean -> dock on a fresh world with the
+    run's deposit."""
     method = METHODS[spec.arm]
     with tempfile.TemporaryDirectory(prefix="cleanfleet-exp-") as tmp:
         survey_dir = Path(spec.survey_dir) if spec.survey_dir else Path(tmp) / "survey"
         info = _cached_survey(survey_dir, spec)
         if info is None:
             survey_dir.mkdir(parents=True, exist_ok=True)
-            info = run_survey(spec.world, spec.robots, spec.seed, survey_dir, spec.explore)
+            info = run_survey(spec.world, spec.robots, spec.seed, survey_dir, spec.explore, method)
         if info["status"] not in ("done", "timeout"):
             raise RuntimeError(f"the survey ended {info['status']!r}")
         state = Path(tmp) / "state"
@@ -981,15 +1002,20 @@ class ExperimentConfig:
         run_seeds(self.seed, self.runs)  # validates the seed
 
 
+def survey_dir_of(out_dir: Path, arm: str) -> Path:
+    """Where a fleet arm's survey of a run lives: each arm surveys on its own grid."""
+    return out_dir / f"survey-{arm}"
+
+
 def replay_argv(spec: ArmSpec, out_dir: Path, survey_only: bool = False) -> list[str]:
-    """The command that runs (or replays) one arm of one run on its own; fleet arms reuse the
-    survey in ``out_dir/survey`` when it is there and make it when it is not."""
+    """The command that runs (or replays) one arm of one run on its own; fleet arms reuse
+    their survey in ``survey_dir_of(out_dir, arm)`` when it is there and make it when not."""
     argv = [
         sys.executable, "-m", "controller", "experiment",
         "--replay", str(spec.seed), "--robots", str(spec.robots),
         "--world", spec.world, "--out", str(out_dir),
     ]  # fmt: skip
-    argv += ["--survey-only"] if survey_only else ["--arm", spec.arm]
+    argv += ["--arm", spec.arm] + (["--survey-only"] if survey_only else [])
     if spec.live_dirt and not survey_only:
         argv.append("--live-dirt")
     if spec.explore:
@@ -1031,8 +1057,8 @@ def run_experiment(
 ) -> dict[str, Any]:
     """Every arm of every run as its own process, ``cfg.jobs`` at a time; writes results.json.
 
-    A run's fleet arms share one survey: its job runs first and then queues them.  The order
-    is surveys, fleet arms, then the built-in arms (the shortest jobs last)."""
+    Each fleet arm of a run surveys on its own grid, then cleans: one job, two processes.
+    The order is the fleet arms, then the built-in arms (the shortest jobs last)."""
     t = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = run_seeds(cfg.seed, cfg.runs)
@@ -1042,35 +1068,26 @@ def run_experiment(
     ]
     with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
 
-        def survey_then_arms(i: int, seed: int) -> list[tuple[ArmSpec, Future[dict[str, Any]]]]:
-            d = out_dir / f"run-{i:02d}"
-            base = ArmSpec(fleet_arms[0], seed, cfg.robots, cfg.world, cfg.live_dirt,
-                           explore=cfg.explore)  # fmt: skip
-            _subprocess(replay_argv(base, d, survey_only=True), f"survey seed {seed}")
-            info = json.loads((d / "survey" / SURVEY_FILE).read_text())
+        def survey_then_arm(spec: ArmSpec, d: Path) -> dict[str, Any]:
+            _subprocess(replay_argv(spec, d, survey_only=True), f"survey seed {spec.seed}")
+            info = json.loads((survey_dir_of(d, spec.arm) / SURVEY_FILE).read_text())
             log(
-                f"  run-{i:02d} survey: {info['end_t']:.0f} s "
+                f"  {d.name} survey for {spec.arm}: {info['end_t']:.0f} s "
                 f"(wall {info['wall_s']:.0f} s, cpu {info.get('cpu_s', 0.0):.0f} s)"
             )
-            specs = [replace(base, arm=a) for a in fleet_arms]
-            return [(sp, pool.submit(_run_job, sp, d, log)) for sp in specs]
+            return _run_job(spec, d, log)
 
-        surveys = [
-            (i, pool.submit(survey_then_arms, i, s)) for i, s in enumerate(seeds) if fleet_arms
-        ]
+        done: list[tuple[int, ArmSpec, Future[dict[str, Any]]]] = []
+        for i, s in enumerate(seeds):
+            d = out_dir / f"run-{i:02d}"
+            for a in fleet_arms:
+                spec = ArmSpec(a, s, cfg.robots, cfg.world, cfg.live_dirt, explore=cfg.explore)
+                done.append((i, spec, pool.submit(survey_then_arm, spec, d)))
         singles = [
             (i, ArmSpec("a", s, 1, cfg.world, cfg.live_dirt), out_dir / f"run-{i:02d}")
             for i, s in enumerate(seeds)
             if "a" in cfg.arms
         ]
-        done: list[tuple[int, ArmSpec, Future[dict[str, Any]]]] = []
-        for i, fut in surveys:
-            try:
-                done += [(i, spec, f) for spec, f in fut.result()]
-            except RuntimeError as exc:
-                # A failed run is recorded, not fatal: the other runs still make the table.
-                by_run[i].setdefault("errors", {})["survey"] = str(exc)[-2000:]
-                log(f"  run-{i:02d} survey FAILED (see results.json)")
         # The short built-in arms queue last, behind every fleet arm: they fill the gaps at
         # the end instead of leaving one long fleet arm running alone.
         done += [(i, spec, pool.submit(_run_job, spec, d, log)) for i, spec, d in singles]
@@ -1080,6 +1097,7 @@ def run_experiment(
             try:
                 by_run[i]["arms"][spec.arm] = f.result()
             except RuntimeError as exc:
+                # A failed arm is recorded, not fatal: the other runs still make the table.
                 by_run[i].setdefault("errors", {})[spec.arm] = str(exc)[-2000:]
                 log(f"  run-{i:02d} arm {spec.arm} FAILED (see results.json)")
     for run in by_run:

@@ -32,13 +32,20 @@ import structlog
 
 from controller.agent import AgentConfig, RobotAgent
 from controller.clock import Clock, LoopClock
+from controller.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
 from controller.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
 from controller.lagprobe import LagProbe
 from controller.lidar.link import ByteLink, LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
 from controller.localization.se2 import between
-from controller.motion import Cell, CellCenters, CellReservations, MotionLimits
+from controller.motion import (
+    Cell,
+    CellCenters,
+    CellReservations,
+    MotionLimits,
+    clearance_offsets,
+)
 from controller.robot_state import Event, State
 from controller.safety import SafetyConfig
 from controller.store import Store
@@ -67,15 +74,20 @@ class RobotSpec:
     enabled: bool = True
 
 
+# Two robots' bodies kept this far apart at least by the reservations (on top of touching):
+# a tour's line is followed to a few centimetres.
+BODY_GAP_M = 0.04
+
+
 @dataclass(frozen=True)
 class FleetOptions:
     """How the fleet runs a mission (the defaults suit the shipped factory world)."""
 
-    cell_size_m: float = 0.4
+    cell_size_m: float = DEFAULT_CELL_SIZE_M
     robot_radius_m: float = 0.17
     survey_passes: int = 2  # passes over each robot's share collecting dirt readings
     explore_max_s: float = 900.0  # time box of the first robot's mapping survey
-    clean_speed_m_s: float = 0.25
+    clean_speed_m_s: float = DEFAULT_CLEANING_SPEED_M_S
     plan_method: str = "default"
     seed: int = 0
     dock_below_frac: float = 0.2
@@ -634,7 +646,12 @@ class Fleet:
         self.oi_opener = oi_opener
         self.laser_opener = laser_opener
         self._publish = publish
-        self.reservations = CellReservations()
+        # Cells closer than two bodies and a gap count as one for reservations: with cells
+        # smaller than a robot, side-by-side cells would let two robots touch.
+        spread = clearance_offsets(
+            self.options.cell_size_m, 2.0 * self.options.robot_radius_m + BODY_GAP_M
+        )
+        self.reservations = CellReservations(spread)
         self.grid = GridRef()
         self.occupancy: tuple[npt.NDArray[np.int8], float, tuple[float, float, float]] | None = None
         self.executor = ThreadPoolExecutor(

@@ -587,10 +587,12 @@ class Mission:
                 self.done.update(u.agent.cells_done[self._round_base[u.name] :])
             self._round_base = {}
             rounds += 1
-            # A dead robot's body blocks the cells it holds: nobody can clean under it.
+            # A dead robot's body blocks the cells it holds, and those too close to them for
+            # another body (the reservations' spread): nobody can clean there.
             for dead in f.units.values():
                 if dead.failed is not None:
-                    self.blocked |= set(f.reservations.held_by(dead.name)) - self.done
+                    shadow = f.reservations.shadow(dead.name)
+                    self.blocked |= {c for c in shadow if grid.is_free(*c)} - self.done
             self.target -= self.blocked
             # Cells given up this round, with why (the agents log each): a cell that stays
             # left round after round shows here with the robot that keeps skipping it.

@@ -300,16 +300,56 @@ class PurePursuit:
 # --- reservations -------------------------------------------------------------------------
 
 
-class CellReservations:
-    """Which robot may head for which cell.  One instance per fleet, used from one loop."""
+def clearance_offsets(cell_size: float, clearance_m: float) -> tuple[Cell, ...]:
+    """Cell offsets whose centres lie closer than ``clearance_m`` to a cell's centre.
 
-    def __init__(self) -> None:
+    Two robots in cells that close could touch: with 0.3 m cells and a 0.34 m body, robots
+    in side-by-side cells overlap by 4 cm; with 0.4 m cells no neighbour is that close."""
+    for name, v in (("cell_size", cell_size), ("clearance_m", clearance_m)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be in [0, inf) m, got {v!r}")
+    if cell_size <= 0:
+        raise ValueError(f"cell_size must be in (0, inf) m, got {cell_size!r}")
+    k = math.ceil(clearance_m / cell_size)
+    return tuple(
+        (dr, dc)
+        for dr in range(-k, k + 1)
+        for dc in range(-k, k + 1)
+        if (dr, dc) != (0, 0) and cell_size * math.hypot(dr, dc) < clearance_m
+    )
+
+
+class CellReservations:
+    """Which robot may head for which cell.  One instance per fleet, used from one loop.
+
+    ``spread``: offsets of cells a reserved cell keeps other robots out of as well (see
+    :func:`clearance_offsets`), so that robots in the cells they hold never touch."""
+
+    def __init__(self, spread: Iterable[Cell] = ()) -> None:
         self._holder: dict[Cell, str] = {}
         self._held: dict[str, set[Cell]] = {}
         self._waiting: dict[str, Cell] = {}
+        self.spread = tuple((int(dr), int(dc)) for dr, dc in spread)
 
     def holder(self, cell: Cell) -> str | None:
         return self._holder.get(cell)
+
+    def shadow(self, robot: str) -> set[Cell]:
+        """The cells ``robot`` keeps the others out of: those it holds and their spread."""
+        held = self._held.get(robot, set())
+        return set(held) | {(r + dr, c + dc) for r, c in held for dr, dc in self.spread}
+
+    def blocker(self, robot: str, cell: Cell) -> str | None:
+        """Another robot holding ``cell`` or a cell within the spread of it, else None."""
+        owner = self._holder.get(cell)
+        if owner is not None and owner != robot:
+            return owner
+        r, c = cell
+        for dr, dc in self.spread:
+            owner = self._holder.get((r + dr, c + dc))
+            if owner is not None and owner != robot:
+                return owner
+        return None
 
     def held_by(self, robot: str) -> frozenset[Cell]:
         return frozenset(self._held.get(robot, ()))
@@ -318,9 +358,9 @@ class CellReservations:
         return self._waiting.get(robot)
 
     def try_reserve(self, robot: str, cell: Cell) -> bool:
-        """Reserve ``cell`` for ``robot``; False (and ``robot`` is marked waiting) if held."""
-        owner = self._holder.get(cell)
-        if owner is None or owner == robot:
+        """Reserve ``cell`` for ``robot``; False (and ``robot`` is marked waiting) if another
+        robot holds it or a cell within its spread."""
+        if self.blocker(robot, cell) is None:
             self._holder[cell] = robot
             self._held.setdefault(robot, set()).add(cell)
             if self._waiting.get(robot) == cell:
@@ -351,7 +391,7 @@ class CellReservations:
         while current not in chain:
             chain.append(current)
             cell = self._waiting.get(current)
-            owner = None if cell is None else self._holder.get(cell)
+            owner = None if cell is None else self.blocker(current, cell)
             if owner is None:
                 return None
             if owner == robot:
@@ -792,7 +832,7 @@ class CellPathFollower:
         breaker = cycle is not None and self.robot == max(cycle)
         if waited >= self.wait_timeout_s or breaker:
             give_up = breaker or waited >= self.give_up_factor * self.wait_timeout_s
-            holder = res.holder(self._steps[i].cell)
+            holder = res.blocker(self.robot, self._steps[i].cell)
             why = f"{'deadlock with' if breaker else 'reserved by'} {holder}"
             if self._route_around(i, give_up, why=why):
                 if self._phase is Phase.DONE:
@@ -819,7 +859,7 @@ class CellPathFollower:
                 lambda c: (
                     c == blocked
                     or c in self._given_up
-                    or (res is not None and res.holder(c) not in (None, self.robot))
+                    or (res is not None and res.blocker(self.robot, c) is not None)
                 ),
             )
         if path is None and not give_up:

@@ -96,7 +96,8 @@ def test_the_fleet_adopts_the_aligned_grid_unless_told_not_to() -> None:
     dock = SimpleNamespace(spec=SimpleNamespace(dock=(0.5, 0.6, 0.0)))
     fleet: Any = SimpleNamespace(options=FleetOptions(), units={"r1": dock})
     grid, points = map_cells(fleet, occ, RES, ORIGIN)
-    assert grid == cleaning_grid(occ, RES, ORIGIN, align=True)
+    cell = fleet.options.cell_size_m
+    assert grid == cleaning_grid(occ, RES, ORIGIN, cell_size=cell, align=True)
     assert points is not None and points.shape == (grid.rows, grid.cols, 2)
     for r, c in np.argwhere(grid.free):
         # Every sweep point in its own cell, or reaching into a neighbour the grid holds not.
@@ -104,7 +105,9 @@ def test_the_fleet_adopts_the_aligned_grid_unless_told_not_to() -> None:
         assert (pr, pc) == (r, c) or (abs(pr - r) + abs(pc - c) == 1 and not grid.free[pr, pc])
     fleet.options = FleetOptions(align_grid=False, hug_margin_m=0.0)
     grid0, points0 = map_cells(fleet, occ, RES, ORIGIN)
-    assert grid0 == cleaning_grid(occ, RES, ORIGIN) and grid0.origin == pytest.approx(ORIGIN[:2])
+    assert grid0 == cleaning_grid(
+        occ, RES, ORIGIN, cell_size=cell
+    ) and grid0.origin == pytest.approx(ORIGIN[:2])
     assert points0 is None
 
 

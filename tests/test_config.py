@@ -12,6 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.config import ConfigError, load_config, parse_config
+from controller.fleet import FleetOptions
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet.example.toml"
 GOOD: dict[str, Any] = {
@@ -85,8 +86,14 @@ def test_example_config_is_valid_and_complete() -> None:
 
 def test_minimal_config_gets_defaults() -> None:
     cfg = parse_config(copy.deepcopy(GOOD), "x.toml")
-    assert cfg.cell_size_m == 0.4 and cfg.motion.cleaning_speed_m_s == 0.25
+    assert cfg.cell_size_m == 0.3 and cfg.motion.cleaning_speed_m_s == 0.4
     assert str(cfg.control_socket) == "/run/cleanfleet/f1/control.sock"
+    # The service, the simulator and the experiment all run on the same cell and speed, and
+    # the example file shows them.
+    opts = FleetOptions()
+    assert (opts.cell_size_m, opts.clean_speed_m_s) == (0.3, 0.4)
+    example = load_config(EXAMPLE)
+    assert (example.cell_size_m, example.motion.cleaning_speed_m_s) == (0.3, 0.4)
 
 
 @given(st.sampled_from(BREAKS), st.sampled_from(["a.toml", "/etc/cleanfleet/f.toml"]))

@@ -96,7 +96,8 @@ def miniature(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any],
     out = tmp / "out"
     lines: list[str] = []
     results = run_experiment(cfg, out, log=lines.append)
-    assert len(lines) == 2 * (len(cfg.arms) + 1)  # every arm of every run, and the surveys
+    # Every arm of every run, and each fleet arm's survey.
+    assert len(lines) == 2 * (len(cfg.arms) + 2)
     return results, out, world
 
 
@@ -140,8 +141,12 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             )
             assert 0 < bound["paper_table_pass_frac"] < 1
         b, c = run["arms"]["b"], run["arms"]["c"]
-        # One survey per run, shared by both fleet arms; the same deposit for all three arms.
-        assert b["survey"] == c["survey"] and b["survey"]["status"] == "done"
+        # A survey per fleet arm, of the same survey world; the same deposit for all three.
+        assert b["survey"]["survey_seed"] == c["survey"]["survey_seed"]
+        assert b["survey"]["status"] == c["survey"]["status"] == "done"
+        for res in (b, c):
+            survey = out / f"run-{run['run']:02d}" / f"survey-{res['arm']}" / "survey.json"
+            assert json.loads(survey.read_text())["method"] == res["method"]
         assert b["n_robots"] == c["n_robots"] == 2 and len(b["robots"]) == 2
         assert b["method"] == "paper" and c["method"] == "default"
         assert run["arms"]["a"]["dirt"]["initial"] == b["dirt"]["initial"] == c["dirt"]["initial"]
@@ -197,8 +202,8 @@ def test_fleet_arm_replays_with_its_own_survey(
 ) -> None:
     results, _out, world = miniature
     run = results["runs"][0]
-    # No shared survey given: the replay surveys again from the seed and must land on the
-    # same numbers as the experiment, which shared one survey between the fleet arms.
+    # No survey directory given: the replay surveys again from the seed and must land on the
+    # same numbers as the experiment, whose survey ran in a process of its own.
     again, arrays = run_arm(ArmSpec("c", run["seed"], 2, str(world)))
     plan = again.pop("plan")
     assert _numbers(again) == _numbers(run["arms"]["c"])

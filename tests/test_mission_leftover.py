@@ -175,7 +175,10 @@ def test_robot_against_a_machine_cleans_its_cell_in_the_simulator(tmp_path: Path
         _FACTORY,
         tmp_path / "state",
         scenario,
-        options=FleetOptions(survey_passes=1, seed=1, localization_workers=1, keepout=keepout),
+        # The scenario's cells ((16, 15), the cell east of the machine) are the 0.4 m grid's.
+        options=FleetOptions(
+            cell_size_m=0.4, survey_passes=1, seed=1, localization_workers=1, keepout=keepout
+        ),
     )
     cell = seen["cell"]
     assert seen["without"]["skipped"] == [cell], seen  # the failure mode, reproduced

@@ -18,6 +18,7 @@ from controller.motion import (
     PathStep,
     Phase,
     WheelSpeeds,
+    clearance_offsets,
     detour,
     steps_from,
 )
@@ -183,17 +184,23 @@ def test_limits_validate() -> None:
 class ReservationMachine(RuleBasedStateMachine):
     robots = ("a", "b", "c")
     cells = tuple((r, c) for r in range(3) for c in range(3))
+    spread: tuple[tuple[int, int], ...] = ()
 
     def __init__(self) -> None:
         super().__init__()
-        self.res = CellReservations()
+        self.res = CellReservations(self.spread)
+
+    def _near(self, cell: tuple[int, int]) -> list[tuple[int, int]]:
+        return [cell] + [(cell[0] + dr, cell[1] + dc) for dr, dc in self.spread]
 
     @rule(robot=st.sampled_from(robots), cell=st.sampled_from(cells))
     def reserve(self, robot: str, cell: tuple[int, int]) -> None:
         before = self.res.holder(cell)
+        others = {self.res.holder(n) for n in self._near(cell)} - {None, robot}
         ok = self.res.try_reserve(robot, cell)
-        assert ok == (before in (None, robot))
+        assert ok == (not others)
         assert self.res.holder(cell) == (robot if ok else before)
+        assert ok or self.res.waiting_for(robot) == cell
 
     @rule(robot=st.sampled_from(robots), cell=st.sampled_from(cells))
     def release(self, robot: str, cell: tuple[int, int]) -> None:
@@ -218,8 +225,75 @@ class ReservationMachine(RuleBasedStateMachine):
             h = self.res.holder(cell)
             assert h is None or cell in self.res.held_by(h)
 
+    @invariant()
+    def held_cells_keep_their_clearance(self) -> None:
+        for r in self.robots:
+            held = self.res.held_by(r)
+            assert self.res.shadow(r) == {n for cell in held for n in self._near(cell)}
+            for cell in self.res.held_by(r):
+                for n in self._near(cell)[1:]:
+                    assert self.res.holder(n) in (None, r), f"{r} at {cell}, {n} held too"
+
+
+class SpreadReservationMachine(ReservationMachine):
+    """The same with the 4-neighbours kept clear, as 0.3 m cells under 0.34 m robots need."""
+
+    spread = ((-1, 0), (0, -1), (0, 1), (1, 0))
+
 
 TestReservations = ReservationMachine.TestCase
+TestSpreadReservations = SpreadReservationMachine.TestCase
+
+
+@given(st.floats(0.05, 1.0), st.floats(0.0, 1.5))
+def test_clearance_offsets_are_the_cells_closer_than_the_clearance(
+    cell: float, clearance: float
+) -> None:
+    got = set(clearance_offsets(cell, clearance))
+    k = math.ceil(clearance / cell) + 1
+    for dr in range(-k, k + 1):
+        for dc in range(-k, k + 1):
+            near = (dr, dc) != (0, 0) and cell * math.hypot(dr, dc) < clearance
+            assert ((dr, dc) in got) == near, (dr, dc)
+
+
+def test_clearance_offsets_of_the_fleets_cells() -> None:
+    # Two 0.17 m robots and a 4 cm gap: 0.3 m cells keep the side neighbours clear, 0.4 m
+    # cells need nothing more than the cell itself.
+    assert set(clearance_offsets(0.3, 0.38)) == {(-1, 0), (0, -1), (0, 1), (1, 0)}
+    assert clearance_offsets(0.4, 0.38) == ()
+    with pytest.raises(ValueError, match="cell_size"):
+        clearance_offsets(0.0, 0.38)
+    with pytest.raises(ValueError, match="clearance_m"):
+        clearance_offsets(0.3, float("nan"))
+
+
+def _side_by_side(spread: tuple[tuple[int, int], ...]) -> float:
+    """Two robots in neighbouring lanes of 0.3 m cells; ``a`` dwells beside ``b``'s lane."""
+    cell = 0.3
+    geom = CellCenters(lambda r, c: ((c + 0.5) * cell, -(r + 0.5) * cell))
+    g = Grid(np.ones((2, 7), dtype=bool), cell_size=cell)
+    res = CellReservations(spread)
+    fa = CellPathFollower(
+        "a", steps_from([(0, c) for c in range(2, 7)], [0, 6.0, 0, 0, 0]), geom,
+        reservations=res, neighbors=g.neighbors,
+    )  # fmt: skip
+    fb = CellPathFollower(
+        "b", steps_from([(1, c) for c in range(6)]), geom, reservations=res, neighbors=g.neighbors
+    )  # b ends beside a's last cell but one: a stays in its last cell, holding it
+    ua = Unicycle(Pose2D(*geom.center_of(0, 2)))
+    ub = Unicycle(Pose2D(*geom.center_of(1, 0)))
+    log = run([(fa, ua), (fb, ub)], 60.0)
+    assert fa.phase is Phase.DONE and fb.phase is Phase.DONE
+    assert not fa.stats.skipped and not fb.stats.skipped
+    return _min_separation(log)
+
+
+def test_reservations_with_a_spread_keep_robots_in_side_by_side_cells_apart() -> None:
+    # Without the spread b drives past a (dwelling at (0, 3)) one 0.3 m lane away: their
+    # 0.34 m bodies would overlap.  With it b waits until a has moved on.
+    assert _side_by_side(()) < 0.34
+    assert _side_by_side(((-1, 0), (0, -1), (0, 1), (1, 0))) > 0.38
 
 
 def test_deadlock_cycle_detected() -> None:

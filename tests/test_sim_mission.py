@@ -135,8 +135,11 @@ def test_mission_covers_everything_when_a_robot_dies_mid_clean(
         left_to_r3 = len(r3.agent.remaining)
         faulty["memory://r3/oi"].stalled = True  # for good: the robot is gone
         summary = await f.wait_mission()
+        held = f.reservations.held_by("r3")
         return {
             "summary": summary,
+            "held": held,
+            "near": {(r + dr, c + dc) for r, c in held for dr in (-1, 0, 1) for dc in (-1, 0, 1)},
             "left_to_r3": left_to_r3,
             "states": {u.name: u.state for u in f.units.values()},
             "failed": r3.failed,
@@ -155,8 +158,11 @@ def test_mission_covers_everything_when_a_robot_dies_mid_clean(
     assert summary["status"] == "done"
     assert summary["coverage"] == 1.0
     assert summary["replans"] >= 1 and summary["failures"] == {"r3": "link lost"}
-    # Only the cells under the dead robot are out of reach.
-    assert len(summary["blocked_cells"]) <= 2 and summary["unreachable_cells"] == []
+    # Only the cells under the dead robot, and those too close to it for another body, are
+    # out of reach: the cells it held (two at most) and their side neighbours.
+    blocked = [tuple(c) for c in summary["blocked_cells"]]
+    assert 0 < len(blocked) <= 2 + 6 and summary["unreachable_cells"] == []
+    assert seen["held"] and set(blocked) <= seen["near"], (blocked, seen["held"])
     assert seen["failed"] == "link lost"
     assert seen["states"]["r1"] is State.CHARGING and seen["states"]["r2"] is State.CHARGING
 

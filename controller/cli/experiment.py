@@ -19,6 +19,7 @@ from pathlib import Path
 from controller.experiment import (
     ARMS,
     MAX_SEED,
+    METHODS,
     ArmSpec,
     ExperimentConfig,
     markdown_table,
@@ -26,6 +27,7 @@ from controller.experiment import (
     run_experiment,
     run_survey,
     save_arm,
+    survey_dir_of,
     targets_text,
 )
 from controller.sim.worldfile import DEFAULT_WORLD
@@ -60,7 +62,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--survey-only",
         action="store_true",
-        help="with --replay: only the fleet's survey of that run, into OUT/survey",
+        help="with --replay and --arm b|c: only that fleet arm's survey, into OUT/survey-ARM",
     )
     parser.add_argument(
         "--explore",
@@ -85,8 +87,10 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.world).is_file():
         return _fail(f"world file not found: {args.world}")
     if args.replay is not None:
-        if args.arm is None and not args.survey_only:
-            return _fail("--replay needs --arm (or --survey-only)")
+        if args.arm is None:
+            return _fail("--replay needs --arm")
+        if args.survey_only and args.arm == "a":
+            return _fail("--survey-only is for the fleet arms (--arm b or c): arm a has none")
         if not 0 <= args.replay <= MAX_SEED:
             return _fail(f"--replay must be in 0..{MAX_SEED}, got {args.replay}")
         from controller.logsetup import configure_logging
@@ -96,13 +100,15 @@ def run(args: argparse.Namespace) -> int:
         out = args.out if args.out is not None else Path("runs") / f"replay-{args.replay}"
         world = str(Path(args.world).resolve())
         try:
-            spec = ArmSpec(args.arm or "b", args.replay, args.robots, world, args.live_dirt,
-                           survey_dir=str(out / "survey"), explore=args.explore)  # fmt: skip
+            spec = ArmSpec(args.arm, args.replay, args.robots, world, args.live_dirt,
+                           survey_dir=str(survey_dir_of(out, args.arm)),
+                           explore=args.explore)  # fmt: skip
         except ValueError as exc:
             return _fail(str(exc))
         if args.survey_only:
-            info = run_survey(world, spec.robots, spec.seed, out / "survey", spec.explore)
-            print(f"survey {info['status']} at t={info['end_t']:.0f} s -> {out / 'survey'}")
+            sdir = survey_dir_of(out, spec.arm)
+            info = run_survey(world, spec.robots, spec.seed, sdir, spec.explore, METHODS[spec.arm])
+            print(f"survey {info['status']} at t={info['end_t']:.0f} s -> {sdir}")
             return 0
         if spec.arm == "a":
             spec = replace(spec, robots=1)
