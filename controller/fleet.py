@@ -53,6 +53,7 @@ from controller.supervisor import Backoff, Opener, SupervisorConfig, _default_op
 from oi.link import Link, LinkError, open_link
 from oi.odometry import Pose2D
 from oi.packets import PacketId
+from planner.dwell import PAPER_DWELL, DwellTable
 from planner.grid import Grid
 
 log = structlog.get_logger("cleanfleet.fleet")
@@ -141,6 +142,12 @@ class FleetOptions:
     #: never ray-cast).  Measured on three runs of ``cleanfleet sim``: 0.113-0.144 CPU-s per
     #: simulated s instead of 0.157-0.20, localization 1.3-3.4 cm RMSE on every robot.
     laser_scan_skip: int = 1
+    #: Dwell seconds per expected dirt for the paper's 0.4 m cell (``[dwell]`` in the fleet
+    #: config); a grid of other cells gets it scaled by area (``DwellTable.for_cell``).
+    dwell_table: DwellTable = PAPER_DWELL
+    #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``).
+    charged_frac: float = 0.95
+    max_accel_m_s2: float = 0.5  # the follower's linear acceleration and braking limit
 
     def __post_init__(self) -> None:
         checks: tuple[tuple[str, float, float, float], ...] = (
@@ -149,6 +156,8 @@ class FleetOptions:
             ("explore_max_s", self.explore_max_s, 0.0, 86_400.0),
             ("clean_speed_m_s", self.clean_speed_m_s, 0.01, 0.5),
             ("dock_below_frac", self.dock_below_frac, 0.0, 1.0),
+            ("charged_frac", self.charged_frac, 0.01, 1.0),
+            ("max_accel_m_s2", self.max_accel_m_s2, 0.05, 5.0),
             ("wait_before_clean_s", self.wait_before_clean_s, 0.0, 86_400.0),
             ("survey_interval_s", self.survey_interval_s, 0.0, 86_400.0),
             ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),
@@ -470,14 +479,16 @@ class RobotUnit:
         opts = fleet.options
         self.enabled = spec.enabled
         self.tracker = PoseTracker(Pose2D(*spec.dock), opts.match_every_m, opts.match_every_rad)
-        limits = MotionLimits(max_speed=opts.clean_speed_m_s)
+        limits = MotionLimits(max_speed=opts.clean_speed_m_s, max_accel=opts.max_accel_m_s2)
         self.agent = RobotAgent(
             spec.name,
             SupervisorConfig(spec.oi, baudrate=spec.baud, stale_periods=opts.stale_periods),
             fleet.grid,
             clock=fleet.clock,
             config=AgentConfig(
-                safety=SafetyConfig(low_battery_frac=opts.dock_below_frac), limits=limits
+                safety=SafetyConfig(low_battery_frac=opts.dock_below_frac),
+                limits=limits,
+                charged_frac=opts.charged_frac,
             ),
             reservations=fleet.reservations,
             neighbors=fleet.grid.neighbors,

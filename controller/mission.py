@@ -40,7 +40,6 @@ from controller.planwork import off_loop, warm_up
 from controller.robot_state import Event, State
 from controller.sweep import sweep_points
 from planner.dirt import DirtModel
-from planner.dwell import PAPER_DWELL
 from planner.grid import Grid
 from planner.plan import Plan, RobotPlan, plan_remaining
 
@@ -410,8 +409,11 @@ class Mission:
         if not units:
             return
         flat = np.zeros((grid.rows, grid.cols))
+        # Shares of equal work whatever the fleet's planner: the paper's partition balances
+        # dirt, and before a survey there is none to balance (on zero dirt it gave the whole
+        # floor to one robot and tripled the survey's time).
         self.survey_plan = await self._plan(
-            grid, flat, grid.free & ~_mask(grid, f.grid.nogo), units, tag="survey"
+            grid, flat, grid.free & ~_mask(grid, f.grid.nogo), units, tag="survey", method="default"
         )
         paths = {r.name: list(r.path) for r in self.survey_plan.robots}
         going = {u.name for u in units}
@@ -494,6 +496,7 @@ class Mission:
         remaining: npt.NDArray[np.bool_],
         units: Sequence[RobotUnit],
         tag: str,
+        method: str | None = None,
     ) -> Plan:
         f = self.fleet
         starts = [self.current_cell(u) for u in units]
@@ -510,9 +513,9 @@ class Mission:
                 remaining,
                 starts,
                 names=names,
-                method=f.options.plan_method,
-                # The paper's dwell per 0.4 m cell, for cells of this grid's size.
-                dwell_table=PAPER_DWELL.for_cell(grid.cell_size),
+                method=f.options.plan_method if method is None else method,
+                # The configured dwell per 0.4 m cell, for cells of this grid's size.
+                dwell_table=f.options.dwell_table.for_cell(grid.cell_size),
                 speed_m_s=f.options.clean_speed_m_s,
                 seed=f.options.seed,
             )

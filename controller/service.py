@@ -22,6 +22,7 @@ from controller.control import ControlServer
 from controller.fleet import Fleet, FleetOptions, RobotSpec
 from controller.sdnotify import Notifier
 from controller.store import Store
+from planner.dwell import DwellTable
 
 log = structlog.get_logger("service")
 
@@ -34,12 +35,19 @@ def fleet_from_config(
     **kw: Any,
 ) -> Fleet:
     robots = [RobotSpec(r.name, r.oi, r.laser, r.dock, r.baud, r.enabled) for r in cfg.robots]
-    options = FleetOptions(
+    return Fleet(robots, store, clock=clock, options=options_of(cfg), publish=publish, **kw)
+
+
+def options_of(cfg: FleetConfig) -> FleetOptions:
+    """The fleet options a config file asks for: every key that tunes the fleet lands here."""
+    return FleetOptions(
         cell_size_m=cfg.cell_size_m,
         clean_speed_m_s=cfg.motion.cleaning_speed_m_s,
+        max_accel_m_s2=cfg.motion.max_accel_m_s2,
         dock_below_frac=cfg.battery.dock_below_pct / 100.0,
+        charged_frac=cfg.battery.resume_above_pct / 100.0,
+        dwell_table=DwellTable(cfg.dwell.edges, cfg.dwell.seconds),
     )
-    return Fleet(robots, store, clock=clock, options=options, publish=publish, **kw)
 
 
 def adopt_map_file(fleet: Fleet, cfg: FleetConfig) -> None:

@@ -138,3 +138,22 @@ def test_bad_input_is_one_line_and_exit_2(
     assert len(err.strip().splitlines()) == 1
     assert needle in err
     assert not (files["dir"] / "o.json").exists()
+
+
+def test_dwell_follows_the_cell_size(files: dict[str, Path]) -> None:
+    # The same dirt density on cells half as wide: a quarter of the counts per cell, and
+    # each cell dwells a quarter as long (the paper's table is per 0.4 m cell).
+    seconds = {}
+    for cell, counts in ((0.4, 40.0), (0.2, 10.0)):
+        dirt = files["dir"] / f"flat-{cell}.npy"
+        np.save(dirt, np.full((6, 8), counts))
+        out = files["dir"] / f"flat-{cell}.json"
+        rc = main(
+            ["plan", "--map", str(files["map"]), "--dirt", str(dirt), "--robots", "1",
+             "--cell-size", str(cell), "--out", str(out)]
+        )  # fmt: skip
+        assert rc == 0
+        p = Plan.from_json(json.loads(out.read_text()))
+        seconds[cell] = max(p.robots[0].dwell_s)
+    assert seconds[0.4] == 2.0  # [40, 52) -> 2 s
+    assert seconds[0.2] == pytest.approx(seconds[0.4] / 4)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from controller.config import ConfigError, load_config, parse_config
 from controller.fleet import FleetOptions
+from planner.dwell import PAPER_DWELL
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet.example.toml"
 GOOD: dict[str, Any] = {
@@ -146,3 +147,25 @@ def test_cli_config_check(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     bad.write_text('[fleet]\nname = "x"\n[[robots]]\nname = "r1"\noi = "socket://h:1"\n')
     assert main(["config", "check", str(bad)]) == 2
     assert "robots[0].dock: missing" in capsys.readouterr().err
+
+
+def test_every_tuning_key_reaches_the_fleet() -> None:
+    from controller.service import options_of
+
+    doc = copy.deepcopy(GOOD)
+    doc["fleet"]["cell_size_m"] = 0.35
+    doc["motion"] = {"cleaning_speed_m_s": 0.3, "max_speed_m_s": 0.45, "max_accel_m_s2": 0.8}
+    doc["battery"] = {"dock_below_pct": 25, "resume_above_pct": 80}
+    doc["dwell"] = {"edges": [5, 10], "seconds": [0, 2, 4]}
+    opts = options_of(parse_config(doc, "x.toml"))
+    assert (opts.cell_size_m, opts.clean_speed_m_s, opts.max_accel_m_s2) == (0.35, 0.3, 0.8)
+    assert opts.dock_below_frac == pytest.approx(0.25)
+    assert opts.charged_frac == pytest.approx(0.8)
+    assert opts.dwell_table.edges == (5, 10) and opts.dwell_table.seconds == (0, 2, 4)
+    # The defaults a file without these keys gets are the fleet's own, the dwell the paper's.
+    base = options_of(parse_config(copy.deepcopy(GOOD), "x.toml"))
+    assert base.dwell_table == PAPER_DWELL
+    fleet_default = FleetOptions()
+    assert base.cell_size_m == fleet_default.cell_size_m
+    assert base.clean_speed_m_s == fleet_default.clean_speed_m_s
+    assert base.max_accel_m_s2 == fleet_default.max_accel_m_s2

@@ -146,7 +146,13 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
         assert b["survey"]["status"] == c["survey"]["status"] == "done"
         for res in (b, c):
             survey = out / f"run-{run['run']:02d}" / f"survey-{res['arm']}" / "survey.json"
-            assert json.loads(survey.read_text())["method"] == res["method"]
+            info = json.loads(survey.read_text())
+            assert info["method"] == res["method"]
+            # Either arm's survey splits the floor into equal work: the paper's partition,
+            # balancing the dirt no survey has seen yet, gave it all to one robot.
+            first = info["mission"]["plans"][0]
+            assert first["tag"] == "survey" and len(first["robots"]) == 2
+            assert first["makespan_s"] <= 1.5 * first["lower_bound_s"], first
         assert b["n_robots"] == c["n_robots"] == 2 and len(b["robots"]) == 2
         assert b["method"] == "paper" and c["method"] == "default"
         assert run["arms"]["a"]["dirt"]["initial"] == b["dirt"]["initial"] == c["dirt"]["initial"]

@@ -158,13 +158,17 @@ def _run(args: argparse.Namespace) -> int:
         raise BadInput(f"{n} robots but the map has only {grid.n_free} free cells")
     if starts is None:
         starts = default_starts(grid, n)
-    from planner.dwell import DEFAULT_SPEED_M_S
+    from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
     from planner.plan import plan
 
     speed = DEFAULT_SPEED_M_S if args.speed is None else args.speed
     if not speed > 0:
         raise BadInput(f"--speed must be in (0, inf) m/s, got {speed}")
-    result = plan(grid, dirt, starts, method=args.method, speed_m_s=speed, seed=args.seed)
+    # The dirt is counts per cell of this grid; the paper's table counts per 0.4 m cell.
+    table = PAPER_DWELL.for_cell(grid.cell_size)
+    result = plan(
+        grid, dirt, starts, method=args.method, speed_m_s=speed, seed=args.seed, dwell_table=table
+    )
     out = Path(args.out)
     try:
         out.write_text(json.dumps(result.to_json()) + "\n")
