@@ -83,6 +83,9 @@ class AgentConfig:
 
 
 Report = Callable[["RobotAgent", str, dict[str, Any]], None]
+# Where a cell lies on the floor: its centre in the map frame and its size (either None
+# when not known), stored with each reading and cleaning event.
+Frame = tuple[tuple[float, float] | None, float | None]
 
 
 def compose(a: Pose2D, b: Pose2D) -> Pose2D:
@@ -112,6 +115,7 @@ class RobotAgent:
         opener: Opener = _default_opener,
         on_report: Report | None = None,
         centres: CellGeometry | None = None,
+        cell_size: Callable[[], float] | None = None,
     ) -> None:
         self.name = name
         self.clock: Clock = clock if clock is not None else LoopClock()
@@ -120,6 +124,8 @@ class RobotAgent:
         # Plain cell centres: the follower's fallback when a wall-hugging point cannot be
         # reached (see CellPathFollower.centres); None: no fallback.
         self.centres = centres
+        # The size of today's cells, stored with each centre (None: not recorded).
+        self.cell_size = cell_size
         self.reservations = reservations
         self.neighbors = neighbors
         self.cell_of = cell_of
@@ -150,7 +156,7 @@ class RobotAgent:
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
         self.bump_count = 0  # bumper presses seen (rising edges), in any state
         # cell, entered t, dirt sum, the cell's centre (x, y) or None
-        self._visit: tuple[Cell, float, float, tuple[float, float] | None] | None = None
+        self._visit: tuple[Cell, float, float, Frame] | None = None
         self._dwell: dict[Cell, float] = {}
         self.crashed: BaseException | None = None
 
@@ -272,17 +278,23 @@ class RobotAgent:
             self._visit = (cell, self._visit[1], self._visit[2] + reading, self._visit[3])
             return
         self._end_visit()
-        self._visit = (cell, f.t, reading, self._centre_xy(cell))
+        self._visit = (cell, f.t, reading, self._frame(cell))
 
-    def _centre_xy(self, cell: Cell) -> tuple[float, float] | None:
-        """The cell's plain centre in the map frame, stored beside (row, col): the grid of a
-        later map may lay its cells elsewhere, and the reading must find its floor again."""
+    def _frame(self, cell: Cell) -> Frame:
+        """The cell's plain centre in the map frame and its size, stored beside (row, col):
+        the grid of a later map may lay its cells elsewhere or make them another size, and
+        the reading must find its floor again."""
         if self.centres is None:
-            return None
+            return None, None
         try:
-            return self.centres.center_of(*cell)
+            xy = self.centres.center_of(*cell)
         except ValueError:
-            return None  # a cell of a grid just replaced
+            return None, None  # a cell of a grid just replaced
+        try:
+            size = None if self.cell_size is None else float(self.cell_size())
+        except ValueError:
+            size = None
+        return xy, size
 
     def _end_visit(self) -> None:
         # One observation per cell visit: the sum of the dirt detector over the visit.
@@ -294,10 +306,10 @@ class RobotAgent:
             and self._cleaning
             and self.state in (State.SURVEY, State.CLEAN)
         ):
-            cell, t, total, xy = self._visit
+            cell, t, total, (xy, size) = self._visit
             # The store keeps calendar time; the visit began at loop time t.
             wall_t = t + (self.clock.wall() - self.clock.now())
-            self.store.add_dirt(self.name, cell, wall_t, total, self.mission_id, xy=xy)
+            self.store.add_dirt(self.name, cell, wall_t, total, self.mission_id, xy=xy, cell_m=size)
             self.dirt_observations += 1
         self._visit = None
 
@@ -468,13 +480,15 @@ class RobotAgent:
         for cell in out.cells_done:
             self.cells_done.append(cell)
             if self.store is not None and self.state is State.CLEAN:
+                xy, size = self._frame(cell)
                 self.store.add_cleaning(
                     self.name,
                     cell,
                     self.clock.wall(),
                     self._dwell.get(cell, 0.0),
                     self.mission_id,
-                    xy=self._centre_xy(cell),
+                    xy=xy,
+                    cell_m=size,
                 )
         if out.cells_skipped:
             self.cells_skipped.extend(out.cells_skipped)

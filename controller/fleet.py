@@ -493,6 +493,7 @@ class RobotUnit:
             reservations=fleet.reservations,
             neighbors=fleet.grid.neighbors,
             centres=CellCenters(fleet.grid.plain_center_of),
+            cell_size=lambda: fleet.grid.require().cell_size,
             cell_of=fleet.grid.reading_cell_of,
             start_pose=Pose2D(*spec.dock),
             pose_source=self.pose,

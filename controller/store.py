@@ -33,7 +33,7 @@ import numpy.typing as npt
 T = TypeVar("T")
 
 DB_NAME = "cleanfleet.sqlite3"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -53,7 +53,8 @@ CREATE TABLE IF NOT EXISTS dirt_observations (
     t REAL NOT NULL,
     reading REAL NOT NULL,
     x REAL,
-    y REAL
+    y REAL,
+    cell_m REAL
 );
 CREATE INDEX IF NOT EXISTS dirt_by_cell ON dirt_observations (r, c, t);
 CREATE TABLE IF NOT EXISTS cleaning_events (
@@ -65,7 +66,8 @@ CREATE TABLE IF NOT EXISTS cleaning_events (
     t REAL NOT NULL,
     duration_s REAL NOT NULL,
     x REAL,
-    y REAL
+    y REAL,
+    cell_m REAL
 );
 CREATE INDEX IF NOT EXISTS cleaning_by_cell ON cleaning_events (r, c, t);
 CREATE TABLE IF NOT EXISTS maps (
@@ -90,13 +92,15 @@ CREATE TABLE IF NOT EXISTS robot_events (
 class CellSeries:
     """Per-observation arrays for rebuilding a dirt model: ``cells`` is (N, 2) of (row, col)
     on the grid of the time; ``xy`` (N, 2) the centre of that cell in the map frame, NaN
-    where it was not recorded (rows written before schema 2)."""
+    where it was not recorded (rows written before schema 2); ``cell_m`` (N,) that grid's
+    cell size, NaN where not recorded (before schema 3)."""
 
     cells: npt.NDArray[np.int64]
     times: npt.NDArray[np.float64]
     values: npt.NDArray[np.float64]  # dirt readings, or cleaning durations
     robots: tuple[str, ...]
     xy: npt.NDArray[np.float64] | None = None
+    cell_m: npt.NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -255,15 +259,18 @@ class Store:
         reading: float,
         mission_id: int | None = None,
         xy: tuple[float, float] | None = None,
+        cell_m: float | None = None,
     ) -> None:
-        """One dirt reading of ``cell``; ``xy`` is the cell's centre in the map frame, so the
-        reading finds its floor again on a later grid (a new map, cells laid elsewhere)."""
+        """One dirt reading of ``cell``; ``xy`` is the cell's centre in the map frame and
+        ``cell_m`` its size, so the reading finds its floor again on a later grid (a new map,
+        cells laid elsewhere or of another size)."""
         r, c = _cell(cell)
         x, y = _xy(xy)
+        size = _cell_m(cell_m)
         self._put(
-            "INSERT INTO dirt_observations (mission_id, robot, r, c, t, reading, x, y) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (mission_id, robot, r, c, float(t), float(reading), x, y),
+            "INSERT INTO dirt_observations (mission_id, robot, r, c, t, reading, x, y, cell_m) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (mission_id, robot, r, c, float(t), float(reading), x, y, size),
         )
 
     def add_cleaning(
@@ -274,15 +281,17 @@ class Store:
         duration_s: float,
         mission_id: int | None = None,
         xy: tuple[float, float] | None = None,
+        cell_m: float | None = None,
     ) -> None:
         r, c = _cell(cell)
         if not duration_s >= 0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
         x, y = _xy(xy)
+        size = _cell_m(cell_m)
         self._put(
-            "INSERT INTO cleaning_events (mission_id, robot, r, c, t, duration_s, x, y) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (mission_id, robot, r, c, float(t), float(duration_s), x, y),
+            "INSERT INTO cleaning_events (mission_id, robot, r, c, t, duration_s, x, y, cell_m) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (mission_id, robot, r, c, float(t), float(duration_s), x, y, size),
         )
 
     def add_robot_event(
@@ -417,7 +426,7 @@ def _cell(cell: tuple[int, int]) -> tuple[int, int]:
 
 
 def _series(con: sqlite3.Connection, table: str, column: str, since: float | None) -> CellSeries:
-    sql = f"SELECT r, c, t, {column}, robot, x, y FROM {table}"
+    sql = f"SELECT r, c, t, {column}, robot, x, y, cell_m FROM {table}"
     args: tuple[Any, ...] = ()
     if since is not None:
         sql += " WHERE t >= ?"
@@ -430,6 +439,7 @@ def _series(con: sqlite3.Connection, table: str, column: str, since: float | Non
             np.zeros(0, np.float64),
             (),
             np.zeros((0, 2), np.float64),
+            np.zeros(0, np.float64),
         )
     cells = np.array([(row[0], row[1]) for row in rows], dtype=np.int64)
     times = np.array([row[2] for row in rows], dtype=np.float64)
@@ -438,7 +448,8 @@ def _series(con: sqlite3.Connection, table: str, column: str, since: float | Non
         [(np.nan, np.nan) if row[5] is None else (row[5], row[6]) for row in rows],
         dtype=np.float64,
     )
-    return CellSeries(cells, times, values, tuple(row[4] for row in rows), xy)
+    size = np.array([np.nan if row[7] is None else row[7] for row in rows], dtype=np.float64)
+    return CellSeries(cells, times, values, tuple(row[4] for row in rows), xy, size)
 
 
 def _xy(xy: tuple[float, float] | None) -> tuple[float | None, float | None]:
@@ -450,11 +461,21 @@ def _xy(xy: tuple[float, float] | None) -> tuple[float | None, float | None]:
     return x, y
 
 
+def _cell_m(cell_m: float | None) -> float | None:
+    if cell_m is None:
+        return None
+    size = float(cell_m)
+    if not (math.isfinite(size) and size > 0):
+        raise ValueError(f"cell_m must be in (0, inf) m, got {cell_m!r}")
+    return size
+
+
 def _migrate(con: sqlite3.Connection) -> None:
     """Bring a store made by older code up to this schema: schema 1 had no cell centres
-    (x, y). Its rows keep NULL there and are read by (row, col) as before."""
+    (x, y), schema 2 no cell size (cell_m). Their rows keep NULL there: read by (row, col)
+    without a centre, and as a cell of today's size without a size."""
     for table in ("dirt_observations", "cleaning_events"):
         have = {row[1] for row in con.execute(f"PRAGMA table_info({table})")}
-        for col in ("x", "y"):
+        for col in ("x", "y", "cell_m"):
             if col not in have:
                 con.execute(f"ALTER TABLE {table} ADD COLUMN {col} REAL")

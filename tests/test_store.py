@@ -163,9 +163,40 @@ def test_a_store_from_schema_1_is_migrated_and_keeps_its_rows(tmp_path: Path) ->
     assert dirt.xy[1].tolist() == [1.8, 2.6]
     assert cleaned.xy is not None and np.isnan(cleaned.xy[0]).all()
     assert cleaned.xy[1].tolist() == [1.8, 2.6] and cleaned.values.tolist() == [1.5, 0.5]
+    assert dirt.cell_m is not None and np.isnan(dirt.cell_m).all()  # no size given either
     con = sqlite3.connect(tmp_path / DB_NAME)
-    assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("2",)
+    assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("3",)
     con.close()
+
+
+def test_a_store_from_schema_2_gains_the_cell_size(tmp_path: Path) -> None:
+    con = sqlite3.connect(tmp_path / DB_NAME)
+    con.executescript(_SCHEMA_1)
+    for table in ("dirt_observations", "cleaning_events"):
+        con.execute(f"ALTER TABLE {table} ADD COLUMN x REAL")
+        con.execute(f"ALTER TABLE {table} ADD COLUMN y REAL")
+    con.execute("UPDATE dirt_observations SET x = 1.4, y = 1.0")
+    con.execute("UPDATE meta SET value = '2'")
+    con.commit()
+    con.close()
+    with Store(tmp_path) as s:
+        s.add_dirt("r2", (4, 5), 20.0, 3.0, xy=(1.8, 2.6), cell_m=0.3)
+        s.add_cleaning("r2", (4, 5), 21.0, 0.5, xy=(1.8, 2.6), cell_m=0.3)
+        dirt = s.dirt_history_blocking()
+        cleaned = s.cleaning_history_blocking()
+    assert dirt.xy is not None and dirt.xy.tolist() == [[1.4, 1.0], [1.8, 2.6]]
+    assert dirt.cell_m is not None and np.isnan(dirt.cell_m[0]) and dirt.cell_m[1] == 0.3
+    assert cleaned.cell_m is not None and cleaned.cell_m[1] == 0.3
+
+
+def test_a_cell_size_must_be_positive(tmp_path: Path) -> None:
+    with Store(tmp_path) as s:
+        for bad in (0.0, -0.3, float("nan")):
+            with pytest.raises(ValueError, match="cell_m must be in"):
+                s.add_dirt("r1", (0, 0), 0.0, 1.0, xy=(0.2, 0.2), cell_m=bad)
+        with pytest.raises(ValueError, match="cell_m must be in"):
+            s.add_cleaning("r1", (0, 0), 0.0, 1.0, xy=(0.2, 0.2), cell_m=float("inf"))
+        assert len(s.dirt_history_blocking()) == 0
 
 
 def test_a_newer_schema_version_is_not_lowered(tmp_path: Path) -> None:
