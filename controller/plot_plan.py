@@ -21,6 +21,21 @@ def _masked(values: npt.NDArray[np.float64], free: npt.NDArray[np.bool_]) -> np.
     return np.ma.masked_array(values, mask=~free)
 
 
+def dirt_scale(dirt: npt.ArrayLike, free: npt.ArrayLike) -> tuple[float | None, str]:
+    """Colour scale top for a dirt map and the colour bar's ``extend``: a few cells far above
+    the rest (a border cell that reads the floor beyond it, one short exposure) would make
+    every other cell the palest colour, so the scale stops at the 99th percentile of the
+    free cells when the largest is 1.5 times that or more, and the bar says so."""
+    d = np.asarray(dirt, dtype=np.float64)[np.asarray(free, dtype=np.bool_)]
+    d = d[np.isfinite(d)]
+    if not d.size:
+        return None, "neither"
+    top, p99 = float(d.max()), float(np.percentile(d, 99))
+    if p99 > 0 and top >= 1.5 * p99:
+        return p99, "max"
+    return None, "neither"
+
+
 def _palette(n: int) -> ListedColormap:
     base = [
         "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#b07aa1",
@@ -54,9 +69,12 @@ def render_plan(plan: Plan, dirt: npt.ArrayLike, path: str | Path, *, dpi: int =
     cmap_regions = _palette(len(plan.robots))
     times = ", ".join(f"{r.time_s:.0f}" for r in plan.robots)
 
-    im = axes[0].imshow(_masked(dirt_a, free), cmap="YlOrBr", interpolation="nearest")
+    vmax, extend = dirt_scale(dirt_a, free)
+    im = axes[0].imshow(
+        _masked(dirt_a, free), cmap="YlOrBr", interpolation="nearest", vmin=0, vmax=vmax
+    )
     axes[0].set_title("expected dirt")
-    fig.colorbar(im, ax=axes[0], fraction=0.046, pad=0.02)
+    fig.colorbar(im, ax=axes[0], fraction=0.046, pad=0.02, extend=extend)
 
     lab = np.ma.masked_array(labels, mask=labels < 0)
     axes[1].imshow(

@@ -316,14 +316,21 @@ def _save(fig: Figure, path: Path) -> None:
 
 def write_plan_pictures(out: Path, plan: Plan, dirt: F64) -> list[str]:
     """dirt_map.png, partition.png, tours.png, dwell.png (and the planner's plan.png)."""
-    from controller.plot_plan import render_plan
+    from controller.plot_plan import dirt_scale, render_plan
 
     grid = plan.grid
     free = np.asarray(grid.free)
     names = []
     fig, ax = _axes(grid, "expected dirt per cell (dirt counts)")
-    im = ax.imshow(_masked(np.where(free, dirt, 0.0), free), cmap="YlOrBr", interpolation="nearest")
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    vmax, extend = dirt_scale(dirt, free)
+    im = ax.imshow(
+        _masked(np.where(free, dirt, 0.0), free),
+        cmap="YlOrBr",
+        interpolation="nearest",
+        vmin=0,
+        vmax=vmax,
+    )
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend=extend)
     _save(fig, out / "dirt_map.png")
     names.append("dirt_map.png")
 

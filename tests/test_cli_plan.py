@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.cli import main
 from controller.cli.plan import default_starts
@@ -77,7 +79,11 @@ def test_plan_on_a_ros_map_with_default_starts(
     occ[20:28, 30:34] = 0  # a door in the wall
     yaml = files["dir"] / "ros.yaml"
     save_ros_map(yaml, occ, 0.05)
+    # The fleet's 0.3 m cells by default; this test's arithmetic is on 0.4 m ones.
     assert main(["plan", "--map", str(yaml), "--grid-info"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["cell_size_m"] == 0.3 and (info["rows"], info["cols"]) == (8, 10)
+    assert main(["plan", "--map", str(yaml), "--grid-info", "--cell-size", "0.4"]) == 0
     info = json.loads(capsys.readouterr().out)
     grid_rows, grid_cols = info["rows"], info["cols"]
     assert (grid_rows, grid_cols) == (6, 8)  # 0.4 m cells
@@ -97,6 +103,8 @@ def test_plan_on_a_ros_map_with_default_starts(
             str(out),
             "--method",
             "paper",
+            "--cell-size",
+            "0.4",
         ]
     )
     assert rc == 0
@@ -157,3 +165,24 @@ def test_dwell_follows_the_cell_size(files: dict[str, Path]) -> None:
         seconds[cell] = max(p.robots[0].dwell_s)
     assert seconds[0.4] == 2.0  # [40, 52) -> 2 s
     assert seconds[0.2] == pytest.approx(seconds[0.4] / 4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0, 100), min_size=1, max_size=200), st.floats(1.5, 20))
+def test_a_few_outliers_do_not_wash_out_the_dirt_map(values: list[float], k: float) -> None:
+    from controller.plot_plan import dirt_scale
+
+    d = np.array(values)
+    free = np.ones(d.shape, dtype=bool)
+    vmax, extend = dirt_scale(d, free)
+    p99 = float(np.percentile(d, 99))
+    if vmax is None:
+        assert extend == "neither" and (d.max() < 1.5 * p99 or p99 == 0)
+    else:
+        assert extend == "max" and vmax == pytest.approx(p99) and d.max() >= 1.5 * p99
+    # One cell k times the 99th percentile of an even floor is clipped, the floor is not.
+    even = np.concatenate([np.full(300, 10.0), [10.0 * k]])
+    vmax, extend = dirt_scale(even, np.ones(even.shape, dtype=bool))
+    assert vmax == pytest.approx(10.0) and extend == "max"
+    assert dirt_scale(np.full(5, 3.0), np.ones(5, dtype=bool)) == (None, "neither")
+    assert dirt_scale(np.full(5, 3.0), np.zeros(5, dtype=bool)) == (None, "neither")

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from controller.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
 from planner.grid import Grid
 
 EXIT_BAD_INPUT = 2
@@ -34,8 +35,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--starts", nargs="+", metavar="R,C", help="start (dock) cells as row,col; row 0 = top"
     )
     parser.add_argument("--method", choices=("default", "paper"), default="default")
-    parser.add_argument("--cell-size", type=float, default=0.4, help="cleaning cell, metres")
-    parser.add_argument("--speed", type=float, default=None, help="cleaning speed, m/s")
+    parser.add_argument(
+        "--cell-size",
+        type=float,
+        default=DEFAULT_CELL_SIZE_M,
+        help=f"cleaning cell, metres (default {DEFAULT_CELL_SIZE_M}, the fleet's)",
+    )
+    parser.add_argument(
+        "--speed",
+        type=float,
+        default=DEFAULT_CLEANING_SPEED_M_S,
+        help=f"cleaning speed, m/s (default {DEFAULT_CLEANING_SPEED_M_S}, the fleet's)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="plan JSON to write")
     parser.add_argument("--png", help="picture to write (dirt, regions, tours, dwell)")
@@ -158,10 +169,10 @@ def _run(args: argparse.Namespace) -> int:
         raise BadInput(f"{n} robots but the map has only {grid.n_free} free cells")
     if starts is None:
         starts = default_starts(grid, n)
-    from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
+    from planner.dwell import PAPER_DWELL
     from planner.plan import plan
 
-    speed = DEFAULT_SPEED_M_S if args.speed is None else args.speed
+    speed = args.speed
     if not speed > 0:
         raise BadInput(f"--speed must be in (0, inf) m/s, got {speed}")
     # The dirt is counts per cell of this grid; the paper's table counts per 0.4 m cell.
