@@ -453,6 +453,21 @@ class ArmSpec:
             raise ValueError(f"seed must be in 0..{MAX_SEED}, got {self.seed!r}")
         if not 1 <= self.robots <= 32:
             raise ValueError(f"robots must be in 1..32, got {self.robots!r}")
+        if self.arm != "a":
+            _check_docks(self.world, self.robots)
+
+
+def _check_docks(world: str, robots: int) -> None:
+    """A fleet arm needs a dock per robot: one the world starts on free floor would be given
+    a dock at the map's origin and sent home there."""
+    try:
+        docks = len(json.loads(Path(world).read_text()).get("docks", []))
+    except (OSError, ValueError, AttributeError):
+        return  # not readable here: loading the world reports it properly
+    if robots > docks:
+        raise ValueError(
+            f"robots must be in 1..{docks} for {Path(world).name} (a dock per robot), got {robots}"
+        )
 
 
 def _battery_totals(robots: list[dict[str, Any]]) -> dict[str, float]:
@@ -993,6 +1008,8 @@ class ExperimentConfig:
             raise ValueError(f"runs must be in 1..1000, got {self.runs!r}")
         if not 1 <= self.robots <= 32:
             raise ValueError(f"robots must be in 1..32, got {self.robots!r}")
+        if any(a != "a" for a in self.arms):
+            _check_docks(self.world, self.robots)
         if not 1 <= self.jobs <= 64:
             raise ValueError(f"jobs must be in 1..64, got {self.jobs!r}")
         if not self.arms or any(a not in ARMS for a in self.arms):

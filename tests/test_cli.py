@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -32,3 +33,14 @@ def test_console_script_runs() -> None:
 def test_bench_fleet_rejects_a_laser_skip_out_of_range() -> None:
     with pytest.raises(SystemExit, match=r"--laser-skip must be in 0\.\.9, got 10"):
         main(["bench", "fleet", "--laser-skip", "10", "--sizes", "3"])
+
+
+def test_sim_refuses_more_robots_than_the_world_has_docks(tmp_path: Path) -> None:
+    # The factory has three docks; a fourth robot would start on the floor with no home
+    # (it used to end in a TypeError once the world was running).
+    with pytest.raises(SystemExit, match=r"--robots must be in 1\.\.3 for factory\.json"):
+        main(["sim", "--robots", "5", "--out", str(tmp_path / "run")])
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(SystemExit, match="cannot read"):
+        main(["sim", "--world", str(bad), "--out", str(tmp_path / "run2")])

@@ -86,6 +86,12 @@ def test_specs_reject_out_of_range() -> None:
         ExperimentConfig(jobs=0)
     with pytest.raises(ValueError, match="arms"):
         ExperimentConfig(arms=("q",))
+    # The factory has three docks: a fourth fleet robot would have none to go home to.
+    with pytest.raises(ValueError, match=r"robots must be in 1\.\.3 for factory\.json"):
+        ExperimentConfig(robots=4)
+    with pytest.raises(ValueError, match=r"robots must be in 1\.\.3"):
+        ArmSpec("c", 1, robots=4)
+    assert ExperimentConfig(robots=4, arms=("a",)).robots == 4  # the built-in arm is alone
 
 
 @pytest.fixture(scope="module")
@@ -239,8 +245,13 @@ def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
     world = small_world(tmp_path)
     assert cli_main(["experiment", "--world", str(world), "--replay", "1"]) == 2
     assert "--arm" in capsys.readouterr().err
-    assert cli_main(["experiment", "--world", str(world), "--jobs", "0"]) == 2
+    assert cli_main(["experiment", "--world", str(world), "--robots", "2", "--jobs", "0"]) == 2
     assert "jobs" in capsys.readouterr().err
+    # Three robots (the default) on a world of two docks: said before any run starts.
+    assert cli_main(["experiment", "--world", str(world)]) == 2
+    assert "robots must be in 1..2 for room.json" in capsys.readouterr().err
+    assert cli_main(["experiment", "--world", str(world), "--replay", "1", "--arm", "c"]) == 2
+    assert "a dock per robot" in capsys.readouterr().err
 
 
 def test_figures_written(miniature: tuple[dict[str, Any], Path, Path]) -> None:

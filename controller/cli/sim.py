@@ -87,6 +87,17 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--survey-passes must be in 1..20, got {args.survey_passes}")
     if not args.world.is_file():
         raise SystemExit(f"--world: no such file {args.world}")
+    # Every robot of a fleet has its dock (the config requires one per robot): a robot the
+    # world starts on free floor would have nowhere to go home to.
+    try:
+        docks = len(json.loads(args.world.read_text()).get("docks", []))
+    except (OSError, ValueError, AttributeError) as exc:
+        raise SystemExit(f"--world: cannot read {args.world}: {exc}") from None
+    if args.robots > docks:
+        raise SystemExit(
+            f"--robots must be in 1..{docks} for {args.world.name} (one dock per robot, "
+            f"it has {docks}), got {args.robots}"
+        )
     if args.night is not None and not (math.isfinite(args.night) and 0 <= args.night <= 86_400):
         raise SystemExit(f"--night must be in [0, 86400] s, got {args.night}")
     if not (math.isfinite(args.timeout) and args.timeout > 0):
