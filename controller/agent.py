@@ -150,12 +150,15 @@ class RobotAgent:
         self._cleaning = False
         self._cleaning_epoch = -1
         self._charged_reported = False
+        # Sent home by a low battery: it stays on its dock, taking no task, until charged
+        # (AgentConfig.charged_frac, the config's battery.resume_above_pct).
+        self.recharging = False
         self.cells_done: list[Cell] = []
         self.cells_skipped: list[Cell] = []
         self.skip_reasons: list[str] = []  # one per cells_skipped entry
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
         self.bump_count = 0  # bumper presses seen (rising edges), in any state
-        # cell, entered t, dirt sum, the cell's centre (x, y) or None
+        # cell, entered t, dirt sum, where the cell lies (centre and size, or None)
         self._visit: tuple[Cell, float, float, Frame] | None = None
         self._dwell: dict[Cell, float] = {}
         self.crashed: BaseException | None = None
@@ -200,6 +203,7 @@ class RobotAgent:
             "state": self.state.value,
             "link": self.supervisor.state.value,
             "battery_frac": None if latest is None else latest.battery_frac,
+            "recharging": self.recharging,
             "cells_done": len(self.cells_done),
             "dirt_observations": self.dirt_observations,
             "cells_remaining": len(self.remaining),
@@ -258,6 +262,7 @@ class RobotAgent:
                 # Once per stay on the dock: on every frame it was 66 events a second per
                 # robot (400 at --speed 6), each a transition, a log line and a report.
                 self._charged_reported = True
+                self.recharging = False
                 self._handle(Event.CHARGED)
         else:
             self._charged_reported = False
@@ -333,6 +338,8 @@ class RobotAgent:
         t = self.machine.handle(event)
         if not t.changed and not t.actions:
             return t
+        if event is Event.LOW_BATTERY:
+            self.recharging = True
         self.log.info(
             "robot_state",
             old=t.source.value,

@@ -145,7 +145,8 @@ class FleetOptions:
     #: Dwell seconds per expected dirt for the paper's 0.4 m cell (``[dwell]`` in the fleet
     #: config); a grid of other cells gets it scaled by area (``DwellTable.for_cell``).
     dwell_table: DwellTable = PAPER_DWELL
-    #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``).
+    #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``); one
+    #: sent home by a low battery takes no task until then.
     charged_frac: float = 0.95
     max_accel_m_s2: float = 0.5  # the follower's linear acceleration and braking limit
 
@@ -547,6 +548,7 @@ class RobotUnit:
             and self.failed is None
             and self.agent.crashed is None
             and self.state in (State.IDLE, State.CHARGING)
+            and not self.agent.recharging  # home on a low battery: charging to resume first
         )
 
     def snapshot(self) -> dict[str, Any]:

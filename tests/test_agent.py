@@ -246,3 +246,39 @@ def test_dirt_is_read_only_with_the_vacuum_on(tmp_path: Path) -> None:
             assert tuple(xy) == GRID.center_of(int(r), int(c))
     # Calendar time: the store's stamps are Unix seconds, comparable across restarts.
     assert dirt.times.min() > 1.7e9
+
+
+def test_a_robot_sent_home_by_a_low_battery_takes_no_task_until_charged() -> None:
+    from types import SimpleNamespace
+
+    from controller.fleet import RobotUnit
+
+    seen: dict[str, object] = {}
+
+    async def scenario(agent: RobotAgent, pump: DevicePump, body: OpenFloorBody) -> None:
+        battery = pump.device.battery
+        assert not agent.recharging
+        battery.charge_mah = 0.1 * battery.capacity_mah  # under dock_below (20 %)
+        await until(lambda: agent.state is State.DOCKING, agent.clock)
+        assert agent.recharging
+        body.on_home_base = True
+        await until(lambda: agent.state is State.CHARGING, agent.clock)
+        await agent.clock.sleep(1.0)
+        seen["on_dock"] = agent.recharging  # still low: it waits on the dock
+        battery.charge_mah = 0.9 * battery.capacity_mah  # the config's resume_above_pct
+        await agent.clock.sleep(0.5)
+        seen["charged"] = agent.recharging
+
+    agent = run_agent(scenario, config=AgentConfig(charged_frac=0.85))
+    assert seen == {"on_dock": True, "charged": False}
+    # The fleet does not hand a recharging robot a task (RobotUnit.available).
+    unit = SimpleNamespace(
+        enabled=True,
+        failed=None,
+        state=State.CHARGING,
+        agent=SimpleNamespace(crashed=None, recharging=True),
+    )
+    assert RobotUnit.available.fget(unit) is False  # type: ignore[attr-defined]
+    unit.agent.recharging = False
+    assert RobotUnit.available.fget(unit) is True  # type: ignore[attr-defined]
+    assert agent.snapshot()["recharging"] is False
