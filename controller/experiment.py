@@ -20,8 +20,8 @@ cleanfleet's 0.3 m at 0.4 m/s: a reading is a count per cell of the grid it was 
 the :class:`~controller.fleet.Fleet` is given the floor plan (walls, machines, dock towers —
 what its laser would map; ``explore=True`` lets the first robot map instead), drives its dirt
 passes on a world with the run's survey seed (the same for both arms), docks, and leaves its
-store.  The arm then copies that store into a fresh world with the run's deposit, robots on their docks, and its clock set one dirt cycle (the deposit's age) after
-the survey, so the learned model predicts the dirt that is there.  The timed phase is plan →
+store.  The arm then copies that store into a fresh world with the run's deposit, robots on
+their docks, and its clock set one dirt cycle (the deposit's age) after the survey, so the learned model predicts the dirt that is there.  The timed phase is plan →
 clean → dock: from the plan phase's start (the planner runs on a thread, which costs no
 virtual time) to the moment the last robot is back on its dock — as arm (a) is timed from
 Clean to its dock.  Battery comes from the packets the fleet itself receives.
@@ -71,7 +71,7 @@ from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M
 from controller.sim.inprocess import TICK_S, SimWorld
 from controller.sim.world import ROBOT_RADIUS_M, World
-from controller.sim.worldfile import DEFAULT_WORLD, load_world
+from controller.sim.worldfile import DEFAULT_WORLD, dock_count, load_world
 from oi import commands
 from oi.packets import ChargingSources, ChargingState
 from oi.stream import Frame, StreamParser
@@ -461,8 +461,8 @@ def _check_docks(world: str, robots: int) -> None:
     """A fleet arm needs a dock per robot: one the world starts on free floor would be given
     a dock at the map's origin and sent home there."""
     try:
-        docks = len(json.loads(Path(world).read_text()).get("docks", []))
-    except (OSError, ValueError, AttributeError):
+        docks = dock_count(world)
+    except (OSError, ValueError):
         return  # not readable here: loading the world reports it properly
     if robots > docks:
         raise ValueError(

@@ -107,8 +107,8 @@ class FleetOptions:
     hug_margin_m: float = 0.05
     #: ... and let that point leave the cell by up to this much towards a neighbour the grid
     #: does not hold (partly a machine): that floor belongs to no cell, and it is where a
-    #: factory's dirt lies.  Measured on the factory, the experiment's 10 runs with the cells
-    #: placed by ``align_grid``: 0.08 m left 24.8 % of the dirt, 0.12 m 24.3 %, 0.16 m 24.2 %
+    #: factory's dirt lies.  Measured on the factory, the experiment's 10 runs with 0.4 m cells
+    #: placed by ``align_grid`` (not re-measured on 0.3 m cells): 0.08 m left 24.8 % of the dirt, 0.12 m 24.3 %, 0.16 m 24.2 %
     #: (0.20 m the same: where the robot fits bounds it), in 371, 371 and 374 s and 336, 336
     #: and 338 mAh.  (With the cells at the map's corner, 0.15 m had cost 29 % more time.)
     hug_reach_m: float = 0.16

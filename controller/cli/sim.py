@@ -89,9 +89,11 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--world: no such file {args.world}")
     # Every robot of a fleet has its dock (the config requires one per robot): a robot the
     # world starts on free floor would have nowhere to go home to.
+    from controller.sim.worldfile import dock_count
+
     try:
-        docks = len(json.loads(args.world.read_text()).get("docks", []))
-    except (OSError, ValueError, AttributeError) as exc:
+        docks = dock_count(args.world)
+    except (OSError, ValueError) as exc:
         raise SystemExit(f"--world: cannot read {args.world}: {exc}") from None
     if args.robots > docks:
         raise SystemExit(

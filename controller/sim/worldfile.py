@@ -218,3 +218,13 @@ def load_world(path: Path | str | None = None) -> tuple[World, DirtSettings]:
     if not isinstance(spec, dict):
         raise ValueError(f"{p}: a world file is a JSON object")
     return world_from_dict(spec, p.parent)
+
+
+def dock_count(path: Path | str) -> int:
+    """How many docks a world file places (a fleet needs one per robot); OSError or
+    ValueError when the file cannot be read as a world."""
+    p = Path(path)
+    spec = json.loads(p.read_text())
+    if not isinstance(spec, dict):
+        raise ValueError(f"{p}: a world file is a JSON object")
+    return len(spec.get("docks", []))
