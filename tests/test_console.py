@@ -6,6 +6,7 @@ import asyncio
 import os
 import pty
 import select
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -103,5 +104,6 @@ def test_console_over_pty() -> None:
         assert srv.server is not None
         asyncio.run_coroutine_threadsafe(srv.server.close(), srv.loop).result(5)
         srv.loop.call_soon_threadsafe(srv.loop.stop)
+        shutil.rmtree(path.parent, ignore_errors=True)
     assert ("dock", {"robot": "r1"}) in srv.calls
     assert proc.returncode == 0

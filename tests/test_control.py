@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import stat
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +28,12 @@ async def _handler(method: str, params: dict[str, Any]) -> Any:
     raise ControlError(-32601, f"unknown method {method!r}")
 
 
-def _short_dir() -> Path:
-    # Unix socket paths are limited to ~107 bytes; pytest's tmp_path can be longer.
-    return Path(tempfile.mkdtemp(prefix="cf-", dir="/tmp"))
+@contextlib.contextmanager
+def _short_dir() -> Iterator[Path]:
+    # Unix socket paths are limited to ~107 bytes; pytest's tmp_path can be longer.  Removed
+    # afterwards: the fuzz below makes one per example (it left thousands in /tmp before).
+    with tempfile.TemporaryDirectory(prefix="cf-", dir="/tmp") as d:
+        yield Path(d)
 
 
 def _run(coro: Any) -> Any:
@@ -36,8 +41,8 @@ def _run(coro: Any) -> Any:
 
 
 def test_socket_permissions_and_roundtrip() -> None:
-    async def main() -> None:
-        d = _short_dir() / "run"
+    async def main(tmp: Path) -> None:
+        d = tmp / "run"
         path = d / "control.sock"
         srv = ControlServer(_handler, path)
         await srv.start()
@@ -51,12 +56,13 @@ def test_socket_permissions_and_roundtrip() -> None:
         await srv.close()
         assert not path.exists()
 
-    _run(main())
+    with _short_dir() as tmp:
+        _run(main(tmp))
 
 
 def test_subscribers_get_events_and_slow_ones_lose_only_events() -> None:
-    async def main() -> None:
-        path = _short_dir() / "c.sock"
+    async def main(tmp: Path) -> None:
+        path = tmp / "c.sock"
         srv = ControlServer(_handler, path)
         await srv.start()
         c = await ControlClient.connect(path)
@@ -76,12 +82,13 @@ def test_subscribers_get_events_and_slow_ones_lose_only_events() -> None:
         await c.close()
         await srv.close()
 
-    _run(main())
+    with _short_dir() as tmp:
+        _run(main(tmp))
 
 
 def test_too_many_clients_refused() -> None:
-    async def main() -> None:
-        path = _short_dir() / "c.sock"
+    async def main(tmp: Path) -> None:
+        path = tmp / "c.sock"
         srv = ControlServer(_handler, path, max_clients=2)
         await srv.start()
         a = await ControlClient.connect(path)
@@ -96,7 +103,8 @@ def test_too_many_clients_refused() -> None:
         await b.close()
         await srv.close()
 
-    _run(main())
+    with _short_dir() as tmp:
+        _run(main(tmp))
 
 
 @given(
@@ -126,8 +134,8 @@ def test_too_many_clients_refused() -> None:
     )
 )
 def test_fuzz_keeps_serving(chunks: list[bytes]) -> None:
-    async def main() -> None:
-        path = _short_dir() / "f.sock"
+    async def main(tmp: Path) -> None:
+        path = tmp / "f.sock"
         srv = ControlServer(_handler, path)
         await srv.start()
         r, w = await asyncio.open_unix_connection(str(path), limit=MAX_LINE * 4)
@@ -148,7 +156,8 @@ def test_fuzz_keeps_serving(chunks: list[bytes]) -> None:
         await c.close()
         await srv.close()
 
-    _run(main())
+    with _short_dir() as tmp:
+        _run(main(tmp))
 
 
 def test_tcp_listener_is_loopback_only() -> None:

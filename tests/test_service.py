@@ -11,6 +11,7 @@ import asyncio
 import json
 import os
 import select
+import shutil
 import signal
 import socket
 import sqlite3
@@ -182,3 +183,4 @@ def test_sigterm_mid_mission_stops_robots_and_loses_nothing() -> None:
             world_proc.kill()
         drain.stop()
         notify.close()
+        shutil.rmtree(tmp, ignore_errors=True)
