@@ -21,6 +21,9 @@ from typing import Any
 # Measured on the experiment (README, "The paper's experiment"), not chosen by eye.
 DEFAULT_CELL_SIZE_M = 0.3
 DEFAULT_CLEANING_SPEED_M_S = 0.4
+# Battery thresholds (percent of capacity), one source for the config file and FleetOptions.
+DEFAULT_DOCK_BELOW_PCT = 20.0
+DEFAULT_RESUME_ABOVE_PCT = 95.0
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,31}$")
 BAUDS = (115200, 19200)
@@ -55,8 +58,8 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class BatteryConfig:
-    dock_below_pct: float = 20.0
-    resume_above_pct: float = 90.0
+    dock_below_pct: float = DEFAULT_DOCK_BELOW_PCT
+    resume_above_pct: float = DEFAULT_RESUME_ABOVE_PCT
 
 
 @dataclass(frozen=True)
@@ -239,8 +242,12 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
 
     b = c.table(data, "battery")
     c.unknown(b, {"dock_below_pct", "resume_above_pct"}, "battery")
-    dock_below = c.number(b, "dock_below_pct", "battery.dock_below_pct", 20.0, 1.0, 90.0)
-    resume = c.number(b, "resume_above_pct", "battery.resume_above_pct", 90.0, 2.0, 100.0)
+    dock_below = c.number(
+        b, "dock_below_pct", "battery.dock_below_pct", DEFAULT_DOCK_BELOW_PCT, 1.0, 90.0
+    )
+    resume = c.number(
+        b, "resume_above_pct", "battery.resume_above_pct", DEFAULT_RESUME_ABOVE_PCT, 2.0, 100.0
+    )
     if resume <= dock_below:
         raise c.fail(
             "battery.resume_above_pct",

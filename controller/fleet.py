@@ -32,7 +32,12 @@ import structlog
 
 from controller.agent import AgentConfig, RobotAgent
 from controller.clock import Clock, LoopClock
-from controller.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
+from controller.config import (
+    DEFAULT_CELL_SIZE_M,
+    DEFAULT_CLEANING_SPEED_M_S,
+    DEFAULT_DOCK_BELOW_PCT,
+    DEFAULT_RESUME_ABOVE_PCT,
+)
 from controller.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
 from controller.lagprobe import LagProbe
 from controller.lidar.link import ByteLink, LaserClient, LaserError
@@ -91,7 +96,7 @@ class FleetOptions:
     clean_speed_m_s: float = DEFAULT_CLEANING_SPEED_M_S
     plan_method: str = "default"
     seed: int = 0
-    dock_below_frac: float = 0.2
+    dock_below_frac: float = DEFAULT_DOCK_BELOW_PCT / 100.0
     #: Seconds of dirt build-up to plan for: the clean starts this long after the survey
     #: (robots charge meanwhile).  0 plans for the dirt present now.
     wait_before_clean_s: float = 0.0
@@ -147,7 +152,7 @@ class FleetOptions:
     dwell_table: DwellTable = PAPER_DWELL
     #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``); one
     #: sent home by a low battery takes no task until then.
-    charged_frac: float = 0.95
+    charged_frac: float = DEFAULT_RESUME_ABOVE_PCT / 100.0
     max_accel_m_s2: float = 0.5  # the follower's linear acceleration and braking limit
 
     def __post_init__(self) -> None:

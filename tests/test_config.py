@@ -95,6 +95,11 @@ def test_minimal_config_gets_defaults() -> None:
     assert (opts.cell_size_m, opts.clean_speed_m_s) == (0.3, 0.4)
     example = load_config(EXAMPLE)
     assert (example.cell_size_m, example.motion.cleaning_speed_m_s) == (0.3, 0.4)
+    # ... and the same battery thresholds (the example had said 90 % while the fleet used 95).
+    assert (example.battery.dock_below_pct, example.battery.resume_above_pct) == (
+        100.0 * opts.dock_below_frac,
+        100.0 * opts.charged_frac,
+    )
 
 
 @given(st.sampled_from(BREAKS), st.sampled_from(["a.toml", "/etc/cleanfleet/f.toml"]))
@@ -169,3 +174,5 @@ def test_every_tuning_key_reaches_the_fleet() -> None:
     assert base.cell_size_m == fleet_default.cell_size_m
     assert base.clean_speed_m_s == fleet_default.clean_speed_m_s
     assert base.max_accel_m_s2 == fleet_default.max_accel_m_s2
+    assert base.charged_frac == fleet_default.charged_frac
+    assert base.dock_below_frac == fleet_default.dock_below_frac
