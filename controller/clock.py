@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import asyncio
 import selectors
-import threading
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Coroutine
-from concurrent.futures import Executor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from concurrent.futures import Future as ConcurrentFuture
+from concurrent.futures import wait as futures_wait
 from typing import Any, Protocol, TypeVar, TypeVarTuple, Unpack
 
 T = TypeVar("T")
@@ -150,10 +151,13 @@ class _VirtualSelector(selectors.BaseSelector):
         return self._real.modify(fileobj, events, data)
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
-        if self._loop._outstanding_threads:
-            # Work is running in a thread (a plan, a scan match): time stands still until
-            # it reports back, so results never depend on how fast this machine is.
-            return self._real.select(timeout)
+        if self._loop._pending and timeout != 0:
+            # Work is running in a thread (a plan, a scan match) and nothing else is ready:
+            # time stands still until the oldest reports back, and its result is handed over
+            # now, so neither the time nor the place in the loop's order at which it arrives
+            # depends on how fast this machine is (VirtualTimeLoop.run_in_executor).
+            self._loop._deliver_oldest()
+            return self._real.select(0)
         self._polls += 1
         if len(self._real.get_map()) <= 1 and self._polls % _SELF_PIPE_POLL_EVERY:
             # Only the loop's self-pipe is registered (in-memory links): a thread's
@@ -200,8 +204,8 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     def __init__(self, start: float = 0.0) -> None:
         self._virtual_now = float(start)
-        self._outstanding_threads = 0
-        self._count_lock = threading.Lock()
+        # Executor work not yet handed back, oldest first: (the thread's future, the loop's).
+        self._pending: deque[tuple[ConcurrentFuture[Any], asyncio.Future[Any]]] = deque()
         real = selectors.DefaultSelector()
         super().__init__(selector=_VirtualSelector(self, real))
 
@@ -211,16 +215,50 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     def run_in_executor(
         self, executor: Executor | None, func: Callable[[Unpack[Ts]], T], *args: *Ts
     ) -> asyncio.Future[T]:
-        with self._count_lock:
-            self._outstanding_threads += 1
-        fut = super().run_in_executor(executor, func, *args)
+        """Run ``func`` on ``executor`` (the loop's default thread pool when None).
 
-        def _done(_: asyncio.Future[T] | ConcurrentFuture[T]) -> None:
-            with self._count_lock:
-                self._outstanding_threads -= 1
+        asyncio hands a thread's result back through ``call_soon_threadsafe`` whenever the
+        thread finishes, which puts it among the loop's ready callbacks at a place that
+        depends on the machine's speed: two scan matches in flight, or a match and a robot's
+        stream, could then be handled in either order and a seed would not replay.  Here a
+        result is handed back only when the loop has nothing else to do, one at a time in
+        the order the work was submitted (see ``_VirtualSelector.select``)."""
+        if self.is_closed():
+            raise RuntimeError("Event loop is closed")
+        if executor is None:
+            executor = self._default_pool()
+        out: asyncio.Future[T] = self.create_future()
+        work = executor.submit(func, *args)
 
-        fut.add_done_callback(_done)
-        return fut
+        def _cancelled(f: asyncio.Future[T]) -> None:
+            if f.cancelled():
+                work.cancel()  # not started yet: it never runs (as asyncio's own does)
+
+        out.add_done_callback(_cancelled)
+        self._pending.append((work, out))
+        return out
+
+    def _default_pool(self) -> Executor:
+        pool: Executor | None = getattr(self, "_default_executor", None)
+        if pool is None:
+            pool = ThreadPoolExecutor(thread_name_prefix="virtual-time")
+            self.set_default_executor(pool)
+        return pool
+
+    def _deliver_oldest(self) -> None:
+        """Wait for the oldest executor work and hand its outcome to its awaiting future."""
+        work, out = self._pending.popleft()
+        futures_wait([work])
+        if out.cancelled():
+            return
+        if work.cancelled():
+            out.cancel()
+            return
+        exc = work.exception()
+        if exc is not None:
+            out.set_exception(exc)
+        else:
+            out.set_result(work.result())
 
 
 def run_virtual(main: Coroutine[Any, Any, T] | Callable[[], Awaitable[T]], start: float = 0.0) -> T:

@@ -69,6 +69,64 @@ def test_time_stands_still_while_a_thread_works() -> None:
     assert elapsed == 0.0 and ticks == 0
 
 
+def _trace_with_threads(delays: list[float]) -> list[tuple[str, int, float]]:
+    """A loop with work in threads that take ``delays`` real seconds, stream-like tasks that
+    wake on timers and chains of ready callbacks: the order in which everything happens."""
+
+    async def main() -> list[tuple[str, int, float]]:
+        loop = asyncio.get_running_loop()
+        seen: list[tuple[str, int, float]] = []
+
+        def work(i: int, d: float) -> int:
+            time.sleep(d)
+            return i
+
+        async def job(i: int, d: float) -> None:
+            await asyncio.sleep(0.01 * (i % 3))
+            seen.append(("done", await loop.run_in_executor(None, work, i, d), loop.time()))
+
+        async def stream(k: int) -> None:
+            for n in range(6):
+                await asyncio.sleep(0.015)
+                for _ in range(k):  # a burst of ready callbacks at the same instant
+                    await asyncio.sleep(0)
+                seen.append((f"tick{k}", n, loop.time()))
+
+        await asyncio.gather(*(job(i, d) for i, d in enumerate(delays)), stream(1), stream(3))
+        return seen
+
+    return run_virtual(main)
+
+
+@given(st.lists(st.sampled_from([0.0, 0.002, 0.01, 0.03]), min_size=2, max_size=5))
+def test_thread_results_arrive_at_the_same_place_whatever_the_threads_speed(
+    delays: list[float],
+) -> None:
+    # asyncio's own hand-back (call_soon_threadsafe) put a result wherever the loop was when
+    # the thread finished: a slower thread, a busier machine, a different order.
+    assert _trace_with_threads(delays) == _trace_with_threads([0.0] * len(delays))
+
+
+def test_thread_errors_and_cancellation_on_virtual_time() -> None:
+    async def main() -> tuple[str, bool]:
+        loop = asyncio.get_running_loop()
+
+        def boom() -> None:
+            raise KeyError("k")
+
+        try:
+            await loop.run_in_executor(None, boom)
+            err = "none"
+        except KeyError as exc:
+            err = str(exc)
+        fut = loop.run_in_executor(None, time.sleep, 0.01)
+        fut.cancel()
+        await asyncio.sleep(0.1)  # the loop goes idle with the cancelled work outstanding
+        return err, fut.cancelled()
+
+    assert run_virtual(main) == ("'k'", True)
+
+
 def test_scaled_clock_divides_sleeps() -> None:
     async def main() -> tuple[float, float]:
         clock = ScaledClock(20.0)
