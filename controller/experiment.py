@@ -71,7 +71,7 @@ from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M
 from controller.sim.inprocess import TICK_S, SimWorld
 from controller.sim.world import ROBOT_RADIUS_M, World
-from controller.sim.worldfile import DEFAULT_WORLD, dock_count, load_world
+from controller.sim.worldfile import DEFAULT_WORLD, dock_count, keepout_of, load_world
 from oi import commands
 from oi.packets import ChargingSources, ChargingState
 from oi.stream import Frame, StreamParser
@@ -561,13 +561,6 @@ def survey_seed(seed: int) -> int:
     return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0] & MAX_SEED)
 
 
-def world_keepout(world: str) -> tuple[tuple[float, float, float, float], ...]:
-    """The world file's drop-offs as keep-out rectangles: the operator marks a pit the laser
-    cannot see, as a Roomba owner sets a virtual wall."""
-    spec = json.loads(Path(world).read_text())
-    return tuple((float(a), float(b), float(c), float(d)) for a, b, c, d in spec.get("cliffs", []))
-
-
 def fleet_options(world: str, seed: int, method: str) -> Any:
     from controller.fleet import FleetOptions
 
@@ -590,7 +583,7 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
         clean_speed_m_s=speed,
         hug_reach_m=reach,
         seed=seed,
-        keepout=world_keepout(world),
+        keepout=keepout_of(world),
         localization_workers=1,
         task_timeout_s=TASK_TIMEOUT_S,
     )

@@ -55,6 +55,7 @@ from controller.robot_state import Event, State
 from controller.safety import SafetyConfig
 from controller.store import Store
 from controller.supervisor import Backoff, Opener, SupervisorConfig, _default_opener
+from controller.turncost import DEFAULT_TURN_S, MAX_TURN_S
 from oi.link import Link, LinkError, open_link
 from oi.odometry import Pose2D
 from oi.packets import PacketId
@@ -154,6 +155,9 @@ class FleetOptions:
     #: sent home by a low battery takes no task until then.
     charged_frac: float = DEFAULT_RESUME_ABOVE_PCT / 100.0
     max_accel_m_s2: float = 0.5  # the follower's linear acceleration and braking limit
+    #: Seconds a change of direction adds to a tour over driving straight on (planner.plan's
+    #: ``turn_s``) until the fleet has measured it on its own tours (controller.turncost).
+    plan_turn_s: float = DEFAULT_TURN_S
 
     def __post_init__(self) -> None:
         checks: tuple[tuple[str, float, float, float], ...] = (
@@ -164,6 +168,7 @@ class FleetOptions:
             ("dock_below_frac", self.dock_below_frac, 0.0, 1.0),
             ("charged_frac", self.charged_frac, 0.01, 1.0),
             ("max_accel_m_s2", self.max_accel_m_s2, 0.05, 5.0),
+            ("plan_turn_s", self.plan_turn_s, 0.0, MAX_TURN_S),
             ("wait_before_clean_s", self.wait_before_clean_s, 0.0, 86_400.0),
             ("survey_interval_s", self.survey_interval_s, 0.0, 86_400.0),
             ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),

@@ -39,9 +39,11 @@ from controller.motion import Cell, PathStep, steps_from
 from controller.planwork import off_loop, warm_up
 from controller.robot_state import Event, State
 from controller.sweep import sweep_points
+from controller.turncost import TurnCost, store_key
 from planner.dirt import DirtModel
 from planner.grid import Grid
 from planner.plan import Plan, RobotPlan, plan_remaining
+from planner.tour import path_turns
 
 if TYPE_CHECKING:
     from controller.agent import RobotAgent
@@ -138,6 +140,11 @@ class Mission:
         self._round_base: dict[str, int] = {}
         self._skip_base: dict[str, int] = {}  # cells_skipped per robot when the round began
         self._replan = asyncio.Event()
+        # What a turn costs on a tour, for the plans' times: learned from every tour driven
+        # to its end (the survey's passes first), the fleet's setting until then.
+        self.turn_cost = TurnCost(prior_s=fleet.options.plan_turn_s)
+        self._turn_key: str | None = None  # the store's key, once read
+        self._round_end: float | None = None  # when the clean round's plan says it ends
 
     # -- the live view ------------------------------------------------------------------------
     def _live_done(self) -> set[Cell]:
@@ -157,6 +164,12 @@ class Mission:
             "cells_total": total,
             "cells_done": done,
             "fraction": (done / total) if total else 0.0,
+            # Seconds the running clean round's plan has left (its makespan counts turns).
+            "eta_s": (
+                max(0.0, self._round_end - self.fleet.clock.now())
+                if self.phase == "clean" and self._round_end is not None
+                else None
+            ),
             "failures": dict(self.stats.failures),
             "replans": self.stats.replans,
         }
@@ -298,6 +311,7 @@ class Mission:
                 self._fail(unit, unit.failed or f"crashed: {a.crashed!r}")
                 return "failed"
             if s is State.IDLE:
+                self._learn_turns(steps, now - start)
                 return "done"
             if s in (State.FAULT, State.ESTOP):
                 self._fail(unit, s.value)
@@ -318,6 +332,29 @@ class Mission:
             if now - start > self.fleet.options.task_timeout_s:
                 a.command(Event.STOP)
                 return "timeout"
+
+    async def _restore_turn_cost(self, cell_m: float) -> None:
+        """Start from what earlier missions on these cells at this speed learned."""
+        key = store_key(cell_m, self.fleet.options.clean_speed_m_s)
+        if key == self._turn_key:
+            return
+        self._turn_key = key
+        fresh = TurnCost(prior_s=self.fleet.options.plan_turn_s)
+        if fresh.restore(await self.fleet.store.meta(key)):
+            log.info("turn_cost_restored", turn_s=fresh.seconds, tours=fresh.tours)
+        self.turn_cost = fresh
+
+    def _learn_turns(self, steps: Sequence[PathStep], elapsed_s: float) -> None:
+        grid = self.fleet.grid.grid
+        if grid is None:
+            return
+        step_s = grid.cell_size / self.fleet.options.clean_speed_m_s
+        cells = [st.cell for st in steps]
+        dwell = sum(st.dwell_s for st in steps)
+        if self.turn_cost.add(elapsed_s, len(cells) - 1, step_s, dwell, path_turns(cells)):
+            log.debug("turn_cost", turn_s=self.turn_cost.seconds, tours=self.turn_cost.tours)
+            if self._turn_key is not None:
+                self.fleet.store.set_meta(self._turn_key, self.turn_cost.to_json())
 
     def current_cell(self, unit: RobotUnit) -> Cell:
         g = self.fleet.grid
@@ -491,6 +528,7 @@ class Mission:
         f = self.fleet
         starts = [self.current_cell(u) for u in units]
         names = [u.name for u in units]
+        await self._restore_turn_cost(grid.cell_size)
         probe = LagProbe(interval=0.002)
         probe.start()
         loop = asyncio.get_running_loop()
@@ -508,6 +546,7 @@ class Mission:
                 dwell_table=f.options.dwell_table.for_cell(grid.cell_size),
                 speed_m_s=f.options.clean_speed_m_s,
                 seed=f.options.seed,
+                turn_s=self.turn_cost.seconds,
             )
         finally:
             await probe.stop()
@@ -523,6 +562,8 @@ class Mission:
             "loop_lag_p99_ms": lag["p99_ms"],
             "makespan_s": result.makespan_s,
             "lower_bound_s": result.lower_bound_s,
+            "turn_s": result.turn_s,
+            "max_over_mean": result.balance()["max_over_mean"],
         }
         self.stats.plans.append(info)
         log.info("planned", **info)
@@ -566,6 +607,7 @@ class Mission:
             by_name = {r.name: r for r in current.robots}
             units = [u for u in f.active_units() if u.name in by_name]
             self._round_base = {u.name: len(u.agent.cells_done) for u in units}
+            self._round_end = f.clock.now() + current.makespan_s
             # Also read by home_early: skips this round keep an idle robot out for the sweep.
             self._skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
 

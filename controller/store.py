@@ -302,6 +302,17 @@ class Store:
             (robot, float(t), kind, json.dumps(detail or {}, default=str)),
         )
 
+    def set_meta(self, key: str, value: Any) -> None:
+        """Keep ``value`` (JSON) under ``key``, replacing what was there: small learned
+        settings that must survive a restart, e.g. the fleet's turn cost."""
+        if key == "schema_version":
+            raise ValueError("key 'schema_version' is the store's own")
+        self._put(
+            "INSERT INTO meta (key, value) VALUES (?, ?) "
+            "ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+            (str(key), json.dumps(value)),
+        )
+
     def end_mission(self, mission_id: int, t: float, status: str = "done") -> None:
         self._put(
             "UPDATE missions SET ended_t = ?, status = ? WHERE id = ?",
@@ -352,6 +363,15 @@ class Store:
                 args = (name,)
             row = con.execute(sql + " ORDER BY t DESC, id DESC LIMIT 1", args).fetchone()
             return None if row is None else StoredMap(*row)
+
+        return await self._call(query)
+
+    async def meta(self, key: str) -> Any:
+        """What :meth:`set_meta` kept under ``key`` (None if nothing)."""
+
+        def query(con: sqlite3.Connection) -> Any:
+            row = con.execute("SELECT value FROM meta WHERE key = ?", (str(key),)).fetchone()
+            return None if row is None else json.loads(row[0])
 
         return await self._call(query)
 

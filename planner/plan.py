@@ -1,9 +1,11 @@
 """Planner room: the whole pipeline for a fleet — expected dirt → dwell → partition → tours —
 and the ``Plan`` value it returns, with its JSON form.
 
-Time of a robot: ``moves * cell_size / speed_m_s + sum(dwell)``, where moves counts every
-step of its path (commute from the start cell included) and each region cell dwells once, at
-its first visit. The makespan is the largest robot time. The partition balances an estimate
+Time of a robot: ``moves * cell_size / speed_m_s + turns * turn_s + sum(dwell)``, where
+moves counts every step of its path (commute from the start cell included), turns every
+change of direction along it (``turn_s``, what a 90° turn costs the robot over driving
+straight on, is the controller's to measure; 0 by default), and each region cell dwells
+once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
 robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times) and
 the best plan kept.
@@ -35,7 +37,7 @@ JSON schema (``Plan.to_json``; cells are ``[row, col]`` with row 0 the top row o
       "method": "default" | "paper",  "seed": int,
       "grid": {"rows": int, "cols": int, "cell_size_m": float, "origin": [x, y],
                "free": ["..#.", ...]   # one string per row, "." free, "#" not
-               "speed_m_s": float},
+               "speed_m_s": float, "turn_s": float},
       "dwell_table": {"edges": [float, ...], "seconds": [float, ...]},
       "robots": [{"name": str,
                   "start": [row, col],        # the cell the robot was given
@@ -107,6 +109,7 @@ class Plan:
     seed: int = 0
     dwell_table: DwellTable = field(default_factory=DwellTable)
     unreachable: tuple[tuple[Cell, ...], ...] = ()
+    turn_s: float = 0.0  # seconds a turn adds to a robot's time (module docstring)
 
     @property
     def makespan_s(self) -> float:
@@ -148,6 +151,7 @@ class Plan:
                 "origin": list(self.grid.origin),
                 "free": self.grid.to_strings(),
                 "speed_m_s": self.speed_m_s,
+                "turn_s": self.turn_s,
             },
             "dwell_table": self.dwell_table.to_dict(),
             "robots": [
@@ -216,6 +220,7 @@ class Plan:
             seed=int(d.get("seed", 0)),
             dwell_table=dwell,
             unreachable=tuple(tuple(_cell(c) for c in comp) for comp in d.get("unreachable", [])),
+            turn_s=float(g.get("turn_s", 0.0)),
         )
 
 
@@ -236,6 +241,7 @@ def plan(
     speed_m_s: float = DEFAULT_SPEED_M_S,
     dwell_table: DwellTable | None = None,
     seed: int = 0,
+    turn_s: float = 0.0,
 ) -> Plan:
     """Plan the cleaning of every reachable free cell by the robots at ``starts``."""
     return plan_remaining(
@@ -248,6 +254,7 @@ def plan(
         speed_m_s=speed_m_s,
         dwell_table=dwell_table,
         seed=seed,
+        turn_s=turn_s,
     )
 
 
@@ -262,6 +269,7 @@ def plan_remaining(
     speed_m_s: float = DEFAULT_SPEED_M_S,
     dwell_table: DwellTable | None = None,
     seed: int = 0,
+    turn_s: float = 0.0,
 ) -> Plan:
     """Plan only the cells of ``remaining_mask`` (e.g. what is left when a robot faults).
 
@@ -272,6 +280,8 @@ def plan_remaining(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (math.isfinite(speed_m_s) and speed_m_s > 0):
         raise ValueError(f"speed_m_s must be in (0, inf), got {speed_m_s}")
+    if not (math.isfinite(turn_s) and turn_s >= 0):
+        raise ValueError(f"turn_s must be in [0, inf) seconds, got {turn_s}")
     shape = (grid.rows, grid.cols)
     dirt = np.asarray(expected_dirt, dtype=np.float64)
     if dirt.shape != shape:
@@ -304,16 +314,19 @@ def plan_remaining(
             extra_s=None if extra is None else extra.tolist(),
         )
         robots = tuple(
-            _robot_plan(grid, part, i, names[i], starts[i], must, dwell, step_s, method, seed)
+            _robot_plan(
+                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed
+            )
             for i in range(len(starts))
         )
         return part, robots
 
     part, robots = attempt(None)
     if method == "default" and len(starts) > 1:
-        # Tours can need more moves than the estimate's N-1 (dead ends, odd corners): feed
-        # each robot's measured overhead back as extra load, keep the best plan. The overhead
-        # belongs to the region toured, so each pass feeds back what its own tours showed.
+        # Tours can need more moves than the estimate's N-1 (dead ends, odd corners), and
+        # the turns cost time the estimate does not count: feed each robot's measured
+        # overhead back as extra load, keep the best plan. The overhead belongs to the
+        # region toured, so each pass feeds back what its own tours showed.
         makespan = max(r.time_s for r in robots)
         tried = robots
         for _ in range(_OVERHEAD_PASSES):
@@ -340,6 +353,7 @@ def plan_remaining(
         seed=seed,
         dwell_table=table,
         unreachable=unreachable,
+        turn_s=float(turn_s),
     )
 
 
@@ -352,6 +366,7 @@ def _robot_plan(
     must: npt.NDArray[np.bool_],
     dwell: npt.NDArray[np.float64],
     step_s: float,
+    turn_s: float,
     method: str,
     seed: int,
 ) -> RobotPlan:
@@ -370,6 +385,7 @@ def _robot_plan(
         else:
             dwells.append(0.0)
     moves = max(len(path) - 1, 0)
+    turns = path_turns(path)
     return RobotPlan(
         name=name,
         start=start,
@@ -377,10 +393,10 @@ def _robot_plan(
         region=tuple((int(r), int(c)) for r, c in region_cells),
         path=tuple(path),
         dwell_s=tuple(dwells),
-        time_s=moves * step_s + float(sum(dwells)),
+        time_s=moves * step_s + turns * turn_s + float(sum(dwells)),
         estimate_s=float(part.times_s[i]),
         distance_m=moves * grid.cell_size,
-        turns=path_turns(path),
+        turns=turns,
     )
 
 
@@ -562,4 +578,5 @@ def replan(
         speed_m_s=current.speed_m_s,
         dwell_table=current.dwell_table,
         seed=current.seed if seed is None else seed,
+        turn_s=current.turn_s,
     )

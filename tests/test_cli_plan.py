@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from controller.cli import main
 from controller.cli.plan import default_starts
+from controller.turncost import DEFAULT_TURN_S
 from planner.grid import Grid
 from planner.plan import Plan
 
@@ -66,6 +67,10 @@ def test_plan_writes_json_and_png(
     p = Plan.from_json(d)
     assert sum(len(r.region) for r in p.robots) == 42
     assert p.makespan_s >= p.lower_bound_s
+    # The robots' times count their turns at the fleet's turn cost until it has its own.
+    assert p.turn_s == DEFAULT_TURN_S
+    for r in p.robots:
+        assert r.time_s == pytest.approx(r.moves * p.step_s + r.turns * p.turn_s + sum(r.dwell_s))
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -131,6 +136,7 @@ def test_default_starts_spread_far_apart() -> None:
         (["--dirt", "{npy}", "--robots", "0"], "--robots"),
         (["--dirt", "{npy}", "--robots", "3", "--starts", "0,0"], "--starts"),
         (["--robots", "2"], "--dirt"),
+        (["--dirt", "{npy}", "--robots", "2", "--turn-s", "-1"], "--turn-s"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(

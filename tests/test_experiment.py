@@ -24,6 +24,7 @@ from controller.experiment import (
     targets_text,
 )
 from controller.experiment_plots import write_figures
+from controller.fleet import FleetOptions
 
 ROOM_W_PX, ROOM_H_PX = 60, 48  # 3.0 m x 2.4 m at 5 cm
 
@@ -158,7 +159,10 @@ def test_results_structure(miniature: tuple[dict[str, Any], Path, Path]) -> None
             # balancing the dirt no survey has seen yet, gave it all to one robot.
             first = info["mission"]["plans"][0]
             assert first["tag"] == "survey" and len(first["robots"]) == 2
-            assert first["makespan_s"] <= 1.5 * first["lower_bound_s"], first
+            # (Its makespan counts turns at the fleet's turn cost, its lower bound none: the
+            # shares' balance says it.  All to one robot of two is 2.0.)
+            assert first["max_over_mean"] <= 1.25, first
+            assert first["turn_s"] == FleetOptions().plan_turn_s, first  # a fresh store
         assert b["n_robots"] == c["n_robots"] == 2 and len(b["robots"]) == 2
         assert b["method"] == "paper" and c["method"] == "default"
         assert run["arms"]["a"]["dirt"]["initial"] == b["dirt"]["initial"] == c["dirt"]["initial"]

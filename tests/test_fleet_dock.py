@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from test_fleet_harness import Harness, run_fleet, write_small_world
 
-from controller.cli.sim import keepout_of
 from controller.fleet import FleetOptions
 from controller.maps import load_ros_map
 from controller.mission import Mission, set_map
 from controller.motion import steps_from
 from controller.robot_state import Event, State
+from controller.sim.worldfile import keepout_of
 
 _BOUND_S = 120.0  # per robot, from the dock command to the contacts
 _FACTORY = Path(__file__).resolve().parents[1] / "config" / "worlds" / "factory.json"

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 from test_fleet_harness import Harness, run_fleet
 
-from controller.cli.sim import keepout_of
 from controller.fleet import FleetOptions
 from controller.maps import load_ros_map
 from controller.mission import Mission, set_map
@@ -30,6 +29,7 @@ from controller.motion import (
     steps_from,
 )
 from controller.robot_state import Event
+from controller.sim.worldfile import keepout_of
 from oi.odometry import Pose2D
 
 _FACTORY = Path(__file__).resolve().parents[1] / "config" / "worlds" / "factory.json"

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from planner.dwell import PAPER_DWELL, DwellTable
 from planner.grid import Grid
 from planner.plan import Plan, plan, plan_remaining, replan
+from planner.tour import path_turns
 
 
 @st.composite
@@ -51,7 +52,10 @@ def check_plan(grid: Grid, starts: list[tuple[int, int]], dirt: np.ndarray, p: P
             must[c] = True
         dwell = PAPER_DWELL.dwell_seconds(dirt)
         assert sum(rp.dwell_s) == pytest.approx(sum(float(dwell[c]) for c in rp.region))
-        assert rp.time_s == pytest.approx(rp.moves * p.step_s + sum(rp.dwell_s))
+        assert rp.turns == path_turns(rp.path)
+        assert rp.time_s == pytest.approx(
+            rp.moves * p.step_s + rp.turns * p.turn_s + sum(rp.dwell_s)
+        )
         assert rp.distance_m == pytest.approx(rp.moves * grid.cell_size)
     comp = grid.components()
     reachable = np.isin(comp, [int(comp[s]) for s in starts]) & grid.free
@@ -72,10 +76,36 @@ def test_paper_plan_covers_every_cell_with_valid_paths(inst) -> None:  # type: i
     check_plan(grid, starts, dirt, plan(grid, dirt, starts, method="paper"))
 
 
-@given(instances())
-def test_plan_json_round_trips(inst) -> None:  # type: ignore[no-untyped-def]
+@given(instances(), st.sampled_from([0.0, 0.4, 1.5]))
+def test_plan_with_a_turn_cost_covers_every_cell(inst, turn_s: float) -> None:  # type: ignore[no-untyped-def]
     grid, starts, dirt = inst
-    p = plan(grid, dirt, starts, names=[f"r{i}" for i in range(len(starts))])
+    p = plan(grid, dirt, starts, turn_s=turn_s)
+    assert p.turn_s == turn_s
+    check_plan(grid, starts, dirt, p)  # the lower bound counts no turns: still a bound
+
+
+def test_a_turn_cost_moves_cells_to_the_robot_with_the_straighter_share() -> None:
+    # Two robots at the two ends of a 4-row room: with turns free the split is even in cells;
+    # when turns cost, the plan's times are what a robot needs, and the partition balances
+    # those instead of the cell count.
+    grid = Grid(np.ones((4, 16), dtype=bool))
+    dirt = np.zeros((4, 16))
+    free = plan(grid, dirt, [(0, 0), (3, 15)])
+    costly = plan(grid, dirt, [(0, 0), (3, 15)], turn_s=1.0)
+    for p in (free, costly):
+        assert sum(len(r.region) for r in p.robots) == 64
+    assert free.makespan_s == pytest.approx(max(r.moves for r in free.robots) * free.step_s)
+    # Every robot's time now includes its turns, and the makespan is no worse than keeping
+    # the turn-blind partition and paying for its turns.
+    blind = max(r.moves * free.step_s + r.turns * 1.0 for r in free.robots)
+    assert costly.makespan_s <= blind + 1e-9
+    assert all(r.time_s > r.moves * costly.step_s for r in costly.robots if r.turns)
+
+
+@given(instances(), st.sampled_from([0.0, 0.7]))
+def test_plan_json_round_trips(inst, turn_s: float) -> None:  # type: ignore[no-untyped-def]
+    grid, starts, dirt = inst
+    p = plan(grid, dirt, starts, names=[f"r{i}" for i in range(len(starts))], turn_s=turn_s)
     d = json.loads(json.dumps(p.to_json()))
     assert Plan.from_json(d) == p
     assert d["grid"]["free"] == grid.to_strings()
@@ -128,6 +158,8 @@ def test_plan_remaining_skips_done_cells_and_replan_drops_the_failed_robot() -> 
     cleaned = {c for r in again.robots for c in r.region}
     assert cleaned == {(r, c) for r in range(6) for c in range(3, 8)}
     assert again.makespan_s >= again.lower_bound_s
+    turning = plan(grid, dirt, [(0, 0), (5, 7)], names=["a", "b"], turn_s=0.6)
+    assert replan(turning, dirt, done, {"a": (0, 2), "b": (5, 7)}).turn_s == 0.6
     only = plan_remaining(grid, dirt, ~done, [(0, 0)])
     assert only.robots[0].path[0] == (0, 0)
     assert all(
@@ -143,6 +175,8 @@ def test_plan_remaining_skips_done_cells_and_replan_drops_the_failed_robot() -> 
         ({"names": ["a", "b"]}, "names"),
         ({"method": "fancy"}, "method"),
         ({"speed_m_s": -1.0}, "speed_m_s"),
+        ({"turn_s": -0.5}, "turn_s"),
+        ({"turn_s": float("nan")}, "turn_s"),
         ({"starts": [(1, 1)]}, "starts"),
     ],
 )

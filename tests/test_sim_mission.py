@@ -25,6 +25,7 @@ from controller.clock import Clock
 from controller.fleet import FleetOptions
 from controller.mission import set_map
 from controller.robot_state import State
+from controller.turncost import store_key
 from oi.link import Link
 from planner.dirt import DirtModel
 
@@ -59,6 +60,9 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
         link = faulty["memory://r2/oi"]
         await until(lambda: m.phase == "clean", clock)
         seen: dict[str, Any] = {"dirt_at_clean": truth_dirt_on(h.sim, f.grid.grid, m.target)}
+        await clock.sleep(5.0)
+        assert m.plan is not None
+        seen["eta"] = (m.progress()["eta_s"], m.plan.makespan_s)
         await until(lambda: r2.state is State.CLEAN and len(r2.agent.cells_done) > 3, clock)
         frames = r2.agent.supervisor.stats.frames
         link.garbage = bytes(range(256)) * 2  # line noise inside a frame
@@ -85,6 +89,11 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
         seen["stats"] = r2.agent.supervisor.stats.as_dict()
         seen["stored_map"] = await f.store.latest_map()
         seen["localization"] = {u.name: u.tracker.stats.matched for u in f.units.values()}
+        seen["turn_cost"] = m.turn_cost
+        seen["plans"] = m.stats.plans
+        seen["turn_cost_kept"] = await f.store.meta(
+            store_key(f.grid.require().cell_size, f.options.clean_speed_m_s)
+        )
         return seen
 
     seen = run_fleet(world_dir, tmp_path / "state", scenario, wrap_oi=wrap)
@@ -102,6 +111,15 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
     # The map the first robot made was saved and shared; every robot was scan-matched.
     assert seen["stored_map"] is not None and seen["stored_map"].image
     assert all(n > 20 for n in seen["localization"].values())
+    # The survey's passes taught the fleet what a turn costs, and the clean was planned with
+    # it: every plan's times count the turns at the cost known when it was made.
+    eta, makespan = seen["eta"]  # 5 s into the clean, the plan's time left
+    assert makespan - 5.0 - 1.0 <= eta <= makespan - 5.0 + 1.0, seen["eta"]
+    tc = seen["turn_cost"]
+    plans = {p["tag"]: p["turn_s"] for p in seen["plans"]}
+    assert plans["survey"] == FleetOptions().plan_turn_s  # a fresh store: the setting
+    assert tc.tours >= 3 and plans["clean"] != plans["survey"] and 0 < plans["clean"] < 5
+    assert seen["turn_cost_kept"] == tc.to_json()  # ... and the next mission starts from it
     # Most of the dirt ever deposited has been picked up (survey passes and the clean), though
     # one robot lost its link for a while. The cleaning head is ~0.36 m wide on 0.4 m lanes,
     # so strips between lanes and along walls keep some dirt (measured: 70 % picked).

@@ -60,6 +60,32 @@ def test_reopen_sees_everything(tmp_path: Path) -> None:
         assert (tmp_path / DB_NAME).exists()
 
 
+def test_meta_keeps_the_last_value_per_key_across_a_reopen(tmp_path: Path) -> None:
+    async def write() -> None:
+        store = Store(tmp_path)
+        assert await store.meta("turn_cost/0.300m/0.400m_s") is None
+        store.set_meta("turn_cost/0.300m/0.400m_s", {"turns": 10.0})
+        store.set_meta("turn_cost/0.300m/0.400m_s", {"turns": 12.5, "tours": 2})
+        store.set_meta("other", [1, 2])
+        with pytest.raises(ValueError, match="schema_version"):
+            store.set_meta("schema_version", 99)
+        await store.aclose()
+
+    async def read() -> tuple[object, object, object]:
+        store = Store(tmp_path)
+        got = (
+            await store.meta("turn_cost/0.300m/0.400m_s"),
+            await store.meta("other"),
+            await store.meta("schema_version"),
+        )
+        await store.aclose()
+        return got
+
+    run_virtual(write)
+    kept, other, version = run_virtual(read)
+    assert kept == {"turns": 12.5, "tours": 2} and other == [1, 2] and version == 3
+
+
 def test_rejects_bad_arguments(tmp_path: Path) -> None:
     with Store(tmp_path) as s:
         with pytest.raises(ValueError, match="cell"):

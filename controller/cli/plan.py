@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
+from controller.turncost import DEFAULT_TURN_S, MAX_TURN_S
 from planner.grid import Grid
 
 EXIT_BAD_INPUT = 2
@@ -46,6 +47,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=DEFAULT_CLEANING_SPEED_M_S,
         help=f"cleaning speed, m/s (default {DEFAULT_CLEANING_SPEED_M_S}, the fleet's)",
+    )
+    parser.add_argument(
+        "--turn-s",
+        type=float,
+        default=DEFAULT_TURN_S,
+        help=f"seconds a turn adds to a tour (default {DEFAULT_TURN_S}, the fleet's before it "
+        "has measured its own)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="plan JSON to write")
@@ -175,10 +183,20 @@ def _run(args: argparse.Namespace) -> int:
     speed = args.speed
     if not speed > 0:
         raise BadInput(f"--speed must be in (0, inf) m/s, got {speed}")
+    turn_s = args.turn_s
+    if not 0.0 <= turn_s <= MAX_TURN_S:
+        raise BadInput(f"--turn-s must be in [0, {MAX_TURN_S}] s, got {turn_s}")
     # The dirt is counts per cell of this grid; the paper's table counts per 0.4 m cell.
     table = PAPER_DWELL.for_cell(grid.cell_size)
     result = plan(
-        grid, dirt, starts, method=args.method, speed_m_s=speed, seed=args.seed, dwell_table=table
+        grid,
+        dirt,
+        starts,
+        method=args.method,
+        speed_m_s=speed,
+        seed=args.seed,
+        dwell_table=table,
+        turn_s=turn_s,
     )
     out = Path(args.out)
     try:

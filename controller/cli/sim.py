@@ -106,13 +106,6 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--timeout must be > 0 s, got {args.timeout}")
 
 
-def keepout_of(world: Path) -> tuple[tuple[float, float, float, float], ...]:
-    """The world file's drop-offs as no-go rectangles: what an operator marks for a pit the
-    laser cannot see (the simulator's own geometry is never read otherwise)."""
-    spec = json.loads(world.read_text())
-    return tuple(tuple(float(v) for v in r) for r in spec.get("cliffs", []))  # type: ignore[misc]
-
-
 # --- the world subprocess --------------------------------------------------------------------
 
 
@@ -199,9 +192,11 @@ class Progress:
         frac = float(prog["fraction"])
         filled = round(frac * _BAR)
         bar = "#" * filled + "-" * (_BAR - filled)
+        eta = prog.get("eta_s")
         out = [
             f"t={f.clock.now():7.1f} s  phase {prog['phase']:<12} [{bar}] "
             f"{prog['cells_done']}/{prog['cells_total']} cells"
+            + ("" if eta is None else f", ~{eta:.0f} s to go")
         ]
         for u in f.units.values():
             latest = u.agent.supervisor.latest
@@ -257,6 +252,7 @@ async def _control(
     args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
 ) -> dict[str, Any]:
     from controller.runreport import read_truth, write_run_dir
+    from controller.sim.worldfile import keepout_of
 
     clock = ScaledClock(args.speed)
     specs = [RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"])) for r in world["robots"]]

@@ -220,6 +220,14 @@ def load_world(path: Path | str | None = None) -> tuple[World, DirtSettings]:
     return world_from_dict(spec, p.parent)
 
 
+def keepout_of(path: Path | str) -> tuple[tuple[float, float, float, float], ...]:
+    """The world file's drop-offs as no-go rectangles (xmin, ymin, xmax, ymax): what an
+    operator marks for a pit the laser cannot see, as a Roomba owner sets a virtual wall.
+    The fleet reads nothing else of the simulator's geometry."""
+    spec = json.loads(Path(path).read_text())
+    return tuple((float(a), float(b), float(c), float(d)) for a, b, c, d in spec.get("cliffs", []))
+
+
 def dock_count(path: Path | str) -> int:
     """How many docks a world file places (a fleet needs one per robot); OSError or
     ValueError when the file cannot be read as a world."""
