@@ -81,6 +81,12 @@ def paper_regions(
     cells = grid.free_cells()
     alive = np.zeros(len(cells), dtype=bool)
     alive[members] = True
+    if not float(dirt[members].sum()) > 0:
+        # Nothing to balance (a first clean, a floor the model expects clean): every cut is
+        # "equal", and the first region took the whole component while the other robots
+        # had none (a survey planned this way gave all 366 factory cells to one robot of
+        # three). With no dirt to share, share the cells.
+        dirt = np.ones_like(dirt, dtype=np.float64)
     lam_s = float(dirt[members].sum()) / r
     regions: list[IntArray] = []
     for k in range(r):

@@ -253,6 +253,18 @@ def test_paper_regions_stay_near_lambda_where_a_cut_would_fold_pockets(seed: int
     assert sorted(np.concatenate(regions).tolist()) == list(range(grid.n_free))
 
 
+@pytest.mark.parametrize("floor", ["open", "aisles"])
+def test_paper_regions_share_the_cells_when_there_is_no_dirt(floor: str) -> None:
+    grid = Grid(np.ones((12, 15), dtype=bool)) if floor == "open" else Grid.from_strings(AISLES)
+    nbr = neighbour_table(grid)
+    regions = paper_regions(grid, nbr, np.arange(grid.n_free), np.zeros(grid.n_free), 3)
+    # Before, the first cut took everything: [n, 0, 0].
+    share = grid.n_free / 3
+    for reg in regions:
+        assert 0.75 * share <= len(reg) <= 1.25 * share, [len(r) for r in regions]
+    assert sorted(np.concatenate(regions).tolist()) == list(range(grid.n_free))
+
+
 @given(instances())
 def test_folded_dirt_is_all_but_the_largest_piece_of_every_suffix(inst) -> None:  # type: ignore[no-untyped-def]
     grid, starts, cost = inst
