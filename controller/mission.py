@@ -491,14 +491,10 @@ class Mission:
         """The dirt model from every observation in the store (the fleet's whole memory)."""
         grid = self.fleet.grid.require()
         series = await self.fleet.store.dirt_history()
-        cells, times, values = history_events(grid, series)
-        return DirtModel.from_events(
-            (grid.rows, grid.cols),
-            cells,
-            times,
-            values,
-            session_gap=self.fleet.options.dirt_session_gap_s,
-        )
+        # Off the loop: re-filing a store's readings by area is ~3 us a reading (0.7 s for
+        # 200,000, a few months of cleans), and a loop that stalls that long lets every
+        # robot's 15 ms stream go stale.
+        return await off_loop(model_of_history, grid, series, self.fleet.options.dirt_session_gap_s)
 
     async def expected_dirt(self, at: float) -> F64:
         model = await self.dirt_model()
@@ -891,6 +887,14 @@ class Mission:
 
 
 # --- maps ------------------------------------------------------------------------------------
+
+
+def model_of_history(grid: Grid, series: CellSeries, session_gap: float) -> DirtModel:
+    """The dirt model of the stored readings on today's cells (see :func:`history_events`)."""
+    cells, times, values = history_events(grid, series)
+    return DirtModel.from_events(
+        (grid.rows, grid.cols), cells, times, values, session_gap=session_gap
+    )
 
 
 def history_events(grid: Grid, series: CellSeries) -> tuple[npt.NDArray[np.int64], F64, F64]:

@@ -4,12 +4,14 @@ dirt per square metre survives a new map, a lattice laid elsewhere, or another c
 
 from __future__ import annotations
 
+import concurrent.futures
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.mission import history_events
+from controller.mission import history_events, model_of_history
 from controller.store import CellSeries
 from planner.dirt import DirtModel
 from planner.grid import Grid
@@ -107,6 +109,11 @@ def test_the_density_survives_a_finer_grid() -> None:
     model = DirtModel.from_events((8, 8), cells_new, t, v, session_gap=900.0)
     per_day = model.rate() * day
     assert per_day == pytest.approx(np.full((8, 8), 20.0 * 0.09 / 0.16))
+    # The mission builds it in its worker (a process on real time): the same model, from
+    # arguments and a result that pickle.
+    with concurrent.futures.ProcessPoolExecutor(1) as pool:
+        far = pool.submit(model_of_history, new, s, 900.0).result()
+    assert np.array_equal(far.rate(), model.rate())
 
 
 def test_rows_without_a_size_or_a_centre_are_read_as_before() -> None:
