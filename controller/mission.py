@@ -291,10 +291,12 @@ class Mission:
         start = clock.now()
         quiet_since: float | None = None
         progress_t, progress_n = start, len(a.cells_done)
+        held = False  # paused or stale on the way: its time says nothing about its turns
         while True:
             await clock.sleep(_POLL_S)
             now = clock.now()
             s = _state_now(a)
+            held = held or s in (State.PAUSED, State.STALE, State.CONNECTING)
             if len(a.cells_done) != progress_n or s is not event_state:
                 progress_t, progress_n = now, len(a.cells_done)
             elif now - progress_t > self.fleet.options.stuck_after_s:
@@ -311,7 +313,8 @@ class Mission:
                 self._fail(unit, unit.failed or f"crashed: {a.crashed!r}")
                 return "failed"
             if s is State.IDLE:
-                self._learn_turns(steps, now - start)
+                if not held:
+                    self._learn_turns(steps, now - start)
                 return "done"
             if s in (State.FAULT, State.ESTOP):
                 self._fail(unit, s.value)
