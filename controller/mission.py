@@ -349,15 +349,14 @@ class Mission:
 
     def _learn_turns(self, steps: Sequence[PathStep], elapsed_s: float) -> None:
         grid = self.fleet.grid.grid
-        if grid is None:
-            return
+        if grid is None or self._turn_key is None:
+            return  # no plan yet: an exploring robot's frontier legs are not tours
         step_s = grid.cell_size / self.fleet.options.clean_speed_m_s
         cells = [st.cell for st in steps]
         dwell = sum(st.dwell_s for st in steps)
         if self.turn_cost.add(elapsed_s, len(cells) - 1, step_s, dwell, path_turns(cells)):
             log.debug("turn_cost", turn_s=self.turn_cost.seconds, tours=self.turn_cost.tours)
-            if self._turn_key is not None:
-                self.fleet.store.set_meta(self._turn_key, self.turn_cost.to_json())
+            self.fleet.store.set_meta(self._turn_key, self.turn_cost.to_json())
 
     def current_cell(self, unit: RobotUnit) -> Cell:
         g = self.fleet.grid

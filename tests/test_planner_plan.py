@@ -84,10 +84,10 @@ def test_plan_with_a_turn_cost_covers_every_cell(inst, turn_s: float) -> None:  
     check_plan(grid, starts, dirt, p)  # the lower bound counts no turns: still a bound
 
 
-def test_a_turn_cost_moves_cells_to_the_robot_with_the_straighter_share() -> None:
-    # Two robots at the two ends of a 4-row room: with turns free the split is even in cells;
-    # when turns cost, the plan's times are what a robot needs, and the partition balances
-    # those instead of the cell count.
+def test_a_turn_cost_is_in_every_time_and_never_worsens_the_turn_blind_split() -> None:
+    # Two robots at the two ends of a 4-row room. With turns free a robot's time is its
+    # moves; with a cost, its turns count too, and the overhead pass keeps a split only if
+    # it beats the turn-blind one paying for its turns.
     grid = Grid(np.ones((4, 16), dtype=bool))
     dirt = np.zeros((4, 16))
     free = plan(grid, dirt, [(0, 0), (3, 15)])
