@@ -57,6 +57,8 @@ from oi.packets import ChargingSources, ChargingState, OIMode, PacketId
 
 _HALTING = Hazard.ESTOP | Hazard.CLIFF | Hazard.WHEEL_DROP
 _HOME_BASE = int(ChargingSources.HOME_BASE)
+# States a task ends in where the robot stands: its follower keeps only the cell it is in.
+_STANDING = frozenset({State.IDLE, State.FAULT, State.ESTOP})
 
 
 @dataclass(frozen=True)
@@ -356,6 +358,8 @@ class RobotAgent:
             )
         for action in t.actions:
             self._do(action, t)
+        if t.changed and t.target in _STANDING and self.follower is not None:
+            self.follower.stand_down()
         return t
 
     def _do(self, action: Action, t: Transition) -> None:

@@ -41,6 +41,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class RobotConfig:
+    """One robot: name, OI and laser URLs, its dock in the map frame (the fleet's RobotSpec)."""
+
     name: str
     oi: str  # pyserial URL: /dev/serial/by-id/..., socket://host:port, a pty path
     laser: str | None

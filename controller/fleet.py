@@ -37,6 +37,7 @@ from controller.config import (
     DEFAULT_CLEANING_SPEED_M_S,
     DEFAULT_DOCK_BELOW_PCT,
     DEFAULT_RESUME_ABOVE_PCT,
+    RobotConfig,
 )
 from controller.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
 from controller.lagprobe import LagProbe
@@ -69,16 +70,10 @@ LaserOpener = Callable[[str], Awaitable[ByteLink]]
 Publish = Callable[[dict[str, Any]], None]
 
 
-@dataclass(frozen=True)
-class RobotSpec:
-    """One robot as the fleet knows it: name, OI and laser URLs, and its dock in the map frame."""
-
-    name: str
-    oi: str
-    laser: str | None
-    dock: tuple[float, float, float]
-    baud: int = 115200
-    enabled: bool = True
+#: One robot as the fleet knows it: name, OI and laser URLs, its dock in the map frame, baud
+#: and whether it takes work.  The config file's robot entry is that same record (it was a
+#: field-for-field copy of it).
+RobotSpec = RobotConfig
 
 
 # Two robots' bodies kept this far apart at least by the reservations (on top of touching):

@@ -48,6 +48,7 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from oi.device import ROBOT_RADIUS_MM
 from oi.odometry import Pose2D
 
 Cell = tuple[int, int]
@@ -499,6 +500,8 @@ class CellPathFollower:
     # The cells' plain centres when ``geometry`` moves points off them (wall hugging): the
     # fallback after the retries on a moved point run out.  None: no fallback.
     centres: CellGeometry | None = None
+    # The body: a stopped robot keeps the cells it reaches into (:meth:`stand_down`).
+    body_radius_m: float = ROBOT_RADIUS_MM / 1000.0
     stats: FollowerStats = field(default_factory=FollowerStats)
 
     def __post_init__(self) -> None:
@@ -515,6 +518,8 @@ class CellPathFollower:
             raise ValueError(f"align_tol_rad must be in (0, pi], got {self.align_tol_rad!r}")
         if not 1 <= self.max_recoveries <= 1000:
             raise ValueError(f"max_recoveries must be in 1..1000, got {self.max_recoveries!r}")
+        if not 0.0 <= self.body_radius_m <= 1.0:
+            raise ValueError(f"body_radius_m must be in [0, 1] m, got {self.body_radius_m!r}")
         self._steps: list[PathStep] = list(self.steps)
         self._twist = Twist(self.limits)
         self._next = 0  # index of the step being headed for
@@ -533,6 +538,7 @@ class CellPathFollower:
         self._dwell_until = 0.0
         self._wait_since: float | None = None
         self._last_t: float | None = None
+        self._pose: Pose2D | None = None  # where the last update saw the robot
         self._finish_after_current = False
         self._done: list[Cell] = []
         self._skipped: list[Cell] = []
@@ -584,9 +590,36 @@ class CellPathFollower:
         if self.reservations is not None:
             self.reservations.release_all(self.robot)
 
+    def stand_down(self) -> None:
+        """The task ended where the robot stands (STOP, a fault, an emergency stop): keep the
+        held cells its body reaches into (and the nearest), give back the rest, so that the
+        cell it was heading for is free to the others once the body is clear of it.  Before,
+        a stopped robot held its next cell until its next task, and a neighbour routed
+        through it waited out its wait timeout."""
+        res = self.reservations
+        if res is None:
+            return
+        held = res.held_by(self.robot)
+        keep: set[Cell] = set()
+        if held and self._pose is not None:
+            px, py = self._pose.x, self._pose.y
+            half = 0.5 * self._cell_len
+
+            def gap(c: Cell) -> float:
+                """From the robot's centre to the cell's square."""
+                cx, cy = self.geometry.center_of(*c)
+                return math.hypot(max(abs(px - cx) - half, 0.0), max(abs(py - cy) - half, 0.0))
+
+            keep = {min(held, key=lambda c: (gap(c), c))}
+            keep |= {c for c in held if gap(c) < self.body_radius_m}
+        elif self._next > 0 and self._steps[self._next - 1].cell in held:
+            keep = {self._steps[self._next - 1].cell}  # never updated since: the cell done
+        res.release_all(self.robot, keep=keep)
+
     def update(self, pose: Pose2D, now: float) -> MotionOutput:
         dt = 0.0 if self._last_t is None else max(0.0, now - self._last_t)
         self._last_t = now
+        self._pose = pose
         if self._phase is Phase.DWELL and now >= self._dwell_until:
             self._complete_current()
         if self._phase is Phase.DONE:

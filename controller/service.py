@@ -19,7 +19,7 @@ import structlog
 from controller.clock import Clock, LoopClock
 from controller.config import ConfigError, FleetConfig
 from controller.control import ControlServer
-from controller.fleet import Fleet, FleetOptions, RobotSpec
+from controller.fleet import Fleet, FleetOptions
 from controller.sdnotify import Notifier
 from controller.store import Store
 from planner.dwell import DwellTable
@@ -34,8 +34,9 @@ def fleet_from_config(
     publish: Callable[[dict[str, Any]], None],
     **kw: Any,
 ) -> Fleet:
-    robots = [RobotSpec(r.name, r.oi, r.laser, r.dock, r.baud, r.enabled) for r in cfg.robots]
-    return Fleet(robots, store, clock=clock, options=options_of(cfg), publish=publish, **kw)
+    return Fleet(
+        list(cfg.robots), store, clock=clock, options=options_of(cfg), publish=publish, **kw
+    )
 
 
 def options_of(cfg: FleetConfig) -> FleetOptions:

@@ -161,6 +161,51 @@ def test_estop_beats_cleaning_and_holds_until_reset() -> None:
     run_agent(scenario)
 
 
+def test_a_robot_stopped_mid_row_holds_only_the_cell_it_stands_in() -> None:
+    """STOP, a cliff and an emergency stop end a task where the robot stands: it keeps the
+    cells its body may be in, and the cell it was heading for goes back to the others once it
+    is a cell away (before, it stayed held until the next task)."""
+    seen: dict[str, list[object]] = {"ahead": [], "held": [], "here": [], "taken": []}
+
+    def stop_by(event: Event) -> Scenario:
+        async def scenario(agent: RobotAgent, pump: DevicePump, body: OpenFloorBody) -> None:
+            agent.assign(steps_from(ROW))
+            agent.command(Event.CLEAN)
+            res = agent.reservations
+            assert res is not None
+
+            def just_past_a_centre() -> bool:
+                # The body (0.174 m) wholly in one 0.4 m cell: just past the cell's centre,
+                # so the cell after it is the one headed for.
+                r, c = GRID.cell_of(body.x_mm / 1000.0, body.y_mm / 1000.0)
+                past = body.x_mm / 1000.0 - GRID.center_of(r, c)[0]
+                return c > 0 and 0.0 < past < 0.015 and agent.remaining[0].cell == (r, c + 1)
+
+            await agent.clock.sleep(1.0)
+            await until(just_past_a_centre, agent.clock)
+            ahead = agent.remaining[0].cell
+            assert res.holder(ahead) == "r1"  # heading for it
+            if event is Event.CLIFF:
+                body.cliff = True
+                await until(lambda: agent.state is State.FAULT, agent.clock)
+            else:
+                agent.command(event)
+            await agent.clock.sleep(0.2)
+            seen["ahead"].append(ahead)
+            seen["held"].append(res.held_by("r1"))
+            seen["here"].append(GRID.cell_of(body.x_mm / 1000.0, body.y_mm / 1000.0))
+            seen["taken"].append(res.try_reserve("r2", ahead))
+            body.cliff = False
+
+        return scenario
+
+    for event in (Event.STOP, Event.CLIFF, Event.ESTOP):
+        run_agent(stop_by(event))
+    for ahead, held, here, taken in zip(*seen.values(), strict=True):
+        assert held == frozenset({here}) and ahead != here
+        assert taken  # another robot may head for it now
+
+
 def test_stall_mid_clean_stops_recovers_and_finishes() -> None:
     async def scenario(agent: RobotAgent, pump: DevicePump, body: OpenFloorBody) -> None:
         agent.assign(steps_from(ROW))

@@ -384,3 +384,37 @@ def test_a_loop_back_to_where_the_robot_stands_is_driven_not_skipped() -> None:
             break
     assert f.phase is Phase.DONE
     assert max(nearest.values()) <= 0.5 * CELL
+
+
+@given(
+    st.floats(-0.3, 0.3),
+    st.floats(-0.3, 0.3),
+    st.sets(st.tuples(st.integers(0, 3), st.integers(0, 3)), min_size=1, max_size=6),
+)
+def test_a_robot_standing_down_keeps_the_cells_its_body_reaches_into(
+    dx: float, dy: float, held: set[tuple[int, int]]
+) -> None:
+    """After STOP or a fault the body stays covered wherever it stands (straddling two or
+    four cells keeps them all), and every cell given back lies clear of it."""
+    res = CellReservations()
+    path = steps_from([(1, 1), (1, 2)])
+    f = CellPathFollower("r1", path, GEOM, reservations=res)
+    cx, cy = centre(1, 1)
+    x, y = cx + dx, cy + dy
+    f.update(Pose2D(x, y, 0.0), 0.0)  # reserves (1, 1), where it stands
+    for cell in held:
+        assert res.try_reserve("r1", cell)
+    before = res.held_by("r1")
+    f.stand_down()
+    after = res.held_by("r1")
+    assert after and after <= before
+
+    def gap(cell: tuple[int, int]) -> float:
+        ex, ey = centre(*cell)
+        h = CELL / 2
+        return math.hypot(max(abs(x - ex) - h, 0.0), max(abs(y - ey) - h, 0.0))
+
+    radius = f.body_radius_m
+    assert all(gap(c) < radius for c in after - {min(after, key=lambda c: (gap(c), c))})
+    assert all(gap(c) >= radius for c in before - after)
+    assert all(res.try_reserve("r2", c) for c in before - after)
