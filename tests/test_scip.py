@@ -12,8 +12,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.lidar.scip import (
-    DeviceIdentity,
+from controller.lidar.scip import checksum, data_lines, decode, decode_int, encode, encode_int
+from controller.lidar.scip_device import DeviceIdentity, ScipServer, cluster_min
+from controller.lidar.scip_host import (
     Event,
     Parameters,
     ReplyError,
@@ -21,18 +22,10 @@ from controller.lidar.scip import (
     ScanError,
     ScanReply,
     ScipClient,
-    ScipServer,
     StatusInfo,
     StatusReply,
     TimeReply,
     VersionInfo,
-    checksum,
-    cluster_min,
-    data_lines,
-    decode,
-    decode_int,
-    encode,
-    encode_int,
 )
 from controller.lidar.urg import urg04lx_identity
 

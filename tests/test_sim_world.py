@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from controller.clock import LoopClock, run_virtual
-from controller.lidar.scip import ScanReply, ScipClient
+from controller.lidar.scip_host import ScanReply, ScipClient
 from controller.sim.body import SimBody
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import build_world, load_floor_map, load_world

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from controller.lidar.scip import ScipClient, VersionInfo
+from controller.lidar.scip_host import ScipClient, VersionInfo
 from oi import commands as C
 from oi.packets import OIMode
 from oi.stream import Frame, StreamParser

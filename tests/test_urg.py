@@ -10,7 +10,7 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from controller.lidar.scip import (
+from controller.lidar.scip_host import (
     Event,
     Parameters,
     ScanReply,

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.clock import LoopClock
-from controller.lidar.scip import ScipClient
+from controller.lidar.scip_host import ScipClient
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
 from oi import commands as C

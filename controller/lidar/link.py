@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from controller.clock import Clock
 from controller.lidar.scan import Scan
-from controller.lidar.scip import (
+from controller.lidar.scip_host import (
     Event,
     Parameters,
     ReplyError,

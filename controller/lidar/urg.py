@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from controller.lidar.scip import DeviceIdentity, Request, ScipServer
+from controller.lidar.scip_device import DeviceIdentity, Request, ScipServer
 
 ARES = 1024
 AMIN = 44
