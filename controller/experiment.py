@@ -985,6 +985,19 @@ def save_arm(out_dir: Path, result: dict[str, Any], arrays: dict[str, npt.NDArra
 # -- the whole experiment ---------------------------------------------------------------------------
 
 
+MAX_JOBS = 64
+
+
+def default_jobs() -> int:
+    """One arm process per CPU this process may run on (the numbers do not depend on it:
+    every arm is its own process on its own virtual clock); each takes ~150 MB."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_JOBS, cpus))
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     runs: int = 10
@@ -992,7 +1005,7 @@ class ExperimentConfig:
     world: str = str(DEFAULT_WORLD)
     seed: int = 0
     arms: tuple[str, ...] = ("a", "b", "c")
-    jobs: int = 2
+    jobs: int = field(default_factory=default_jobs)
     live_dirt: bool = False
     explore: bool = False
 
@@ -1003,8 +1016,8 @@ class ExperimentConfig:
             raise ValueError(f"robots must be in 1..32, got {self.robots!r}")
         if any(a != "a" for a in self.arms):
             _check_docks(self.world, self.robots)
-        if not 1 <= self.jobs <= 64:
-            raise ValueError(f"jobs must be in 1..64, got {self.jobs!r}")
+        if not 1 <= self.jobs <= MAX_JOBS:
+            raise ValueError(f"jobs must be in 1..{MAX_JOBS}, got {self.jobs!r}")
         if not self.arms or any(a not in ARMS for a in self.arms):
             raise ValueError(
                 f"arms must be a non-empty subset of {sorted(ARMS)}, got {self.arms!r}"

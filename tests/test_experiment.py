@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +14,11 @@ import pytest
 from controller.cli import main as cli_main
 from controller.experiment import (
     ARMS,
+    MAX_JOBS,
     ArmSpec,
     ExperimentConfig,
     check_targets,
+    default_jobs,
     markdown_table,
     run_arm,
     run_experiment,
@@ -76,6 +79,13 @@ def test_run_seeds_are_stable_and_distinct() -> None:
         run_seeds(-1, 2)
     with pytest.raises(ValueError, match="runs"):
         run_seeds(0, 0)
+
+
+def test_an_experiment_runs_one_arm_process_per_usable_cpu() -> None:
+    n = default_jobs()
+    assert 1 <= n <= MAX_JOBS and ExperimentConfig().jobs == n
+    if hasattr(os, "sched_getaffinity"):
+        assert n == min(MAX_JOBS, len(os.sched_getaffinity(0)))
 
 
 def test_specs_reject_out_of_range() -> None:

@@ -22,6 +22,7 @@ from controller.experiment import (
     METHODS,
     ArmSpec,
     ExperimentConfig,
+    default_jobs,
     markdown_table,
     run_arm,
     run_experiment,
@@ -49,7 +50,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="output directory (default runs/experiment-<time>)"
     )
     parser.add_argument("--arms", type=_arms, default=tuple(ARMS), help="arms to run (default abc)")
-    parser.add_argument("--jobs", type=int, default=2, help="processes at a time (default 2)")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="processes at a time (default: one per CPU this process may use)",
+    )
     parser.add_argument(
         "--live-dirt",
         action="store_true",
@@ -126,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
             world=str(Path(args.world).resolve()),
             seed=args.seed,
             arms=args.arms,
-            jobs=args.jobs,
+            jobs=args.jobs if args.jobs is not None else default_jobs(),
             live_dirt=args.live_dirt,
             explore=args.explore,
         )
