@@ -57,7 +57,8 @@ from oi.packets import ChargingSources, ChargingState, OIMode, PacketId
 
 _HALTING = Hazard.ESTOP | Hazard.CLIFF | Hazard.WHEEL_DROP
 _HOME_BASE = int(ChargingSources.HOME_BASE)
-# States a task ends in where the robot stands: its follower keeps only the cell it is in.
+# States a task ends in where the robot stands: its follower keeps only the cells its body
+# is in (CellPathFollower.stand_down), the others may have the rest.
 _STANDING = frozenset({State.IDLE, State.FAULT, State.ESTOP})
 
 

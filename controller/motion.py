@@ -604,10 +604,12 @@ class CellPathFollower:
         if held and self._pose is not None:
             px, py = self._pose.x, self._pose.y
             half = 0.5 * self._cell_len
+            # The cells' squares, not the points driven to in them (wall hugging moves those).
+            squares = self.centres if self.centres is not None else self.geometry
 
             def gap(c: Cell) -> float:
                 """From the robot's centre to the cell's square."""
-                cx, cy = self.geometry.center_of(*c)
+                cx, cy = squares.center_of(*c)
                 return math.hypot(max(abs(px - cx) - half, 0.0), max(abs(py - cy) - half, 0.0))
 
             keep = {min(held, key=lambda c: (gap(c), c))}
