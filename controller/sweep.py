@@ -75,9 +75,27 @@ def sweep_points(
     if occ.ndim != 2:
         raise ValueError(f"occupancy must be a 2-D map, got shape {occ.shape}")
     ox, oy = float(origin[0]), float(origin[1])
-    # Clearance of every pixel centre: the distance to the nearest non-free pixel.
-    clear = ndimage.distance_transform_edt(occ == 0) * resolution
+    # The nearest non-free pixel to every pixel; a point's clearance is its distance to that
+    # pixel's square (the transform's own figure, centre to centre, is up to a pixel more:
+    # points placed by it stood 1-2 cm closer to machines than the margin, or touched them).
+    _, nearest = ndimage.distance_transform_edt(occ == 0, return_indices=True)
+    near_r, near_c = nearest[0], nearest[1]
     need = robot_radius + margin
+
+    def clearance(x: F64, y: F64) -> F64:
+        """From each point (x, y) to the nearest obstacle pixel's edge; -1 off the map."""
+        px = np.floor((x - ox) / resolution).astype(np.int64)
+        py = np.floor((y - oy) / resolution).astype(np.int64)
+        inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
+        out = np.full(x.shape, -1.0)
+        qx = ox + (near_c[py[inside], px[inside]] + 0.5) * resolution
+        qy = oy + (near_r[py[inside], px[inside]] + 0.5) * resolution
+        h = 0.5 * resolution
+        out[inside] = np.hypot(
+            np.maximum(np.abs(x[inside] - qx) - h, 0.0), np.maximum(np.abs(y[inside] - qy) - h, 0.0)
+        )
+        return out
+
     cs = grid.cell_size
     out = np.zeros((grid.rows, grid.cols, 2))
     for r in range(grid.rows):
@@ -131,25 +149,23 @@ def sweep_points(
             gx, gy = grid.origin
             box &= (cx + dx >= gx + INSIDE_M) & (cx + dx <= gx + grid.cols * cs - INSIDE_M)
             box &= (cy + dy >= gy + INSIDE_M) & (cy + dy <= gy + grid.rows * cs - INSIDE_M)
-        px = np.floor((cx + dx - ox) / resolution).astype(np.int64)
-        py = np.floor((cy + dy - oy) / resolution).astype(np.int64)
-        inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
-        d = np.full(dx.shape, -1.0)
-        d[inside] = clear[py[inside], px[inside]]
-        centre_d = _clearance_at(clear, cx, cy, ox, oy, resolution)
+        d = clearance(cx + dx, cy + dy)
+        centre_d = float(clearance(np.array([cx]), np.array([cy]))[0])
         ok = (d >= need) & box
-        if not ok.any() or centre_d < need:
-            continue  # the robot barely fits at the centre already: leave it there
+        if not ok.any():
+            continue  # the robot fits nowhere in reach with the margin: leave the centre
+        if centre_d < need:
+            # Closer to an obstacle than the margin at the centre: the nearest point inside
+            # the cell that has it.  (A robot driving 3 cm off a machine bumps it when it is
+            # 3 cm off its line; it skips the cell, and the next round tries it again.)
+            inner = ok & (np.abs(dx) <= half + 1e-9) & (np.abs(dy) <= half + 1e-9)
+            if inner.any():
+                k = int(np.argmin(np.where(inner, np.hypot(dx, dy), np.inf)))
+                out[r, c] = (cx + dx[k], cy + dy[k])
+            continue
         # Closest to an obstacle while it fits; of equals, the one nearest the centre.
         key = np.where(ok, d, np.inf) + 1e-6 * np.hypot(dx, dy)
         k = int(np.argmin(key))
         if centre_d - d[k] >= MIN_SHIFT_M:
             out[r, c] = (cx + dx[k], cy + dy[k])
     return out
-
-
-def _clearance_at(clear: F64, x: float, y: float, ox: float, oy: float, res: float) -> float:
-    px, py = int(np.floor((x - ox) / res)), int(np.floor((y - oy) / res))
-    if 0 <= py < clear.shape[0] and 0 <= px < clear.shape[1]:
-        return float(clear[py, px])
-    return 0.0

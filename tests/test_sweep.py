@@ -14,6 +14,15 @@ from controller.sweep import sweep_points
 RES = 0.05
 
 
+def _clearance(occ: np.ndarray, x: float, y: float) -> float:
+    """From (x, y) to the nearest occupied pixel's square, by brute force (not the sweep's
+    own distance field)."""
+    rows, cols = np.nonzero(occ)
+    ex = np.maximum(np.abs(x - (cols + 0.5) * RES) - RES / 2, 0.0)
+    ey = np.maximum(np.abs(y - (rows + 0.5) * RES) - RES / 2, 0.0)
+    return float(np.hypot(ex, ey).min())
+
+
 def _room(box: tuple[int, int, int, int], shift: tuple[int, int]) -> np.ndarray:
     """A walled room (ROS order, row 0 at the bottom) with one machine; ``shift`` moves the
     walls so the 0.4 m grid falls differently on the floor."""
@@ -38,22 +47,42 @@ def test_points_stay_in_their_cell_fit_the_robot_and_come_closer(
     # Aligned, the grid's origin is not the map's: the points must still land in their cells.
     grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), align=align)
     pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.05)
-    clear = ndimage.distance_transform_edt(occ == 0) * RES
 
     def clearance(x: float, y: float) -> float:
-        return float(clear[int(y / RES), int(x / RES)])
+        return _clearance(occ, x, y)
 
-    moved = 0
+    closer = 0
     for r, c in np.argwhere(grid.free):
         cx, cy = grid.center_of(r, c)
         px, py = pts[r, c]
         assert grid.cell_of(px, py) == (r, c)
         if (px, py) != (cx, cy):
-            moved += 1
             assert clearance(px, py) >= 0.17 + 0.05 - 1e-9  # the robot fits, with margin
-            assert clearance(px, py) <= clearance(cx, cy) - 0.03  # and it came closer
+            if clearance(cx, cy) >= 0.17 + 0.05:
+                closer += 1
+                assert clearance(px, py) <= clearance(cx, cy) - 0.03  # and it came closer
+            # else it moved away: its centre lay closer to an obstacle than the margin
     # Every room has cells along its walls worth moving.
-    assert moved > 0
+    assert closer > 0
+
+
+def test_a_centre_closer_to_a_machine_than_the_margin_moves_away_from_it() -> None:
+    # A machine whose east face is 0.20 m from a column of cell centres (0.17 m robot:
+    # 3 cm to spare, under the 5 cm margin).  Measured in the factory: the cell there was
+    # skipped for bumps in all ten runs of the experiment, and retried in the next round.
+    occ = _room((20, 20, 30, 20), (0, 0))  # machine: columns 20..39 -> x 1.00..2.00 m
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), cell_size=0.4, align=False)
+    pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.05)
+    near = 0
+    for r, c in np.argwhere(grid.free):
+        cx, cy = grid.center_of(r, c)
+        if 1.2 < cy < 2.3 and 2.0 < cx < 2.45:  # east of the machine, level with it
+            assert _clearance(occ, cx, cy) < 0.22  # the centre lacks the margin
+            near += 1
+            px, py = pts[r, c]
+            assert _clearance(occ, px, py) >= 0.22 - 1e-9  # the point has it
+            assert grid.cell_of(px, py) == (r, c)
+    assert near > 0
 
 
 def test_open_floor_docks_and_no_go_zones_keep_their_centres() -> None:
