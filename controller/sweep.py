@@ -7,9 +7,10 @@ where a factory's dirt collects (it falls off the machines), and a run that only
 centres left more than half of the cleanable floor's dirt in it.
 
 :func:`sweep_points` moves the point a cell is driven through, for cells that border an
-obstacle, towards that obstacle as far as the robot fits with ``margin`` to spare — the
-occupancy map's distance field says how far — and keeps it inside the cell, so ``cell_of``
-of the point is still the cell.  Cells in the open, near a dock or near a no-go zone keep
+obstacle, towards that obstacle as far as the robot fits with ``margin`` to spare — measured
+from the point to the nearest obstacle pixel's edge — and keeps it inside the cell, so
+``cell_of`` of the point is still the cell.  A cell whose centre lies closer to an obstacle
+than that moves the other way, to the nearest point of the cell with the margin.  Cells in the open, near a dock or near a no-go zone keep
 their centre: the dock needs its approach straight, and a drop-off is not in the laser's map.
 """
 
