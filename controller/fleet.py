@@ -104,8 +104,12 @@ class FleetOptions:
     #: the second pass reads what the first left behind, not new dirt.
     dirt_session_gap_s: float = 900.0
     #: Drive cells that border a wall or machine as close to it as the robot fits with this
-    #: margin (controller.sweep); 0 drives every cell through its centre.
-    hug_margin_m: float = 0.05
+    #: margin (controller.sweep), and no closer anywhere; 0 drives every cell through its
+    #: centre.  Measured from the point to the obstacle's edge since the sweep was fixed: the
+    #: 5 cm it said before came to 1-4 cm (centre-to-centre distances), with points inside
+    #: machines.  Runs 0-1 of the experiment: 3 cm (the default) left (c) 19.3 % of the dirt
+    #: in 356 s and 323 mAh (before the fix 19.7 %, 354 s, 329 mAh); 5 cm 23.8 %, 313 s, 309 mAh.
+    hug_margin_m: float = 0.03
     #: ... and let that point leave the cell by up to this much towards a neighbour the grid
     #: does not hold (partly a machine): that floor belongs to no cell, and it is where a
     #: factory's dirt lies.  Measured on the factory, the experiment's 10 runs with 0.4 m cells
