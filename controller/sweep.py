@@ -10,8 +10,9 @@ centres left more than half of the cleanable floor's dirt in it.
 obstacle, towards that obstacle as far as the robot fits with ``margin`` to spare — measured
 from the point to the nearest obstacle pixel's edge — and keeps it inside the cell, so
 ``cell_of`` of the point is still the cell.  A cell whose centre lies closer to an obstacle
-than that moves the other way, to the nearest point of the cell with the margin.  Cells in the open, near a dock or near a no-go zone keep
-their centre: the dock needs its approach straight, and a drop-off is not in the laser's map.
+than that moves the other way, to the nearest point of the cell with the margin.  Cells in
+the open, near a dock or near a no-go zone keep their centre: the dock needs its approach
+straight, and a drop-off is not in the laser's map.
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ def sweep_points(
     steps = np.arange(-n, n + 1) * resolution
     dx, dy = np.meshgrid(steps, steps)
     dx, dy = dx.ravel(), dy.ravel()
+    at_centre = int(np.flatnonzero((dx == 0.0) & (dy == 0.0))[0])  # the lattice holds it
     avoid_pts = [(float(x), float(y)) for x, y in avoid]
     rects = [tuple(float(v) for v in r) for r in keepout]
     free = grid.free
@@ -152,7 +154,7 @@ def sweep_points(
             box &= (cx + dx >= gx + INSIDE_M) & (cx + dx <= gx + grid.cols * cs - INSIDE_M)
             box &= (cy + dy >= gy + INSIDE_M) & (cy + dy <= gy + grid.rows * cs - INSIDE_M)
         d = clearance(cx + dx, cy + dy)
-        centre_d = float(clearance(np.array([cx]), np.array([cy]))[0])
+        centre_d = float(d[at_centre])
         ok = (d >= need) & box
         if not ok.any():
             continue  # the robot fits nowhere in reach with the margin: leave the centre
