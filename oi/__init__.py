@@ -1,1 +1,1 @@
-"""Create 2 Open Interface, sans-I/O: commands, packets, stream parser, odometry, virtual device."""
+"""The Create 2 Open Interface without I/O: commands, packets, stream parser, odometry, virtual robot."""

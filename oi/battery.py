@@ -1,4 +1,4 @@
-"""Create 2 Open Interface, sans-I/O: the virtual Create 2's battery and charger.
+"""The virtual Create 2's battery and charger.
 
 A lithium pack as the stm32 firmware reports it ("initial-lithium-battery-capacity: set to
 2068 mAH", "initial-lithium-battery-level: set to 1902 mAH" in the 3.7.7 boot banner), with

@@ -1,6 +1,6 @@
 """The physical side of a virtual Create 2: what the device asks of the world and what it senses.
 
-:class:`oi.device.VirtualCreate2` speaks the protocol; a :class:`Body` is the robot's physics.
+:class:`oi.virtual_create2.VirtualCreate2` speaks the protocol; a :class:`Body` is the robot's physics.
 The device hands the body its actuator commands every step; the body moves, collides and
 senses, and the device turns the :class:`BodySense` into sensor packets (encoder counts,
 bump bits, cliff signals, …).  The world simulator (``controller.sim``) supplies a rich body;

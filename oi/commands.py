@@ -1,4 +1,4 @@
-"""oi room: Create 2 OI command encoders, one per opcode, each returning the bytes to send.
+"""Create 2 OI command encoders, one per opcode, each returning the bytes to send.
 
 Arguments are positional in the spec's byte order and checked against the spec's ranges:
 anything out of range raises ValueError naming the argument and its range, nothing is clamped

@@ -1,4 +1,4 @@
-"""Create 2 Open Interface, sans-I/O: wheel odometry from encoder counts and the firmware version.
+"""Wheel odometry from encoder counts and the firmware version.
 
 Odometry integrates the left/right encoder packets (43/44) rather than Distance/Angle
 (19/20), which are wrong on older firmware and lose slow rotations to whole-degree rounding

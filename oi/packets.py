@@ -1,4 +1,4 @@
-"""oi room: the Create 2 sensor packet table (7–58, groups 0–6, 100, 101, 106, 107) and its codec.
+"""The Create 2 sensor packet table (7–58, groups 0–6, 100, 101, 106, 107) and its codec.
 
 Table-driven like libcreate's packet registry: every packet is one :class:`PacketSpec` row in
 ``_ROWS``; sizes, offsets, struct formats and decoders are derived from the rows.  Sizes,

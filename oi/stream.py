@@ -1,4 +1,4 @@
-"""oi room: sans-I/O parsers for what the Create 2 sends back — stream frames, text, bare replies.
+"""Sans-I/O parsers for what the Create 2 sends back — stream frames, text, bare replies.
 
 :class:`StreamParser` turns the bytes of a Stream (148) into :class:`Frame` and :class:`Text`
 events; :class:`ReplyReader` turns the unframed replies to Sensors (142) / Query List (149)

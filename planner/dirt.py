@@ -1,4 +1,4 @@
-"""Planner room: the cell-wise Poisson dirt model (the paper's eq. 1, after Hess et al. 2013)
+"""The cell-wise Poisson dirt model (the paper's eq. 1, after Hess et al. 2013)
 with a Gamma–Poisson posterior under an empirical-Bayes prior, vectorised over cells.
 
 Every pass over a cell is a cleaning event: it reads the dirt that arrived since the previous

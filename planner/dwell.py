@@ -1,4 +1,4 @@
-"""Planner room: dwell time per cell from its expected dirt (the paper's table), and speeds.
+"""Dwell time per cell from its expected dirt (the paper's table), and speeds.
 
 The paper gives integer dirt classes 0–12 → 0 s, 13–26 → 1 s, 27–39 → 1.5 s, 40–51 → 2 s,
 52–64 → 2.5 s, 65 and up → 3 s. Expected dirt is real-valued, so the classes are read as

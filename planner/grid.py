@@ -1,4 +1,4 @@
-"""Planner room: the cleaning grid (free cells, 4-connectivity, geodesic distances) and the
+"""The cleaning grid (free cells, 4-connectivity, geodesic distances) and the
 pure parsers that turn map files' bytes/text into one (ROS map_server YAML + PGM, MovingAI).
 
 Conventions: row 0 is the TOP row of the map (image order); ``origin`` is the world (x, y) of

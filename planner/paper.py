@@ -1,4 +1,4 @@
-"""Planner room: the paper's map division (Le, Pham, La — Algorithm 1 and Fig. 3), the baseline.
+"""The paper's map division (Le, Pham, La — Algorithm 1 and Fig. 3), the baseline.
 
 What the paper says: the dirt map is traversed column-wise from the top-left cell with
 vertical priority; the running dirt sum is compared with λ_s = λ_total / r; when it passes

@@ -1,4 +1,4 @@
-"""Planner room: split the free cells among robots — one connected region each, balanced on
+"""Split the free cells among robots — one connected region each, balanced on
 the makespan (``method="default"``) or on dirt the paper's way (``method="paper"``).
 
 Time model (what "balanced" means). ``cost[r, c]`` is the seconds of work a cell costs its

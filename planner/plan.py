@@ -1,4 +1,4 @@
-"""Planner room: the whole pipeline for a fleet — expected dirt → dwell → partition → tours —
+"""The whole pipeline for a fleet — expected dirt → dwell → partition → tours —
 and the ``Plan`` value it returns, with its JSON form.
 
 Time of a robot: ``moves * cell_size / speed_m_s + turns * turn_s + sum(dwell)``, where

@@ -1,4 +1,4 @@
-"""Planner room: per-region tours — an open 4-connected path from a robot's start through every
+"""Per-region tours — an open 4-connected path from a robot's start through every
 cell of its region, plus TSP orders for sparse dirty-cell subsets.
 
 Two methods:

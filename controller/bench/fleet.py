@@ -1,6 +1,6 @@
 """Fleet controller load: loop lag, CPU per robot, localization throughput, lag while planning.
 
-One controller process (this one) runs a :class:`~controller.fleet.Fleet` of 3, 16 and 32
+One controller process (this one) runs a :class:`~controller.fleet.fleet.Fleet` of 3, 16 and 32
 robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.  Per size:
 
 * event-loop lag (a probe task sleeping 5 ms) p50 / p99 / max, robots streaming at 15 ms and
@@ -12,7 +12,7 @@ robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.
   (its worst case), scans matched per second in total and per robot, against the rate
   needed to match a robot at top speed (0.5 m/s) every 10 cm;
 * the loop lag while ``planner.plan`` computes a 10,000-cell plan in the worker process
-  (:mod:`controller.planwork`, as the mission does), with two baselines: the same plan on
+  (:mod:`controller.runtime.planwork`, as the mission does), with two baselines: the same plan on
   the loop (the stall it avoids) and on a thread (which shares the loop's GIL).
 
 Baseline for the lag figures: the same probe on an idle loop, measured first.
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from controller.lagprobe import LagProbe
 from controller.lidar.link import SCAN_PERIOD_S
-from controller.planwork import off_loop
+from controller.runtime.lagprobe import LagProbe
+from controller.runtime.planwork import off_loop
 
 TARGET_LAG_P99_MS = 5.0
 TARGET_CPU_PCT_PER_ROBOT = 2.0
@@ -60,12 +60,18 @@ async def _probe(seconds: float) -> dict[str, float]:
     return probe.stats()
 
 
+def _dock_pose(dock: Any) -> tuple[float, float, float]:
+    """The world's dock pose for a robot, or the origin when the world gives none."""
+    x, y, th = dock or (0.0, 0.0, 0.0)
+    return (float(x), float(y), float(th))
+
+
 async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> dict[str, Any]:
     from controller.cli.sim import start_world, stop_world
-    from controller.fleet import Fleet, FleetOptions, RobotSpec
+    from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
     from controller.localization.localizer import Localizer
-    from controller.maps import load_ros_map
-    from controller.store import Store
+    from controller.mapping.mapfiles import load_ros_map
+    from controller.runtime.store import Store
 
     with tempfile.TemporaryDirectory(prefix="cleanfleet-bench-") as tmp:
         args = argparse.Namespace(world=world, robots=n, speed=1.0, seed=0)
@@ -73,7 +79,7 @@ async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> 
         proc, info = start_world(args, Path(tmp) / "truth.jsonl", log)
         try:
             specs = [
-                RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"] or (0.0, 0.0, 0.0)))
+                RobotSpec(r["name"], r["oi"], r["laser"], _dock_pose(r["dock"]))
                 for r in info["robots"]
             ]
             store = Store(Path(tmp) / "state")
@@ -205,7 +211,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     if not sizes or min(sizes) < 1 or max(sizes) > 64:
         raise SystemExit(f"--sizes must be 1..64 robots each, got {args.sizes!r}")
-    from controller.fleet import FleetOptions
+    from controller.fleet.fleet import FleetOptions
 
     skip = FleetOptions.laser_scan_skip if args.laser_skip is None else int(args.laser_skip)
     if not 0 <= skip <= 9:
@@ -235,7 +241,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import sys
 
-    from controller.logsetup import configure_logging
+    from controller.runtime.logsetup import configure_logging
 
     configure_logging("warning", stream=sys.stderr)  # stdout carries the JSON alone
     return asyncio.run(_main(args))

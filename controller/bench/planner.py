@@ -35,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.cli.plan import default_starts
-from controller.maps import load_grid
+from controller.mapping.mapfiles import load_grid
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
 from planner.partition import lower_bound

@@ -1,4 +1,4 @@
-"""Benchmark room: simulated seconds per wall second of the world on sockets vs in-process.
+"""Simulated seconds per wall second of the world on sockets vs in-process.
 
 The figure: ``cleanfleet sim-world`` runs flat out as its own process (``--speed`` far above
 what it can reach) with every robot running the built-in Clean, its OI streaming a typical
@@ -21,8 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from controller.clock import LoopClock
 from controller.lidar.scip_host import ScipClient
+from controller.runtime.clock import LoopClock
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
 from oi import commands as C

@@ -7,7 +7,7 @@ against the log's duration.
 ``--sim`` (and, whenever the log directory is absent, in place of the logs) measures
 localization in the simulated factory instead: robots with URG-04LX lasers drive a survey over
 their OI and SCIP byte links for ``--sim-minutes`` of virtual time, robot 1 mapping with SLAM
-and the others tracking in the floor plan (``controller.localization.simeval``); every scan's
+and the others tracking in the floor plan (``controller.eval.simeval``); every scan's
 estimate is compared with ground truth, against odometry alone in the same run.
 """
 
@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from controller.eval.simeval import SurveyConfig, simulate, summarize
+from controller.eval.slam_metric import evaluate, read_relations
 from controller.localization.carmen import read_log
-from controller.localization.evaluate import evaluate, read_relations
-from controller.localization.simeval import SurveyConfig, simulate, summarize
 from controller.localization.slam import Slam, SlamConfig
 
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "slam"

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from controller.config import load_config
+from controller.runtime.config import load_config
 
 
 def add_socket_args(parser: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from controller.config import ConfigError, load_config
+from controller.runtime.config import ConfigError, load_config
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -20,9 +20,9 @@ from prompt_toolkit.completion import NestedCompleter
 from prompt_toolkit.history import FileHistory, InMemoryHistory
 from prompt_toolkit.patch_stdout import patch_stdout
 
+from controller.app.control import ControlClient
 from controller.cli.client_args import add_socket_args, socket_path
-from controller.config import ConfigError
-from controller.control import ControlClient
+from controller.runtime.config import ConfigError
 
 METHODS = [
     "status", "survey", "clean", "dock", "pause", "resume", "stop", "estop", "plan",

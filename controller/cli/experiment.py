@@ -1,4 +1,4 @@
-"""Controller room, CLI: `cleanfleet experiment` — the paper's experiment, or one arm replayed.
+"""`cleanfleet experiment` — the paper's experiment, or one arm replayed.
 
 ``cleanfleet experiment [--runs 10] [--robots 3] [--world W] [--seed S] [--out DIR]`` runs
 every arm of every run as its own process (``--jobs`` at a time) and writes ``results.json``,
@@ -16,7 +16,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from controller.experiment import (
+from controller.eval.experiment import (
     ARMS,
     MAX_SEED,
     METHODS,
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
             return _fail("--survey-only is for the fleet arms (--arm b or c): arm a has none")
         if not 0 <= args.replay <= MAX_SEED:
             return _fail(f"--replay must be in 0..{MAX_SEED}, got {args.replay}")
-        from controller.logsetup import configure_logging
+        from controller.runtime.logsetup import configure_logging
 
         # The fleet logs every bump and state change; a replay reports numbers, not a story.
         configure_logging(args.log_level, stream=sys.stderr)
@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         f"{table}\n\nTargets (means over {cfg.runs} runs):\n{targets}\n\nMade by: `{command}`\n"
     )
     if not args.no_figures:
-        from controller.experiment_plots import write_figures
+        from controller.eval.plots import write_figures
 
         for path in write_figures(results, out):
             print(f"figure: {path}")

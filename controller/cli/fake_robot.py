@@ -1,4 +1,4 @@
-"""Controller room: `cleanfleet fake-robot`, one virtual Create 2 on a raw TCP port in real time.
+"""`cleanfleet fake-robot`, one virtual Create 2 on a raw TCP port in real time.
 
 Once listening it prints one JSON line, ``{"oi": "socket://HOST:PORT"}``, so a script can
 start it with port 0 and connect to the port it got; any pyserial client (and
@@ -14,9 +14,9 @@ import json
 import signal
 import sys
 
-from controller.clock import LoopClock
-from controller.transports import serve_tcp
-from oi.device import VirtualCreate2
+from controller.runtime.clock import LoopClock
+from controller.sim.transports import serve_tcp
+from oi.virtual_create2 import VirtualCreate2
 
 
 def _host_port(text: str) -> tuple[str, int]:

@@ -7,10 +7,10 @@ import asyncio
 import json
 import sys
 
+from controller.app.control import ControlClient
 from controller.cli.client_args import add_socket_args, socket_path
 from controller.cli.console import call_robots
-from controller.config import ConfigError
-from controller.control import ControlClient
+from controller.runtime.config import ConfigError
 
 MULTI_COMMAND = True
 

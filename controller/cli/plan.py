@@ -1,4 +1,4 @@
-"""Controller room: `cleanfleet plan` — the offline planner (map + expected dirt → plan JSON and
+"""`cleanfleet plan` — the offline planner (map + expected dirt → plan JSON and
 an optional picture).
 
 Default starts, when ``--starts`` is not given: farthest-point spreading on the largest free
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from controller.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
-from controller.turncost import DEFAULT_TURN_S, MAX_TURN_S
+from controller.robot.turncost import DEFAULT_TURN_S, MAX_TURN_S
+from controller.runtime.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
 from planner.grid import Grid
 
 EXIT_BAD_INPUT = 2
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _load_grid(path: str, cell_size: float) -> Grid:
-    from controller.maps import load_grid
+    from controller.mapping.mapfiles import load_grid
 
     if not Path(path).is_file():
         raise BadInput(f"map file not found: {path}")
@@ -204,7 +204,7 @@ def _run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise BadInput(f"cannot write {out}: {exc}") from None
     if args.png:
-        from controller.plot_plan import render_plan
+        from controller.eval.plan_picture import render_plan
 
         try:
             render_plan(result, dirt, args.png)

@@ -6,7 +6,7 @@ import argparse
 import asyncio
 import sys
 
-from controller.config import ConfigError, load_config
+from controller.runtime.config import ConfigError, load_config
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -28,8 +28,8 @@ def run(args: argparse.Namespace) -> int:
         # Nothing has touched a robot yet: a bad config never moves anything.
         print(f"cleanfleet: {e}", file=sys.stderr)
         return 2
-    from controller.logsetup import configure_logging
-    from controller.service import serve
+    from controller.app.service import serve
+    from controller.runtime.logsetup import configure_logging
 
     configure_logging(cfg.log_level)
     try:

@@ -2,7 +2,7 @@
 
 ``cleanfleet sim-world`` runs as a subprocess and serves every robot's Create 2 and laser on
 ``socket://`` ports, as ser2net bridges on real robots would; its one JSON line names them.
-This process is the controller: one :class:`~controller.fleet.Fleet` against those URLs on a
+This process is the controller: one :class:`~controller.fleet.fleet.Fleet` against those URLs on a
 clock scaled by ``--speed``, through survey → plan → clean → dock, with live progress on the
 terminal.  At the end (or on Ctrl-C or an error) every robot gets Drive 0, Start and Stop, the
 world is stopped, and the run directory is written: map, dirt map, partition, tours, dwell
@@ -27,10 +27,10 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from controller.clock import ScaledClock
-from controller.fleet import Fleet, FleetOptions, RobotSpec
-from controller.store import Store
-from controller.supervisor import STREAM_PERIOD_S
+from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
+from controller.robot.supervisor import STREAM_PERIOD_S
+from controller.runtime.clock import ScaledClock
+from controller.runtime.store import Store
 
 _BAR = 30
 # Wall seconds of scheduling jitter the watchdogs tolerate in a sim run: two processes on a
@@ -251,7 +251,7 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
 async def _control(
     args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
 ) -> dict[str, Any]:
-    from controller.runreport import read_truth, write_run_dir
+    from controller.eval.runreport import read_truth, write_run_dir
     from controller.sim.worldfile import keepout_of
 
     clock = ScaledClock(args.speed)
@@ -332,7 +332,7 @@ async def _control(
         },
     )
     if fleet.occupancy is not None:
-        from controller.runreport import map_error
+        from controller.eval.runreport import map_error
         from controller.sim.worldfile import load_world
 
         # The map against the world it was made of: a map off the world is every robot's
@@ -347,7 +347,7 @@ async def _control(
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.logsetup import configure_logging
+    from controller.runtime.logsetup import configure_logging
 
     _check(args)
     out: Path = args.out or Path("runs") / dt.datetime.now().strftime("%Y%m%d-%H%M%S")

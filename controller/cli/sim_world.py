@@ -1,4 +1,4 @@
-"""`cleanfleet sim-world` (controller/cli): serve a simulated world's robots and lasers.
+"""`cleanfleet sim-world`: serve a simulated world's robots and lasers.
 
 Starts :class:`controller.sim.inprocess.SimWorld` on a (scaled) real-time clock and serves
 each robot's Create 2 OI and URG-04LX laser as its own ``socket://`` endpoint (like ser2net
@@ -31,8 +31,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from controller.clock import ScaledClock
-from controller.experiment import cleanable_floor
+from controller.eval.experiment import cleanable_floor
+from controller.runtime.clock import ScaledClock
 from controller.sim.inprocess import SimWorld
 from controller.sim.server import Endpoint, close_endpoint, serve_pty_link, serve_tcp_link
 from controller.sim.worldfile import DEFAULT_WORLD, load_world

@@ -1,4 +1,4 @@
-"""CLI room: `cleanfleet slam LOG.clf[.gz] --out poses.txt [--map out.yaml]` — offline SLAM."""
+"""`cleanfleet slam LOG.clf[.gz] --out poses.txt [--map out.yaml]` — offline SLAM."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""CLI room: `cleanfleet slam-eval poses.txt LOG.relations` — the Freiburg benchmark metric."""
+"""`cleanfleet slam-eval poses.txt LOG.relations` — the Freiburg benchmark metric."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from controller.localization.evaluate import evaluate, read_poses, read_relations
+from controller.eval.slam_metric import evaluate, read_poses, read_relations
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -1,4 +1,4 @@
-"""Laser link room: the async SCIP 2.0 client over a byte link, and the pump that serves a virtual URG.
+"""The async SCIP 2.0 client over a byte link, and the pump that serves a virtual URG.
 
 :class:`LaserClient` is the host end: it runs the driver recipe of scip2.md §10 (QT to stop
 any stream, RS, VV, PP for the geometry, BM, then MD over the whole field of view) and turns
@@ -20,7 +20,6 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from controller.clock import Clock
 from controller.lidar.scan import Scan
 from controller.lidar.scip_host import (
     Event,
@@ -34,7 +33,8 @@ from controller.lidar.scip_host import (
     VersionInfo,
 )
 from controller.lidar.urg import SCAN_PERIOD_US, VirtualURG04LX
-from controller.timesync import MinDelaySync
+from controller.robot.timesync import MinDelaySync
+from controller.runtime.clock import Clock
 
 READ_SIZE = 4096
 SCAN_PERIOD_S = SCAN_PERIOD_US / 1e6  # one revolution of the URG-04LX (600 rpm)
@@ -60,7 +60,7 @@ class LaserClient:
     ``start()`` brings the sensor into MD streaming; ``scans()`` yields one Scan per revolution
     (angles from the PP parameters, ranges in metres with nan for error codes, ``t`` the
     client-clock time its front beam was measured, from the device's stamp by
-    :class:`~controller.timesync.MinDelaySync`; never later than its receipt).  Damaged replies are counted, never raised.  A consumer
+    :class:`~controller.robot.timesync.MinDelaySync`; never later than its receipt).  Damaged replies are counted, never raised.  A consumer
     slower than 10 Hz gets the freshest scans: older queued ones are dropped and counted.
     """
 

@@ -1,4 +1,4 @@
-"""Laser protocol room: Hokuyo SCIP 2.0's wire format, shared by both ends (sans-I/O).
+"""Hokuyo SCIP 2.0's wire format, shared by both ends (sans-I/O).
 
 Constants, status texts, the check character, the 2/3/4-character codecs and the data-line
 framing.  The host side is :mod:`controller.lidar.scip_host` (``ScipClient`` and its

@@ -1,4 +1,4 @@
-"""Laser protocol room: Hokuyo SCIP 2.0, device side — :class:`ScipServer`.
+"""Hokuyo SCIP 2.0, device side — :class:`ScipServer`.
 
 Sans-I/O: it parses host command lines incrementally and queues replies; the virtual sensor
 that owns it (:mod:`controller.lidar.urg`) keeps its clock and hands it every revolution.

@@ -1,4 +1,4 @@
-"""Laser protocol room: Hokuyo SCIP 2.0, host side — :class:`ScipClient` and its events.
+"""Hokuyo SCIP 2.0, host side — :class:`ScipClient` and its events.
 
 Sans-I/O: request builders return bytes, :meth:`ScipClient.feed` turns reply bytes into
 typed events; nothing here reads a port or a clock.  The wire format is

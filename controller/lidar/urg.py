@@ -1,6 +1,6 @@
-"""Laser device room: a virtual Hokuyo URG-04LX, sans-I/O, speaking SCIP 2.0 like the real one.
+"""A virtual Hokuyo URG-04LX, sans-I/O, speaking SCIP 2.0 like the real one.
 
-Like :class:`oi.device.VirtualCreate2` it is driven from outside: ``receive(bytes)`` for what
+Like :class:`oi.virtual_create2.VirtualCreate2` it is driven from outside: ``receive(bytes)`` for what
 the host sends, ``step(dt)`` to let simulated time pass, ``output()`` for what the sensor
 sends back.  The world supplies ``range_fn(angles_rad) -> ranges_mm``: a vectorised ray-cast
 from the sensor's current pose (angles in the sensor frame, CCW, 0 straight ahead; ``inf`` or

@@ -1,4 +1,4 @@
-"""Localization room: reader for CARMEN laser logs (FLASER + odometry), plain or gzipped."""
+"""Reader for CARMEN laser logs (FLASER + odometry), plain or gzipped."""
 
 from __future__ import annotations
 

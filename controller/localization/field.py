@@ -1,4 +1,4 @@
-"""Localization room: likelihood fields — the smoothed grids scans are scored against.
+"""Likelihood fields — the smoothed grids scans are scored against.
 
 A field holds, per cell, how well a laser return fits there (1 on a wall, falling off as a
 Gaussian of the distance to it, 0 far away).  It is what both the correlative search (cell

@@ -1,4 +1,4 @@
-"""Localization room: localization in a known map — tracking and global relocalization.
+"""Localization in a known map — tracking and global relocalization.
 
 The map becomes a likelihood field (Gaussian of the distance to the nearest occupied cell, as
 AMCL's likelihood-field model).  ``update`` predicts with the odometry increment, matches the

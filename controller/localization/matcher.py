@@ -1,4 +1,4 @@
-"""Localization room: scan matching — correlative branch-and-bound search, then Gauss–Newton.
+"""Scan matching — correlative branch-and-bound search, then Gauss–Newton.
 
 The correlative search (Olson 2009, "Real-time correlative scan matching"; the
 branch-and-bound over max-pooled grids of Hess et al. 2016) finds the best cell-exact pose in a

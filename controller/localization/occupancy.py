@@ -1,4 +1,4 @@
-"""Localization room: log-odds occupancy grids with vectorised ray insertion, and ROS map I/O.
+"""Log-odds occupancy grids with vectorised ray insertion, and ROS map I/O.
 
 Rays are sampled at half-cell steps (every cell a ray crosses is hit at least once; each cell
 is counted once per scan), the cells before a return get the free update, the return's cell
@@ -6,7 +6,7 @@ the occupied one.  ``to_ros`` gives the ROS ``OccupancyGrid`` int8 convention (-
 
 ``save_map`` / ``load_map`` write and read the map_server YAML + PGM pair exactly as
 ``map_saver`` does (free 254, occupied 0, unknown 205; trinary thresholds 0.65 / 0.196), via
-the shared :mod:`controller.maps`, flipping to our bottom-up row order.
+the shared :mod:`controller.mapping.mapfiles`, flipping to our bottom-up row order.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.localization.se2 import transform_points
-from controller.maps import load_ros_map, save_ros_map
+from controller.mapping.mapfiles import load_ros_map, save_ros_map
 
 F64 = npt.NDArray[np.float64]
 I8 = npt.NDArray[np.int8]
@@ -114,9 +114,9 @@ class OccupancyGrid:
 
 
 def save_map(path_yaml: str | Path, grid: OccupancyGrid) -> Path:
-    """Write ``grid`` as map_saver would (YAML + P5 PGM) through :mod:`controller.maps`;
+    """Write ``grid`` as map_saver would (YAML + P5 PGM) through :mod:`controller.mapping.mapfiles`;
     returns the PGM path."""
-    # controller.maps keeps image order (row 0 at the top); our rows run bottom-up (row = y).
+    # controller.mapping.mapfiles keeps image order (row 0 at the top); our rows run bottom-up (row = y).
     return save_ros_map(path_yaml, grid.to_ros()[::-1], grid.resolution, (*grid.origin, 0.0))
 
 

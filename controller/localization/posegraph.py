@@ -1,4 +1,4 @@
-"""Localization room: SE(2) pose-graph optimisation — sparse Levenberg–Marquardt, robust kernel.
+"""SE(2) pose-graph optimisation — sparse Levenberg–Marquardt, robust kernel.
 
 Nodes are poses; an edge (i, j, z, Ω) says "j seen from i is z" with information Ω.  The error
 of an edge is e = t2v(z⁻¹ ⊕ (x_i⁻¹ ⊕ x_j)) (g2o's SE2 edge); Jacobians are analytic, the

@@ -1,4 +1,4 @@
-"""Localization room: SE(2) pose algebra on (x, y, theta) arrays, vectorised over leading axes."""
+"""SE(2) pose algebra on (x, y, theta) arrays, vectorised over leading axes."""
 
 from __future__ import annotations
 

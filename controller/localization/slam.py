@@ -1,4 +1,4 @@
-"""Localization room: incremental graph SLAM — submap scan matching, loop closure, pose graph.
+"""Incremental graph SLAM — submap scan matching, loop closure, pose graph.
 
 Cartographer's split (Hess et al. 2016), kept small: *local* tracking matches each new node
 scan against the live submap, with the odometry increment as prior and fallback; *global*

@@ -1,4 +1,4 @@
-"""Localization room: submaps — local likelihood fields built from a run of consecutive scans.
+"""Submaps — local likelihood fields built from a run of consecutive scans.
 
 A submap lives in its own frame (the local pose of its first scan).  Scans are splatted into
 it as Gaussian blobs (max, not sum, so a wall seen a hundred times is no heavier than one seen

@@ -1,4 +1,4 @@
-"""Localization room: synthetic worlds of wall segments and an exact laser ray-caster.
+"""Synthetic worlds of wall segments and an exact laser ray-caster.
 
 For tests and self-checks of matching, SLAM and localization without any recorded data:
 scans are cast against line segments (vectorised ray–segment intersection), odometry is the

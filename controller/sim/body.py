@@ -1,6 +1,6 @@
-"""A Create 2 body in the simulated world (controller/sim): drive, collide, sense, clean.
+"""A Create 2 body in the simulated world: drive, collide, sense, clean.
 
-Implements :class:`oi.body.Body` for :class:`oi.device.VirtualCreate2`.  Wheel travel is what
+Implements :class:`oi.body.Body` for :class:`oi.virtual_create2.VirtualCreate2`.  Wheel travel is what
 the encoders count; the ground moves by that travel with a per-wheel slip bias plus slip noise
 that grows with the square root of the distance, so odometry drifts as on a real floor.  A robot is a circle of
 0.17 m that never enters a wall, another robot or a dock tower: blocked motion is cut short

@@ -1,4 +1,4 @@
-"""The simulated world's dirt (controller/sim): a true rate per cell, Poisson deposits, pick-up.
+"""The simulated world's dirt: a true rate per cell, Poisson deposits, pick-up.
 
 Units.  One *dirt unit* is the amount of dirt whose pick-up makes the Create 2's dirt-detect
 sensor (packet 15) count once on average.  World files give rates in units per 0.4 m x 0.4 m
@@ -263,4 +263,5 @@ def rate_grid(
     share = (resolution / PAPER_CELL_M) ** 2
     rate = per_paper_cell * share / cycle_s
     rate[~floor] = 0.0
-    return rate
+    out: npt.NDArray[np.float64] = rate
+    return out

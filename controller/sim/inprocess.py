@@ -1,13 +1,13 @@
-"""The simulated world in one process (controller/sim): bodies, devices and byte links on a clock.
+"""The simulated world in one process: bodies, devices and byte links on a clock.
 
 :class:`SimWorld` owns the floor, one :class:`~controller.sim.body.SimBody`, one
-:class:`~oi.device.VirtualCreate2` and one :class:`~controller.lidar.urg.VirtualURG04LX` per
+:class:`~oi.virtual_create2.VirtualCreate2` and one :class:`~controller.lidar.urg.VirtualURG04LX` per
 robot, and a pair of in-memory links for each device.  The host ends are what a controller
 gets: the same bytes a real robot and laser send, nothing else (DESIGN §5).
 
 One world tick is 15 ms of simulated time: dirt falls, then every device steps (and with it
 its body, in robot order, so contacts between robots resolve the same way every run), then
-every laser; output bytes go onto the links.  On :func:`controller.clock.run_virtual` a run is
+every laser; output bytes go onto the links.  On :func:`controller.runtime.clock.run_virtual` a run is
 deterministic for a seed.  :meth:`SimWorld.truth` is ground truth for evaluation only.
 """
 
@@ -22,16 +22,16 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.clock import Clock
 from controller.lidar.urg import VirtualURG04LX
+from controller.runtime.clock import Clock
 from controller.sim.body import SimBody
 from controller.sim.dirt import PAPER_CELL_M, block_sum
 from controller.sim.dock import TOWER_RADIUS_M, Dock
 from controller.sim.raycast import Fan, scan_fan
 from controller.sim.world import ROBOT_RADIUS_M, World
 from controller.sim.worldfile import DirtSettings
-from oi.device import VirtualCreate2
 from oi.link import Link, memory_link_pair
+from oi.virtual_create2 import VirtualCreate2
 
 TICK_S = 0.015
 DIRT_PERIOD_S = 1.0

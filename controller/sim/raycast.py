@@ -1,4 +1,4 @@
-"""Vectorised ray casting in the simulated world (controller/sim): grid walls plus round robots.
+"""Vectorised ray casting in the simulated world: grid walls plus round robots.
 
 Two exact methods, cross-checked by the tests:
 

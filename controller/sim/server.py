@@ -1,4 +1,4 @@
-"""Serving a simulated world's devices as real byte endpoints (controller/sim): TCP or ptys.
+"""Serving a simulated world's devices as real byte endpoints: TCP or ptys.
 
 Each device of :class:`~controller.sim.inprocess.SimWorld` is bridged to one endpoint that
 behaves like a ser2net raw TCP port on a real robot (``socket://host:port``) or like a USB

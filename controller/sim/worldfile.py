@@ -1,4 +1,4 @@
-"""World files for the simulator (controller/sim): a map (ROS YAML+PGM or MovingAI) plus JSON.
+"""World files for the simulator: a map (ROS YAML+PGM or MovingAI) plus JSON.
 
 The JSON says what a map cannot::
 
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller import maps
+from controller.mapping import mapfiles as maps
 from controller.sim.dirt import DirtField, rate_grid
 from controller.sim.world import ROBOT_RADIUS_M, DockSpec, World
 
@@ -58,12 +58,12 @@ class FloorMap:
 
 
 def load_floor_map(path: Path, map_cell_m: float = 0.4) -> FloorMap:
-    """A ROS map_server YAML (map_server's own semantics, via :mod:`controller.maps`) or a
+    """A ROS map_server YAML (map_server's own semantics, via :mod:`controller.mapping.mapfiles`) or a
     MovingAI ``.map`` (``map_cell_m`` metres per cell, lower-left corner at the origin)."""
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
         occ, res, origin = maps.load_ros_map(path)
-        # controller.maps keeps image order (row 0 at the top); the world's row 0 is y = 0.
+        # controller.mapping.mapfiles keeps image order (row 0 at the top); the world's row 0 is y = 0.
         return FloorMap(np.flipud(occ != 0).copy(), res, (origin[0], origin[1]))
     if suffix == ".map":
         if not map_cell_m > 0:
@@ -82,7 +82,8 @@ def _resample(m: FloorMap, resolution: float) -> BoolGrid:
     C = round(cols * m.resolution / resolution)
     src_r = np.minimum(((np.arange(R) + 0.5) * resolution / m.resolution).astype(int), rows - 1)
     src_c = np.minimum(((np.arange(C) + 0.5) * resolution / m.resolution).astype(int), cols - 1)
-    return m.occupied[np.ix_(src_r, src_c)]
+    picked: npt.NDArray[np.bool_] = m.occupied[np.ix_(src_r, src_c)]
+    return picked
 
 
 def _fill_rects(

@@ -1,0 +1,1 @@
+"""The service and its control socket: what systemd runs and operators steer."""

@@ -1,0 +1,145 @@
+"""The service: `cleanfleet run --config FILE` — a fleet under systemd, steered over its socket.
+
+Order of life: validate the config (exit 2 before touching a robot) → logs → store → control
+socket → fleet links → READY=1 once every enabled robot's link is up (or the wait times out,
+with the missing robots in STATUS) → WATCHDOG=1 only while the event loop is healthy → on
+SIGTERM/SIGINT: STOPPING=1, every robot Drive 0, Passive, Stop, the store flushed, exit 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+from collections.abc import Callable
+from typing import Any
+
+import structlog
+
+from controller.app.control import ControlServer
+from controller.fleet.fleet import Fleet, FleetOptions
+from controller.runtime.clock import Clock, LoopClock
+from controller.runtime.config import ConfigError, FleetConfig
+from controller.runtime.sdnotify import Notifier
+from controller.runtime.store import Store
+from planner.dwell import DwellTable
+
+log = structlog.get_logger("service")
+
+
+def fleet_from_config(
+    cfg: FleetConfig,
+    store: Store,
+    clock: Clock,
+    publish: Callable[[dict[str, Any]], None],
+    **kw: Any,
+) -> Fleet:
+    return Fleet(
+        list(cfg.robots), store, clock=clock, options=options_of(cfg), publish=publish, **kw
+    )
+
+
+def options_of(cfg: FleetConfig) -> FleetOptions:
+    """The fleet options a config file asks for: every key that tunes the fleet lands here."""
+    return FleetOptions(
+        cell_size_m=cfg.cell_size_m,
+        clean_speed_m_s=cfg.motion.cleaning_speed_m_s,
+        max_accel_m_s2=cfg.motion.max_accel_m_s2,
+        dock_below_frac=cfg.battery.dock_below_pct / 100.0,
+        charged_frac=cfg.battery.resume_above_pct / 100.0,
+        dwell_table=DwellTable(cfg.dwell.edges, cfg.dwell.seconds),
+    )
+
+
+def adopt_map_file(fleet: Fleet, cfg: FleetConfig) -> None:
+    """Use the configured map (ROS map_server YAML) instead of surveying one."""
+    from controller.mapping.mapfiles import load_ros_map
+    from controller.mission.mission import set_map
+
+    assert cfg.map is not None
+    try:
+        occ, res, origin = load_ros_map(cfg.map)
+    except (OSError, ValueError) as e:
+        raise ConfigError(cfg.source, "fleet.map", f"cannot load {cfg.map}: {e}") from None
+    # map_server images have row 0 at the top; the fleet keeps ROS grids with row 0 at the bottom.
+    set_map(fleet, occ[::-1].copy(), res, (origin[0], origin[1], origin[2]))
+    log.info("map_loaded", path=str(cfg.map), rows=int(occ.shape[0]), cols=int(occ.shape[1]))
+
+
+def _status_line(fleet: Fleet) -> str:
+    parts = []
+    for r in fleet.status()["robots"]:
+        parts.append(f"{r.get('name')}={r.get('state')}")
+    return " ".join(parts)
+
+
+async def serve(
+    cfg: FleetConfig,
+    *,
+    clock: Clock | None = None,
+    notifier: Notifier | None = None,
+    connect_timeout_s: float = 30.0,
+    stop: asyncio.Event | None = None,
+    **fleet_kw: Any,
+) -> int:
+    """Run the fleet until SIGTERM/SIGINT (or ``stop`` is set); return the exit code."""
+    clock = clock or LoopClock()
+    notifier = notifier or Notifier()
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    installed: list[signal.Signals] = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stop.set)
+            installed.append(sig)
+
+    store = Store(cfg.state_dir)
+    control: ControlServer | None = None
+    fleet_box: list[Fleet] = []
+
+    async def handler(method: str, params: dict[str, Any]) -> Any:
+        return await fleet_box[0].command(method, params)
+
+    control = ControlServer(handler, cfg.control_socket, tcp=cfg.tcp_control)
+    fleet = fleet_from_config(cfg, store, clock, control.publish, **fleet_kw)
+    fleet_box.append(fleet)
+    if cfg.map is not None:
+        adopt_map_file(fleet, cfg)
+    run_task = asyncio.ensure_future(fleet.run())
+    try:
+        await control.start()
+        notifier.status("connecting to " + ", ".join(r.name for r in cfg.robots if r.enabled))
+        await fleet.started()
+        missing = await fleet.wait_connected(connect_timeout_s)
+        ready = "all robots up" if not missing else "up, unreachable: " + ", ".join(missing)
+        notifier.ready(ready)
+        log.info("service_ready", fleet=cfg.name, missing=missing, socket=str(cfg.control_socket))
+        interval = Notifier.watchdog_interval() or 1.0
+        last_status = ""
+        while not stop.is_set() and not run_task.done():
+            # A stalled loop never gets here: systemd's watchdog then restarts the service.
+            if fleet.lag.healthy(bound_s=max(0.5, interval)):
+                notifier.watchdog()
+            status = _status_line(fleet)
+            if status != last_status:
+                notifier.status(status)
+                last_status = status
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), interval)
+        if run_task.done() and not run_task.cancelled() and run_task.exception() is not None:
+            log.error("fleet_failed", error=repr(run_task.exception()))
+    finally:
+        notifier.stopping("stopping: robots to Passive")
+        log.info("service_stopping", fleet=cfg.name)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(fleet.shutdown(), 10.0)
+        run_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await run_task
+        with contextlib.suppress(Exception):
+            await control.close()
+        await asyncio.to_thread(store.close)
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        log.info("service_stopped", fleet=cfg.name)
+    return 0

@@ -1,0 +1,1 @@
+"""Measuring the fleet: the paper's experiment, run reports, plots, dirt bounds, SLAM metrics."""

@@ -1,0 +1,1 @@
+"""One mission over a fleet: survey, plan, clean and dock."""

@@ -1,0 +1,1 @@
+"""Driving a robot through cells: pure pursuit, cell reservations and the cell-path follower."""

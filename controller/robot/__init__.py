@@ -1,0 +1,1 @@
+"""One robot: its link supervisor, device time sync, behaviour state table, safety and agent."""

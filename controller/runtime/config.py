@@ -1,0 +1,306 @@
+"""Fleet configuration: a TOML file (stdlib tomllib), validated before any robot is touched.
+
+Every error names the file and the key (``fleet.toml: robots[1].oi: ...``) so a user can fix
+it without reading code. ``config/fleet.example.toml`` documents every key; this module is
+the single source of the defaults it shows.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# cleanfleet's cleaning cell and tour speed (controller.fleet.fleet.FleetOptions takes them from here).
+# Lanes one cell apart under the 0.30 m head: at 0.4 m cells and 0.25 m/s a quarter of the
+# open floor lay between lanes; 0.3 m cells at 0.4 m/s pass over all of it in the same time.
+# Measured on the experiment (README, "The paper's experiment"), not chosen by eye.
+DEFAULT_CELL_SIZE_M = 0.3
+DEFAULT_CLEANING_SPEED_M_S = 0.4
+# Battery thresholds (percent of capacity), one source for the config file and FleetOptions.
+DEFAULT_DOCK_BELOW_PCT = 20.0
+DEFAULT_RESUME_ABOVE_PCT = 95.0
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,31}$")
+BAUDS = (115200, 19200)
+
+
+class ConfigError(ValueError):
+    """A config problem, already phrased as ``FILE: KEY: what is wrong``."""
+
+    def __init__(self, path: str | Path, key: str, message: str) -> None:
+        self.path = str(path)
+        self.key = key
+        self.message = message
+        super().__init__(f"{path}: {key}: {message}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """One robot: name, OI and laser URLs, its dock in the map frame (the fleet's RobotSpec)."""
+
+    name: str
+    oi: str  # pyserial URL: /dev/serial/by-id/..., socket://host:port, a pty path
+    laser: str | None
+    dock: tuple[float, float, float]  # x m, y m, heading rad, in the map frame
+    baud: int = 115200
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    cleaning_speed_m_s: float = DEFAULT_CLEANING_SPEED_M_S
+    max_speed_m_s: float = 0.5
+    max_accel_m_s2: float = 0.5
+
+
+@dataclass(frozen=True)
+class BatteryConfig:
+    dock_below_pct: float = DEFAULT_DOCK_BELOW_PCT
+    resume_above_pct: float = DEFAULT_RESUME_ABOVE_PCT
+
+
+@dataclass(frozen=True)
+class DwellConfig:
+    edges: tuple[float, ...] = (13, 27, 40, 52, 65)
+    seconds: tuple[float, ...] = (0, 1, 1.5, 2, 2.5, 3)
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    name: str
+    robots: tuple[RobotConfig, ...]
+    state_dir: Path
+    control_socket: Path
+    map: Path | None = None
+    cell_size_m: float = DEFAULT_CELL_SIZE_M
+    tcp_control: tuple[str, int] | None = None
+    log_level: str = "info"
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    battery: BatteryConfig = field(default_factory=BatteryConfig)
+    dwell: DwellConfig = field(default_factory=DwellConfig)
+    source: str = "<memory>"
+
+
+_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell"}
+_FLEET_KEYS = {
+    "name",
+    "state_dir",
+    "control_socket",
+    "map",
+    "cell_size_m",
+    "tcp_control",
+    "log_level",
+}
+_ROBOT_KEYS = {"name", "oi", "laser", "dock", "baud", "enabled"}
+_LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class _Checker:
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+
+    def fail(self, key: str, message: str) -> ConfigError:
+        return ConfigError(self.path, key, message)
+
+    def table(self, data: dict[str, Any], key: str, required: bool = False) -> dict[str, Any]:
+        value = data.get(key.rsplit(".", 1)[-1])
+        if value is None:
+            if required:
+                raise self.fail(key, "missing table")
+            return {}
+        if not isinstance(value, dict):
+            raise self.fail(key, f"must be a table, got {type(value).__name__}")
+        return value
+
+    def unknown(self, data: dict[str, Any], allowed: set[str], prefix: str) -> None:
+        for k in data:
+            if k not in allowed:
+                where = f"{prefix}.{k}" if prefix else k
+                raise self.fail(where, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def string(self, data: dict[str, Any], key: str, full: str, default: str | None = None) -> str:
+        if key not in data:
+            if default is None:
+                raise self.fail(full, "missing (a string is required)")
+            return default
+        value = data[key]
+        if not isinstance(value, str) or not value.strip():
+            raise self.fail(full, f"must be a non-empty string, got {value!r}")
+        return value
+
+    def number(
+        self,
+        data: dict[str, Any],
+        key: str,
+        full: str,
+        default: float,
+        lo: float,
+        hi: float,
+    ) -> float:
+        value = data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(full, f"must be a number in {lo}..{hi}, got {value!r}")
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise self.fail(full, f"must be in {lo}..{hi}, got {value!r}")
+        return float(value)
+
+    def numbers(self, value: Any, full: str, n: int | None = None) -> tuple[float, ...]:
+        if not isinstance(value, list) or (n is not None and len(value) != n):
+            want = f"a list of {n} numbers" if n else "a list of numbers"
+            raise self.fail(full, f"must be {want}, got {value!r}")
+        out = []
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise self.fail(f"{full}[{i}]", f"must be a finite number, got {v!r}")
+            out.append(float(v))
+        return tuple(out)
+
+
+def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetConfig:
+    """Validate a parsed TOML document; raise :class:`ConfigError` naming file and key."""
+    c = _Checker(path)
+    if not isinstance(data, dict):
+        raise c.fail("<root>", "must be a TOML table")
+    c.unknown(data, _TOP_KEYS, "")
+    fleet = c.table(data, "fleet", required=True)
+    c.unknown(fleet, _FLEET_KEYS, "fleet")
+    name = c.string(fleet, "name", "fleet.name")
+    if not NAME_RE.match(name):
+        raise c.fail(
+            "fleet.name",
+            f"must match {NAME_RE.pattern} (used in unit and file names), got {name!r}",
+        )
+    state_dir = Path(c.string(fleet, "state_dir", "fleet.state_dir", f"/var/lib/cleanfleet/{name}"))
+    control_socket = Path(
+        c.string(
+            fleet, "control_socket", "fleet.control_socket", f"/run/cleanfleet/{name}/control.sock"
+        )
+    )
+    map_path = Path(c.string(fleet, "map", "fleet.map")) if "map" in fleet else None
+    cell = c.number(fleet, "cell_size_m", "fleet.cell_size_m", DEFAULT_CELL_SIZE_M, 0.1, 2.0)
+    tcp: tuple[str, int] | None = None
+    if "tcp_control" in fleet:
+        raw = c.string(fleet, "tcp_control", "fleet.tcp_control")
+        host, _, port_s = raw.rpartition(":")
+        if host not in ("127.0.0.1", "localhost", "::1", "[::1]"):
+            raise c.fail(
+                "fleet.tcp_control", f"must listen on loopback only (127.0.0.1:PORT), got {raw!r}"
+            )
+        if not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
+            raise c.fail("fleet.tcp_control", f"port must be in 1..65535, got {port_s!r}")
+        tcp = (host.strip("[]"), int(port_s))
+    level = c.string(fleet, "log_level", "fleet.log_level", "info").lower()
+    if level not in _LOG_LEVELS:
+        raise c.fail("fleet.log_level", f"must be one of {', '.join(_LOG_LEVELS)}, got {level!r}")
+
+    robots_raw = data.get("robots")
+    if not isinstance(robots_raw, list) or not robots_raw:
+        raise c.fail("robots", "must be a non-empty array of tables ([[robots]])")
+    robots: list[RobotConfig] = []
+    seen: set[str] = set()
+    for i, r in enumerate(robots_raw):
+        key = f"robots[{i}]"
+        if not isinstance(r, dict):
+            raise c.fail(key, f"must be a table, got {type(r).__name__}")
+        c.unknown(r, _ROBOT_KEYS, key)
+        rname = c.string(r, "name", f"{key}.name")
+        if not NAME_RE.match(rname):
+            raise c.fail(f"{key}.name", f"must match {NAME_RE.pattern}, got {rname!r}")
+        if rname in seen:
+            raise c.fail(f"{key}.name", f"duplicate robot name {rname!r}")
+        seen.add(rname)
+        oi_url = c.string(r, "oi", f"{key}.oi")
+        laser = c.string(r, "laser", f"{key}.laser") if "laser" in r else None
+        if "dock" not in r:
+            raise c.fail(f"{key}.dock", "missing (dock pose [x_m, y_m, heading_rad])")
+        dock = c.numbers(r["dock"], f"{key}.dock", 3)
+        baud = r.get("baud", 115200)
+        if baud not in BAUDS or isinstance(baud, bool):
+            raise c.fail(f"{key}.baud", f"must be one of {BAUDS}, got {baud!r}")
+        enabled = r.get("enabled", True)
+        if not isinstance(enabled, bool):
+            raise c.fail(f"{key}.enabled", f"must be true or false, got {enabled!r}")
+        robots.append(
+            RobotConfig(rname, oi_url, laser, (dock[0], dock[1], dock[2]), int(baud), enabled)
+        )
+
+    m = c.table(data, "motion")
+    c.unknown(m, {"cleaning_speed_m_s", "max_speed_m_s", "max_accel_m_s2"}, "motion")
+    max_speed = c.number(m, "max_speed_m_s", "motion.max_speed_m_s", 0.5, 0.01, 0.5)
+    clean_speed = c.number(
+        m, "cleaning_speed_m_s", "motion.cleaning_speed_m_s", DEFAULT_CLEANING_SPEED_M_S, 0.01, 0.5
+    )
+    if clean_speed > max_speed:
+        raise c.fail(
+            "motion.cleaning_speed_m_s",
+            f"must not exceed motion.max_speed_m_s ({max_speed}), got {clean_speed}",
+        )
+    accel = c.number(m, "max_accel_m_s2", "motion.max_accel_m_s2", 0.5, 0.05, 5.0)
+
+    b = c.table(data, "battery")
+    c.unknown(b, {"dock_below_pct", "resume_above_pct"}, "battery")
+    dock_below = c.number(
+        b, "dock_below_pct", "battery.dock_below_pct", DEFAULT_DOCK_BELOW_PCT, 1.0, 90.0
+    )
+    resume = c.number(
+        b, "resume_above_pct", "battery.resume_above_pct", DEFAULT_RESUME_ABOVE_PCT, 2.0, 100.0
+    )
+    if resume <= dock_below:
+        raise c.fail(
+            "battery.resume_above_pct",
+            f"must be above battery.dock_below_pct ({dock_below}), got {resume}",
+        )
+
+    d = c.table(data, "dwell")
+    c.unknown(d, {"edges", "seconds"}, "dwell")
+    edges = c.numbers(d.get("edges", [13, 27, 40, 52, 65]), "dwell.edges")
+    seconds = c.numbers(d.get("seconds", [0, 1, 1.5, 2, 2.5, 3]), "dwell.seconds")
+    if any(b2 <= a for a, b2 in itertools.pairwise(edges)) or any(e < 0 for e in edges):
+        raise c.fail(
+            "dwell.edges", f"must be non-negative and strictly increasing, got {list(edges)}"
+        )
+    if len(seconds) != len(edges) + 1:
+        raise c.fail(
+            "dwell.seconds",
+            f"must have len(dwell.edges) + 1 = {len(edges) + 1} entries, got {len(seconds)}",
+        )
+    if any(s < 0 or s > 60 for s in seconds):
+        raise c.fail("dwell.seconds", f"each must be in 0..60 s, got {list(seconds)}")
+
+    return FleetConfig(
+        name=name,
+        robots=tuple(robots),
+        state_dir=state_dir,
+        control_socket=control_socket,
+        map=map_path,
+        cell_size_m=cell,
+        tcp_control=tcp,
+        log_level=level,
+        motion=MotionConfig(clean_speed, max_speed, accel),
+        battery=BatteryConfig(dock_below, resume),
+        dwell=DwellConfig(edges, seconds),
+        source=str(path),
+    )
+
+
+def load_config(path: str | Path) -> FleetConfig:
+    """Read and validate a fleet config file."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(p, "<file>", "no such file") from None
+    except OSError as e:
+        raise ConfigError(p, "<file>", f"cannot read: {e.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(p, "<file>", f"not UTF-8 text: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(p, "<toml>", f"not valid TOML: {e}") from None
+    return parse_config(data, p)
