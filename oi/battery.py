@@ -4,7 +4,7 @@ A lithium pack as the stm32 firmware reports it ("initial-lithium-battery-capaci
 2068 mAH", "initial-lithium-battery-level: set to 1902 mAH" in the 3.7.7 boot banner), with
 an open-circuit voltage over state of charge, a series resistance, first-order self-heating
 and the charger's state sequence (packet 21).  The charger powers the robot in every mode
-but charges the battery only when the device allows it (not in Safe or Full, gotcha 2).
+but charges the battery only when the device allows it (not in Safe or Full, OI note 2).
 Signs follow packet 23: positive current charges, negative discharges.
 """
 

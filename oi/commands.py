@@ -2,9 +2,9 @@
 
 Arguments are positional in the spec's byte order and checked against the spec's ranges:
 anything out of range raises ValueError naming the argument and its range, nothing is clamped
-(gotchas 22–24). Non-integers raise ValueError too; callers round explicitly, so a 0.4 mm/s
+(OI notes 22–24). Non-integers raise ValueError too; callers round explicitly, so a 0.4 mm/s
 request never silently becomes 0. Each encoder returns one complete command, to be written as
-one buffer (gotcha 19: a partial command makes the OI swallow the next bytes as data).
+one buffer (OI note 19: a partial command makes the OI swallow the next bytes as data).
 """
 
 from __future__ import annotations
@@ -225,12 +225,12 @@ def power() -> bytes:
 
 
 def spot() -> bytes:
-    """Spot (134): starts spot cleaning; pauses a cycle already in progress (gotcha 27)."""
+    """Spot (134): starts spot cleaning; pauses a cycle already in progress (OI note 27)."""
     return bytes([Opcode.SPOT])
 
 
 def clean() -> bytes:
-    """Clean (135): starts the default cleaning; a second Clean pauses it (gotcha 27)."""
+    """Clean (135): starts the default cleaning; a second Clean pauses it (OI note 27)."""
     return bytes([Opcode.CLEAN])
 
 
@@ -264,7 +264,7 @@ def drive(velocity: int, radius: int) -> bytes:
     """Drive (137): mean velocity in mm/s and turn radius in mm (positive turns left).
 
     Radius is -2000..2000 or one of the special values RADIUS_STRAIGHT (0x8000, also accepted
-    as -32768), RADIUS_STRAIGHT_ALT (0x7FFF); ±1 turns in place (gotcha 23).
+    as -32768), RADIUS_STRAIGHT_ALT (0x7FFF); ±1 turns in place (OI note 23).
     """
     v = _ranged("velocity", velocity, -MAX_VELOCITY, MAX_VELOCITY, "mm/s")
     r = _int("radius", radius)
@@ -336,7 +336,7 @@ def song(song_number: int, notes: Sequence[tuple[int, int]]) -> bytes:
     """Song (140): define a song of 1–16 (MIDI note, duration in 1/64 s) pairs.
 
     Every note byte is allowed: the spec plays 31–127 and treats other values as rests.
-    Songs 0–3 are the reliable ones (gotcha 20); the spec allows 0–4.
+    Songs 0–3 are the reliable ones (OI note 20); the spec allows 0–4.
     """
     number = _u8("song_number", song_number, MAX_SONG_NUMBER)
     n = len(notes)
@@ -369,7 +369,7 @@ def sensors(packet_id: int) -> bytes:
 
 
 def pwm_motors(main_brush: int, side_brush: int, vacuum: int) -> bytes:
-    """PWM Motors (144): brushes -127..127 (negative reverses), vacuum 0..127 (gotcha 24)."""
+    """PWM Motors (144): brushes -127..127 (negative reverses), vacuum 0..127 (OI note 24)."""
     main = _ranged("main_brush", main_brush, -MAX_BRUSH_PWM, MAX_BRUSH_PWM)
     side = _ranged("side_brush", side_brush, -MAX_BRUSH_PWM, MAX_BRUSH_PWM)
     vac = _ranged("vacuum", vacuum, 0, MAX_VACUUM_PWM)
@@ -414,7 +414,7 @@ def stream_budget(baud: int) -> int:
 def stream(packet_ids: Iterable[int], baud: int = 115200) -> bytes:
     """Stream (148): send these packets every 15 ms as checksummed frames.
 
-    Refuses a list whose frame would not fit one period at ``baud`` (gotcha 6): the robot would
+    Refuses a list whose frame would not fit one period at ``baud`` (OI note 6): the robot would
     send it anyway and the stream would corrupt.
     """
     ids = _packet_list(packet_ids)
@@ -457,7 +457,7 @@ def scheduling_leds(weekday_led_bits: int, scheduling_led_bits: int) -> bytes:
 def digit_leds_raw(digit3: int, digit2: int, digit1: int, digit0: int) -> bytes:
     """Digit LEDs Raw (163): segment bits A..G per digit, leftmost first.
 
-    The spec says this does not work on current firmware (gotcha 21); it is encoded anyway.
+    The spec says this does not work on current firmware (OI note 21); it is encoded anyway.
     """
     return bytes(
         [

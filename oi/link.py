@@ -2,7 +2,7 @@
 
 :func:`open_link` opens any pyserial URL: a device path (``/dev/serial/by-id/…``), a pty, or
 ``socket://host:port`` (a ser2net raw TCP bridge), always raw 8N1 without flow control
-(gotcha 13).  :func:`memory_link_pair` gives two connected in-memory ends with the same
+(OI note 13).  :func:`memory_link_pair` gives two connected in-memory ends with the same
 interface, for virtual time (no file descriptors, so a ``VirtualTimeLoop`` never waits).
 
 The link never stalls the event loop and never buffers without bound:

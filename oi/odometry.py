@@ -2,9 +2,9 @@
 
 Odometry integrates the left/right encoder packets (43/44) rather than Distance/Angle
 (19/20), which are wrong on older firmware and lose slow rotations to whole-degree rounding
-(gotcha 11).  Encoders are signed 16-bit counters that roll over after ~14.5 m, so every
-delta is taken modulo 2^16 (gotcha 9, where libcreate's wrap handler is off by one and gets
-reverse wraps wrong).  Geometry defaults are the spec's but stay configurable (gotcha 12).
+(OI note 11).  Encoders are signed 16-bit counters that roll over after ~14.5 m, so every
+delta is taken modulo 2^16 (OI note 9, where libcreate's wrap handler is off by one and gets
+reverse wraps wrong).  Geometry defaults are the spec's but stay configurable (OI note 12).
 """
 
 from __future__ import annotations

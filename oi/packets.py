@@ -9,7 +9,7 @@ Where the spec's packet text and its membership table (p.39) print different ran
 
 Decoding never raises for a value the wire can carry: bitfields become :class:`enum.IntFlag`
 (unknown bits are kept), enumerations become :class:`enum.IntEnum` and a value outside the
-enumeration (e.g. OI mode 4 from buggy 6xx firmware, gotcha 4) stays a plain ``int``.
+enumeration (e.g. OI mode 4 from buggy 6xx firmware, OI note 4) stays a plain ``int``.
 Encoding (the device side) checks the documented range unless ``strict=False``.
 """
 
@@ -94,7 +94,7 @@ class Stasis(enum.IntFlag):
 
 
 class OIMode(enum.IntEnum):
-    """Packet 35. Some 6xx firmware reports mode + 1 (gotcha 4); 4 then decodes to plain int."""
+    """Packet 35. Some 6xx firmware reports mode + 1 (OI note 4); 4 then decodes to plain int."""
 
     OFF = 0
     PASSIVE = 1
@@ -171,7 +171,7 @@ class DockBeam(enum.IntFlag):
 def dock_beams(ir_character: int) -> DockBeam | None:
     """The dock beams seen in an IR character, or None when it is not a dock code.
 
-    Both families are decoded (gotcha 26): Roomba 600 (160–173 without the virtual-wall 162
+    Both families are decoded (OI note 26): Roomba 600 (160–173 without the virtual-wall 162
     and the undefined 163, 166, 167, 170, 171) and Discovery (240–254, even values).
     """
     if ir_character in _DOCK_600:
@@ -273,7 +273,7 @@ _SINGLE_ROWS: tuple[PacketSpec, ...] = (
     _s(40, "requested_radius", 2, True, *I16, unit="mm"),
     _s(41, "requested_right_velocity", 2, True, -500, 500, unit="mm/s"),
     _s(42, "requested_left_velocity", 2, True, -500, 500, unit="mm/s"),
-    # Signed per the spec; pycreate2 decodes them unsigned. They wrap (gotcha 9).
+    # Signed per the spec; pycreate2 decodes them unsigned. They wrap (OI note 9).
     _s(43, "left_encoder_counts", 2, True, *I16, unit="counts"),
     _s(44, "right_encoder_counts", 2, True, *I16, unit="counts"),
     _flags(45, "light_bumper", 127, LightBumper),
@@ -490,7 +490,7 @@ def _check_value(row: PacketSpec, value: object, strict: bool) -> int:
     if strict:
         lo, hi = row.min, row.max
     else:
-        # Anything the wire type can carry, so a device can emulate firmware bugs (gotcha 4).
+        # Anything the wire type can carry, so a device can emulate firmware bugs (OI note 4).
         bits = 8 * row.size
         lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if row.signed else (0, (1 << bits) - 1)
     if not lo <= value <= hi:

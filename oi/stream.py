@@ -7,7 +7,7 @@ into dicts. Neither reads a port or a clock: the link feeds bytes and handles ti
 How text and binary share the wire
 ----------------------------------
 The robot prints ASCII lines (boot banner after Reset or power-on, charging status on the
-dock, gotcha 17) on the same line as the binary stream. A frame always starts with the header
+dock, OI note 17) on the same line as the binary stream. A frame always starts with the header
 19, which is not a printable character, so the parser works like this:
 
 * every byte the frame search gives up on (no header there, or a header that fails a check)
@@ -24,7 +24,7 @@ dock, gotcha 17) on the same line as the binary stream. A frame always starts wi
 So a text line never hides a frame (the header cannot occur inside text), and binary bytes
 rarely pass as text: they would need a CR/LF, ``min_text`` printable bytes, and a CR/LF.
 
-Frame acceptance (gotcha 7): header 19, n-bytes equal to the configured list's, every packet
+Frame acceptance (OI note 7): header 19, n-bytes equal to the configured list's, every packet
 id in requested order, and the sum of all frame bytes ≡ 0 (mod 256). The 8-bit sum always
 catches one changed byte but passes about 1/256 of frames with several, so ``check_ranges``
 can also demand every scalar lie in its documented range (enumerations are exempt: unknown
@@ -139,7 +139,7 @@ class _Layout:
         )
         self.data_size = sum(PACKETS[pid].size for pid in ids)
         # (position, lo, hi) of every scalar whose documented range is narrower than its wire
-        # type. Enumerations may legitimately hold unknown values (gotcha 4): not checked.
+        # type. Enumerations may legitimately hold unknown values (OI note 4): not checked.
         ranges = []
         for pos, m in enumerate(self.flat):
             row = PACKETS[m]
@@ -368,7 +368,7 @@ class ReplyStats:
 class ReplyReader:
     """Decoder of the bare replies to Sensors (142) and Query List (149) for one packet list.
 
-    Replies carry no header or checksum (gotcha 8), so the reader can only count bytes: a reply
+    Replies carry no header or checksum (OI note 8), so the reader can only count bytes: a reply
     is complete after exactly the expected length. With ``check_ranges`` a reply holding a
     scalar outside its documented range (e.g. a light bump of 22802) is taken as misaligned:
     it and everything buffered after it are discarded. The link should also call

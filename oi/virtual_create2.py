@@ -5,22 +5,22 @@ time (:meth:`~VirtualCreate2.step`) and produces device bytes (:meth:`~VirtualCr
 like h11 does for HTTP: it never touches a port or a clock.  A :class:`~oi.body.Body` is the
 physics; :class:`~oi.body.OpenFloorBody` is the default.
 
-What it does, from the spec (Aug 2016) and the field notes in ``oi_gotchas.md``:
+What it does, from the spec (Aug 2016) and the field notes in ``docs/oi-notes.md``:
 
 * Modes Off/Passive/Safe/Full with the spec's transitions; Safe drops to Passive on a cliff
   while moving forward (or backward on a tight turn), on a wheel drop and on a powered
-  charger (gotcha 3); actuator commands are ignored in Passive and Off.
+  charger (OI note 3); actuator commands are ignored in Passive and Off.
 * Commands are framed exactly by their data-byte counts, across ``receive`` calls, so a
-  partial command swallows the next bytes as data, as on the robot (gotcha 19).
+  partial command swallows the next bytes as data, as on the robot (OI note 19).
 * Sensors / Query List replies without framing; Stream frames on the device's own 15 ms
-  clock; Pause/Resume; Reset prints a real boot banner (gotchas 17, 18).
+  clock; Pause/Resume; Reset prints a real boot banner (OI notes 17, 18).
 * Passive sleeps after 5 min without a command, unless it is charging or running a built-in
-  behaviour; asleep it is silent and deaf until :meth:`~VirtualCreate2.pulse_brc` (gotcha 1),
+  behaviour; asleep it is silent and deaf until :meth:`~VirtualCreate2.pulse_brc` (OI note 1),
   which wakes it in Off, so the host must send Start and its stream request again.
-* Square-wave encoders: counts follow the commanded direction, 16-bit wrap (gotchas 9, 10);
-  Distance/Angle in whole units, reset on every read (gotcha 11).
+* Square-wave encoders: counts follow the commanded direction, 16-bit wrap (OI notes 9, 10);
+  Distance/Angle in whole units, reset on every read (OI note 11).
 * Battery: wheels, brushes, vacuum and electronics draw current; it charges on a powered dock
-  only in Off or Passive (gotcha 2).
+  only in Off or Passive (OI note 2).
 
 Out-of-range command arguments are what a host bug sends a real robot: the device ignores
 the command and counts it in :attr:`~VirtualCreate2.rejected_commands`.
@@ -210,7 +210,7 @@ class VirtualCreate2:
         self.body: Body = body if body is not None else OpenFloorBody()
         self._rng = random.Random(seed)
         self.battery = Battery(battery_capacity_mah, battery_charge_mah, rng=self._rng)
-        # Emulates the 6xx firmware that streams mode + 1 (gotcha 4).
+        # Emulates the 6xx firmware that streams mode + 1 (OI note 4).
         self.mode_report_offset = mode_report_offset
         # Print "bat: ..." status lines while charging in Passive, as docked robots do.
         self.charging_text = charging_text
@@ -295,7 +295,7 @@ class VirtualCreate2:
     def receive(self, data: bytes | bytearray | memoryview) -> None:
         """Consume host bytes; complete commands take effect at once, partial ones wait."""
         if self._asleep:
-            return  # a sleeping robot hears nothing (gotcha 1)
+            return  # a sleeping robot hears nothing (OI note 1)
         self._rx += data
         while self._rx:
             try:
@@ -396,7 +396,7 @@ class VirtualCreate2:
         self._mode = OIMode.PASSIVE
         current = self._act.behaviour
         self._stop_motion()
-        # Clean, Spot and Max pause a cycle in progress instead of starting one (gotcha 27).
+        # Clean, Spot and Max pause a cycle in progress instead of starting one (OI note 27).
         if which in _CLEANING and current != Behaviour.NONE:
             return
         self._act.behaviour = which
@@ -430,7 +430,7 @@ class VirtualCreate2:
             return  # Off listens only for Start (and Reset)
         self._idle_s = 0.0
         if op in _ACTUATOR_OPCODES and self._mode == OIMode.PASSIVE:
-            return  # Passive does not accept actuator commands (gotcha 3)
+            return  # Passive does not accept actuator commands (OI note 3)
         handler = _HANDLERS.get(op)
         if handler is not None:
             handler(self, a)
@@ -627,7 +627,7 @@ class VirtualCreate2:
         dr = s.right_mm - self._last_right_mm
         self._last_left_mm, self._last_right_mm = s.left_mm, s.right_mm
         # Square-wave encoders: the count direction is the commanded one, and a wheel spun
-        # with no command counts up (spec p.30-31, gotcha 10).
+        # with no command counts up (spec p.30-31, OI note 10).
         self._enc_left += abs(dl) * COUNTS_PER_MM * (-1.0 if s.left_mm_s < 0 else 1.0)
         self._enc_right += abs(dr) * COUNTS_PER_MM * (-1.0 if s.right_mm_s < 0 else 1.0)
         self._dist_mm += 0.5 * (dl + dr)

@@ -491,7 +491,7 @@ def parse_pgm(data: bytes) -> npt.NDArray[np.uint8]:
 # -- ROS map_server YAML --------------------------------------------------------------------
 @dataclass(frozen=True)
 class RosMapMeta:
-    """The fields of a ROS map_server YAML file (see reference/map_format.md §2)."""
+    """The fields of a ROS map_server YAML file (see docs/map-format.md §2)."""
 
     image: str
     resolution: float

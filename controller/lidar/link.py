@@ -5,7 +5,7 @@ any stream, RS, VV, PP for the geometry, BM, then MD over the whole field of vie
 the sensor's MD stream into :class:`~controller.lidar.scan.Scan` values.  :func:`serve_urg` is
 the device end: it moves a :class:`~controller.lidar.urg.VirtualURG04LX` through clock time
 and carries its bytes, so the simulator's lasers reach the controller exactly as a real one
-would (DESIGN §5).  Any object with ``async read(n)``, ``async write(b)`` and ``close()`` is a
+would (docs/design.md §5).  Any object with ``async read(n)``, ``async write(b)`` and ``close()`` is a
 link: ``oi.link.Link`` over a serial port, a pty or ``socket://``, or an in-memory pair.
 """
 

@@ -4,7 +4,7 @@ Constants, status texts, the check character, the 2/3/4-character codecs and the
 framing.  The host side is :mod:`controller.lidar.scip_host` (``ScipClient`` and its
 events), the device side :mod:`controller.lidar.scip_device` (``ScipServer``).  Like h11 for
 HTTP, they turn bytes into typed events and requests into bytes; they never read a port or a
-clock.  ``../shared/reference/scip2.md`` is the source for every constant here; section
+clock.  ``docs/scip-notes.md`` is the source for every constant here; section
 numbers below refer to it.
 
 Framing (§2): each reply is ``echo LF status+sum LF [payload+sum LF]* LF``.  Scan payloads are

@@ -3,7 +3,7 @@
 Sans-I/O: it parses host command lines incrementally and queues replies; the virtual sensor
 that owns it (:mod:`controller.lidar.urg`) keeps its clock and hands it every revolution.
 The wire format is :mod:`controller.lidar.scip`; section numbers refer to
-``../shared/reference/scip2.md``.
+``docs/scip-notes.md``.
 """
 
 from __future__ import annotations

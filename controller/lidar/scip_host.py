@@ -2,7 +2,7 @@
 
 Sans-I/O: request builders return bytes, :meth:`ScipClient.feed` turns reply bytes into
 typed events; nothing here reads a port or a clock.  The wire format is
-:mod:`controller.lidar.scip`; section numbers refer to ``../shared/reference/scip2.md``.
+:mod:`controller.lidar.scip`; section numbers refer to ``docs/scip-notes.md``.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ sends back.  The world supplies ``range_fn(angles_rad) -> ranges_mm``: a vectori
 from the sensor's current pose (angles in the sensor frame, CCW, 0 straight ahead; ``inf`` or
 ``nan`` where nothing is hit).
 
-Facts (``../shared/reference/scip2.md`` §7, Hokuyo data sheet): 1024 steps per turn, steps
+Facts (``docs/scip-notes.md`` §7, Hokuyo data sheet): 1024 steps per turn, steps
 44..725 measurable (682 values, front = 384), 600 rpm (one scan per 100 ms), 20..5600 mm;
 accuracy ±10 mm up to 1 m and ±1 % of the distance beyond; values below 20 are error codes.
 The motor turns from power-on, so scans start at fixed 100 ms phases; a scan's data is ready

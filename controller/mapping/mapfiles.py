@@ -31,7 +31,7 @@ IPA_FREE_MIN = 250
 """A floor-plan pixel is free when its grey value is at least this (the IPA maps use 255 for
 free, and their map_saver-style scans 254)."""
 
-# map_saver's integer thresholds and bytes (reference/map_format.md §4).
+# map_saver's integer thresholds and bytes (docs/map-format.md §4).
 SAVER_FREE_MAX = 25
 SAVER_OCCUPIED_MIN = 65
 BYTE_FREE, BYTE_OCCUPIED, BYTE_UNKNOWN = 254, 0, 205

@@ -228,7 +228,7 @@ class RobotAgent:
             self._report("crashed", {"error": repr(exc)})
 
     async def shutdown(self) -> None:
-        """Drive 0, then Passive and Stop on the robot (DESIGN §7)."""
+        """Drive 0, then Passive and Stop on the robot (docs/design.md §7)."""
         if self.follower is not None:
             self.follower.release()
         await self.supervisor.close()
@@ -382,8 +382,8 @@ class RobotAgent:
         elif action is Action.UNDOCK:
             self._maneuver_until = now + self.config.undock_s
             if self._on_dock:
-                # Safe drops to Passive while the charger is seen (gotcha 3): back off the
-                # contacts in Full, and go Safe once they are clear (gotcha 26).
+                # Safe drops to Passive while the charger is seen (OI note 3): back off the
+                # contacts in Full, and go Safe once they are clear (OI note 26).
                 sup.set_desired_mode(OIMode.FULL)
                 self._undocking = True
         elif action is Action.ENTER_SAFE:

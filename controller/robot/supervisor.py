@@ -1,14 +1,14 @@
 """The link supervisor — one robot's OI link kept alive, streaming and honest.
 
 Per robot, configured by a URL (device path, pty or ``socket://``): open the link, send
-Start, Safe and the stream request (checked against the baud budget, gotcha 6), read the
-firmware from a boot banner if one goes by (gotcha 18), and then watch:
+Start, Safe and the stream request (checked against the baud budget, OI note 6), read the
+firmware from a boot banner if one goes by (OI note 18), and then watch:
 
 * a watchdog: no valid frame for ``stale_periods`` stream periods (45 ms) makes the link
   STALE — motors stop, the supervisor backs off (exponential, capped) and resends Start and
-  the stream (gotchas 15, 16); if the link itself died, or resending does not help, it is
+  the stream (OI notes 15, 16); if the link itself died, or resending does not help, it is
   reopened;
-* packet 35: Safe dropping silently to Passive (gotcha 3) is reported, never hidden;
+* packet 35: Safe dropping silently to Passive (OI note 3) is reported, never hidden;
 * the stream parser's counters: frames, checksum errors, resynchronisations.
 
 Each sensor frame is published to the agent as a :class:`SensorFrame` with the odometry pose,
@@ -66,7 +66,7 @@ DEFAULT_STREAM: tuple[int, ...] = (
 
 STREAM_PERIOD_S = 0.015
 _MOTION_OPCODES = frozenset({Opcode.DRIVE, Opcode.DRIVE_DIRECT, Opcode.DRIVE_PWM})
-# A partial command left on the wire swallows the next bytes as data (gotcha 19); the
+# A partial command left on the wire swallows the next bytes as data (OI note 19); the
 # longest command is Song with 16 notes, 35 bytes, so 35 Starts refill any pending slots.
 _RESYNC_STARTS = 35
 
@@ -112,7 +112,7 @@ class SensorFrame:
 
 
 def _mode(raw: int | None, offset: int = 0) -> OIMode | None:
-    """Packet 35 with the 6xx off-by-one workaround; invalid values read as unknown (gotcha 4)."""
+    """Packet 35 with the 6xx off-by-one workaround; invalid values read as unknown (OI note 4)."""
     if raw is None:
         return None
     v = int(raw) - offset
@@ -131,7 +131,7 @@ class SupervisorConfig:
     backoff_initial_s: float = 0.05
     backoff_max_s: float = 2.0
     restarts_before_reopen: int = 4  # stale restarts without a frame before reopening
-    mode_report_offset: int = 0  # 1 for 6xx firmware that reports mode + 1 (gotcha 4)
+    mode_report_offset: int = 0  # 1 for 6xx firmware that reports mode + 1 (OI note 4)
     odometry: Callable[[], Odometry] = Odometry
 
     def __post_init__(self) -> None:
@@ -555,7 +555,7 @@ class LinkSupervisor:
                 self.actuator_epoch += 1
             self._mode_confirmed = True
             return
-        # Mode changes take a frame or two (gotcha 29): only a confirmed mode can "drop".
+        # Mode changes take a frame or two (OI note 29): only a confirmed mode can "drop".
         if self._mode_confirmed and want in (OIMode.SAFE, OIMode.FULL) and mode is OIMode.PASSIVE:
             self._mode_confirmed = False
             self.stats.mode_drops += 1

@@ -1,6 +1,6 @@
 """The fleet's durable memory, one SQLite database (WAL) in the state directory.
 
-What the fleet learns must survive a crash (DESIGN §6): dirt observations and cleaning
+What the fleet learns must survive a crash (docs/design.md §6): dirt observations and cleaning
 events feed the Poisson dirt model, which needs the whole history.  The event loop never
 touches the disk: every write is queued and one dedicated thread owns the only connection.
 The writer thread commits whatever has queued up each time it wakes, so writes are batched

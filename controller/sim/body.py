@@ -157,7 +157,7 @@ class SimBody:
         vl, vr, motors = self._wheel_commands(dt, cmd)
         dl, dr = vl * dt / 1000.0, vr * dt / 1000.0
         s = self._sense
-        # Encoders count wheel rotation whether or not the floor moves (gotcha 10).
+        # Encoders count wheel rotation whether or not the floor moves (OI note 10).
         s.left_mm += dl * 1000.0
         s.right_mm += dr * 1000.0
         s.left_mm_s, s.right_mm_s = vl, vr

@@ -3,7 +3,7 @@
 :class:`SimWorld` owns the floor, one :class:`~controller.sim.body.SimBody`, one
 :class:`~oi.virtual_create2.VirtualCreate2` and one :class:`~controller.lidar.urg.VirtualURG04LX` per
 robot, and a pair of in-memory links for each device.  The host ends are what a controller
-gets: the same bytes a real robot and laser send, nothing else (DESIGN §5).
+gets: the same bytes a real robot and laser send, nothing else (docs/design.md §5).
 
 One world tick is 15 ms of simulated time: dirt falls, then every device steps (and with it
 its body, in robot order, so contacts between robots resolve the same way every run), then

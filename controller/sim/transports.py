@@ -98,7 +98,7 @@ async def open_pty_pair(max_pending: int = DEFAULT_MAX_PENDING) -> tuple[str, Pt
     master, slave = os.openpty()
     try:
         # Raw from the start: bytes written before the host opens the port must not be
-        # echoed back or have CR/LF rewritten (gotcha 13).
+        # echoed back or have CR/LF rewritten (OI note 13).
         tty.setraw(slave)
         path = os.ttyname(slave)
         loop = asyncio.get_running_loop()

@@ -27,7 +27,7 @@ def test_spec_examples() -> None:
     assert C.motors(main_brush=True, side_brush=True, side_brush_clockwise=True) == bytes([138, 13])
     assert C.stream([29, 13]) == bytes([148, 2, 29, 13])
     assert C.query_list([7, 13]) == bytes([149, 2, 7, 13])
-    assert C.sensors(35) == bytes([142, 35])  # OI mode is read, not commanded (gotcha 5)
+    assert C.sensors(35) == bytes([142, 35])  # OI mode is read, not commanded (OI note 5)
     assert C.schedule(
         C.Weekday.WED | C.Weekday.FRI, wed_hour=15, fri_hour=10, fri_minute=36
     ) == bytes([167, 40, 0, 0, 0, 0, 0, 0, 15, 0, 0, 0, 10, 36, 0, 0])
@@ -68,7 +68,7 @@ def test_special_radii_are_exact() -> None:
 def test_wheel_order_and_negative_bytes() -> None:
     assert C.drive_direct(100, -100) == bytes([145, 0, 100, 0xFF, 0x9C])  # right first
     assert C.drive_pwm(-255, 255) == bytes([146, 0xFF, 0x01, 0x00, 0xFF])
-    assert C.pwm_motors(-1, -127, 127) == bytes([144, 255, 129, 127])  # 256 + x (gotcha 24)
+    assert C.pwm_motors(-1, -127, 127) == bytes([144, 255, 129, 127])  # 256 + x (OI note 24)
 
 
 def test_error_messages_name_the_argument_and_range() -> None:
@@ -102,7 +102,7 @@ def test_stream_budget() -> None:
     assert C.stream_budget(115200) == 172
     assert C.stream_budget(19200) == 28
     assert C.stream_budget(57600) == 86
-    assert C.stream_frame_size([100]) == 84  # ID 100 costs 81 bytes (gotcha 6)
+    assert C.stream_frame_size([100]) == 84  # ID 100 costs 81 bytes (OI note 6)
     assert C.stream_frame_size([29, 13]) == 8
     assert C.stream([100, 100]) == bytes([148, 2, 100, 100])  # 168 bytes: fits
     with pytest.raises(ValueError, match="172 bytes"):
@@ -182,7 +182,7 @@ def test_pwm_motors_layout(main: int, side: int, vacuum: int) -> None:
 def test_song_layout(number: int, notes: list[tuple[int, int]]) -> None:
     out = C.song(number, notes)
     assert out[:3] == bytes([Opcode.SONG, number, len(notes)])
-    assert len(out) == 3 + 2 * len(notes) <= 35  # the longest command (gotcha 19)
+    assert len(out) == 3 + 2 * len(notes) <= 35  # the longest command (OI note 19)
     assert list(zip(out[3::2], out[4::2], strict=True)) == notes
 
 

@@ -23,7 +23,7 @@ MM_PER_COUNT = math.pi * WHEEL_DIAMETER_MM / COUNTS_PER_REV
 
 
 def test_reference_wrap_vectors() -> None:
-    # The cases libcreate gets wrong (gotcha 9): forward wrap +11, reverse wrap -11.
+    # The cases libcreate gets wrong (OI note 9): forward wrap +11, reverse wrap -11.
     assert encoder_delta(65530, 5) == 11
     assert encoder_delta(5, 65530) == -11
     assert encoder_delta(0, 65535) == -1

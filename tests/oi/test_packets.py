@@ -103,8 +103,8 @@ def test_overcurrent_bits_follow_spec_not_pycreate2() -> None:
 
 def test_spec_examples_and_signedness() -> None:
     assert P.decode(29, bytes([2, 25])) == 537  # the stream example's bytes (p.22)
-    assert P.decode(43, b"\xff\xfe") == -2  # encoders are signed (gotcha 9)
-    assert P.decode(15, b"\xc8") == 200  # dirt detect is unsigned (gotcha 25)
+    assert P.decode(43, b"\xff\xfe") == -2  # encoders are signed (OI note 9)
+    assert P.decode(15, b"\xc8") == 200  # dirt detect is unsigned (OI note 25)
     assert P.decode(24, b"\xf6") == -10
     assert P.encode(19, -1) == b"\xff\xff"
     assert P.size(32) == 1 and P.size(33) == 2  # membership table, not pycreate2's 3/3
@@ -121,7 +121,7 @@ def test_typed_values() -> None:
 
 
 def test_out_of_enum_values_decode_to_plain_int() -> None:
-    mode = P.decode(35, b"\x04")  # mode + 1 firmware bug (gotcha 4)
+    mode = P.decode(35, b"\x04")  # mode + 1 firmware bug (OI note 4)
     assert type(mode) is int and mode == 4
     state = P.decode(21, b"\x06")  # the membership table's 0-6
     assert type(state) is int and state == 6

@@ -295,7 +295,7 @@ def test_reply_reader_query_list_and_range_check() -> None:
     (reply,) = reader.feed(bytes([1, 3, 0x0F, 0xFF]))
     assert reply == {7: 1, 35: 3, 46: 4095}
     assert reply[35] is OIMode.FULL
-    # 22802 is far outside 0..4095: a misaligned reply (gotcha 8) is dropped with what follows.
+    # 22802 is far outside 0..4095: a misaligned reply (OI note 8) is dropped with what follows.
     assert reader.feed(bytes([1, 3]) + (22802).to_bytes(2, "big") + b"\x01\x02") == []
     assert reader.stats.range_errors == 1 and reader.pending == 0
     assert reader.feed(bytes([0, 4, 0, 1])) == [{7: 0, 35: 4, 46: 1}]  # mode 4 is allowed

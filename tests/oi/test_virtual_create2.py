@@ -203,7 +203,7 @@ def test_stream_frames_are_15ms_apart_and_pause_resume() -> None:
 
 
 def test_distance_and_angle_reset_on_read_and_lose_fractions() -> None:
-    # Turning at 20°/s, every 15 ms frame reads 0° (gotcha 11); the encoders still see it.
+    # Turning at 20°/s, every 15 ms frame reads 0° (OI note 11); the encoders still see it.
     dev = started(c.full())
     v = round(math.radians(20.0) * 235.0 / 2)
     dev.receive(c.drive_direct(v, -v) + c.stream([19, 20, 43, 44]))
@@ -270,7 +270,7 @@ def test_built_in_behaviours() -> None:
     dev = started()
     dev.receive(c.clean())
     assert dev.mode == OIMode.PASSIVE and dev.behaviour == Behaviour.CLEAN
-    dev.receive(c.clean())  # a second Clean pauses (gotcha 27)
+    dev.receive(c.clean())  # a second Clean pauses (OI note 27)
     assert dev.behaviour == Behaviour.NONE
     dev.receive(c.seek_dock())
     assert dev.behaviour == Behaviour.SEEK_DOCK
@@ -347,7 +347,7 @@ def test_charging_on_dock_only_in_passive() -> None:
 def test_mode_report_workaround_emulation() -> None:
     dev = VirtualCreate2(mode_report_offset=1)
     dev.receive(c.start() + c.full() + c.sensors(35))
-    assert dev.output() == b"\x04"  # what some 6xx firmware sends (gotcha 4)
+    assert dev.output() == b"\x04"  # what some 6xx firmware sends (OI note 4)
 
 
 # --- the spec's mode table as a state machine ----------------------------------------------------

@@ -29,7 +29,7 @@ from controller.lidar.scip_host import (
 )
 from controller.lidar.urg import urg04lx_identity
 
-# --- the byte examples of ../shared/reference/scip2.md §9, kept here so CI needs no shared dir;
+# --- the byte examples of docs/scip-notes.md §9, kept here so CI needs no shared dir;
 # test_examples_are_the_references_own checks they are copied faithfully.
 E1_VV_UG01 = (
     b"VV\n00P\n"

@@ -232,7 +232,7 @@ def test_mode_drop_to_passive_is_reported() -> None:
     ) -> None:
         await until(lambda: sup.connected and dev.mode is OIMode.SAFE, sup.clock)
         await sup.clock.sleep(0.1)
-        body.wheel_drop = True  # Safe drops to Passive on a wheel drop (gotcha 3)
+        body.wheel_drop = True  # Safe drops to Passive on a wheel drop (OI note 3)
         await until(lambda: sup.stats.mode_drops == 1, sup.clock)
         body.wheel_drop = False
         sup.set_desired_mode(OIMode.SAFE)

@@ -58,7 +58,7 @@ def test_drive_over_a_real_pty() -> None:
         assert settled[-1][PacketId.REQUESTED_RIGHT_VELOCITY] == 200  # the last accepted one
         assert parser.stats.checksum_errors == 0
 
-        # Leave it as a driver must (gotcha 2): Start then Stop, and the line goes quiet.
+        # Leave it as a driver must (OI note 2): Start then Stop, and the line goes quiet.
         await host.write(c.start() + c.stop())
         await host.drain()
         await _until_quiet(host, 0.1)
