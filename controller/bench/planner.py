@@ -40,7 +40,7 @@ from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
 from planner.partition import lower_bound
 from planner.plan import Plan, plan
-from planner.tour import order_length, tsp_order
+from planner.tsp import order_length, tsp_order
 
 DEFAULT_MAPS = Path(__file__).resolve().parents[3] / "shared" / "data" / "maps"
 QUICK = ("floor_small", "floor_medium", "terrain_small", "real", "ost002d-3", "lab_ipa")

@@ -26,7 +26,8 @@ from controller.lidar.scan import Scan
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.se2 import compose
 from controller.localization.slam import Slam, SlamConfig
-from planner.grid import Grid, from_occupancy, from_occupancy_placements
+from planner.grid import Grid
+from planner.raster import from_occupancy, from_occupancy_placements
 
 F64 = npt.NDArray[np.float64]
 I8 = npt.NDArray[np.int8]

@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from planner.grid import (
-    Grid,
+from planner.grid import Grid
+from planner.mapformats import (
     RosMapMeta,
-    from_occupancy,
     occupancy_from_pgm,
     parse_movingai,
     parse_pgm,
     parse_ros_yaml,
 )
+from planner.raster import from_occupancy
 
 IPA_RESOLUTION_M = 0.05
 """IPA test maps are 0.05 m per pixel (ipa_room_exploration's evaluation code)."""

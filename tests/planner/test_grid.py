@@ -12,17 +12,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.mapping.mapfiles import load_grid, load_ros_map, save_ros_map
-from planner.grid import (
-    Grid,
+from planner.grid import Grid
+from planner.mapformats import (
     RosMapMeta,
-    from_occupancy,
-    from_occupancy_placements,
-    lattice_offsets,
     occupancy_from_pgm,
     parse_movingai,
     parse_pgm,
     parse_ros_yaml,
 )
+from planner.raster import from_occupancy, from_occupancy_placements, lattice_offsets
 
 
 @st.composite

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from planner.grid import Grid
-from planner.tour import path_length, path_turns, tour, tsp_order
+from planner.tour import path_length, path_turns, tour
 
 
 @st.composite
@@ -98,27 +98,6 @@ def test_turns_and_lengths() -> None:
     assert path_turns([(0, 0), (0, 1), (1, 1), (1, 0), (2, 0)]) == 3
 
 
-def test_tsp_order_subsets() -> None:
-    rng = np.random.default_rng(5)
-    g = Grid(rng.random((20, 20)) >= 0.2)
-    comp = g.components()
-    reach = comp == np.bincount(comp[comp >= 0]).argmax()
-    cells = np.argwhere(reach & (rng.random((20, 20)) < 0.15))
-    start = tuple(int(v) for v in np.argwhere(reach)[0])
-
-    def cost(order: np.ndarray) -> int:
-        seq = np.vstack([np.array([start]), order])
-        d = g.distance_matrix(seq)
-        return int(sum(d[i, i + 1] for i in range(len(seq) - 1)))
-
-    ours = tsp_order(g, cells, start, "default", time_limit=0.2)
-    paper = tsp_order(g, cells, start, "paper")
-    for order in (ours, paper):
-        cells_set = {tuple(c) for c in cells.tolist()} - {start}
-        assert {tuple(c) for c in order.tolist()} - {start} == cells_set
-    assert cost(ours) <= cost(paper)
-
-
 def test_bad_arguments() -> None:
     g = Grid.from_strings(["..#", "..."])
     with pytest.raises(ValueError, match="blocked"):
@@ -134,7 +113,8 @@ def test_bad_arguments() -> None:
 
 @given(instances(), st.integers(0, 2**31 - 1))
 def test_or_opt_keeps_the_cells_and_never_lengthens(inst: tuple, seed: int) -> None:
-    from planner.tour import _expand, _Lattice, _or_opt
+    from planner.lattice import _expand, _Lattice
+    from planner.localsearch import _or_opt
 
     g, mask, start = inst
     lat = _Lattice(g)
@@ -150,7 +130,8 @@ def test_or_opt_keeps_the_cells_and_never_lengthens(inst: tuple, seed: int) -> N
 
 
 def test_or_opt_repairs_a_shuffled_order() -> None:
-    from planner.tour import _expand, _Lattice, _or_opt
+    from planner.lattice import _expand, _Lattice
+    from planner.localsearch import _or_opt
 
     g = Grid(np.ones((6, 6), dtype=bool))
     lat = _Lattice(g)

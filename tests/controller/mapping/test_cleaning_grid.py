@@ -16,7 +16,7 @@ from controller.fleet.fleet import FleetOptions
 from controller.mapping.explore import KEEPOUT_MARGIN_M, _without_keepout, cleaning_grid
 from controller.mission.mission import history_cells, map_cells
 from controller.runtime.store import CellSeries
-from planner.grid import from_occupancy, from_occupancy_placements
+from planner.raster import from_occupancy, from_occupancy_placements
 
 RES = 0.05
 # Machines (row, col, h, w) in px on a lattice 4 px from the corner.

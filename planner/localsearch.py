@@ -1,0 +1,255 @@
+"""Shorten a coverage walk by local search on its visit order: 2-opt with neighbour lists at
+jumps, then Or-opt (runs of up to three visits moved to where they fit, either way round), both
+on geodesic costs over the padded lattice of :mod:`planner.lattice`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+from planner.lattice import _expand, _Lattice
+
+LOCAL_RADIUS = 40
+"""2-opt only reconnects cells this close (Manhattan), each try a bounded search: on ragged
+floor plans the walk leaves pockets behind and returns to them over long jumps, which only
+reconnections this far apart repair (on the IPA plans a radius of 4 left 1-2.5 % more moves)."""
+
+
+# -- local search on the visit order -------------------------------------------------------
+def _two_opt(lat: _Lattice, path: list[int], region: list[bool], start: int) -> list[int]:
+    """2-opt over the order of first visits with geodesic costs, moves drawn from neighbour
+    lists at jumps only (most steps already cost 1, so only jumps can improve)."""
+    order: list[int] = []
+    seen: set[int] = set()
+    for v in path:
+        if v not in seen and (region[v] or v == start):
+            seen.add(v)
+            order.append(v)
+    if len(order) < 4:
+        return path
+    w = lat.w
+    offs = (-w, w, -1, 1)
+
+    def manhattan(a: int, b: int) -> int:
+        return abs(a // w - b // w) + abs(a % w - b % w)
+
+    pos = {v: i for i, v in enumerate(order)}
+    first_at: dict[int, int] = {}
+    for k, v in enumerate(path):
+        if v in pos and v not in first_at:
+            first_at[v] = k
+    # Between successive first visits the walk follows shortest routes, so these are geodesic.
+    cost = [first_at[order[i + 1]] - first_at[order[i]] for i in range(len(order) - 1)]
+    improved = True
+    passes = 0
+    while improved and passes < 20:
+        improved = False
+        passes += 1
+        i = 0
+        while i < len(cost):
+            if cost[i] <= 1:
+                i += 1
+                continue
+            a, b = order[i], order[i + 1]
+            done = False
+            for o in offs:
+                x = a + o
+                p = pos.get(x)
+                if p is None or p == i or p == i + 1:
+                    continue
+                if p > i + 1:
+                    # edges (a,b),(x,y) -> (a,x),(b,y); reverse order[i+1..p]
+                    if p == len(order) - 1:
+                        gain = cost[i] - 1
+                        if gain > 0:
+                            _reverse(order, cost, pos, i + 1, p)
+                            cost[i] = 1
+                            done = True
+                            break
+                        continue
+                    y = order[p + 1]
+                    budget = cost[i] + cost[p] - 1 - 1
+                    gap = manhattan(b, y)
+                    if budget < gap or gap > LOCAL_RADIUS:
+                        continue
+                    d_by = lat.dist(b, y, min(budget, 2 * LOCAL_RADIUS))
+                    if d_by is None:
+                        continue
+                    _reverse(order, cost, pos, i + 1, p)
+                    cost[i] = 1
+                    cost[p] = d_by
+                    done = True
+                    break
+                else:
+                    # p < i: edges (x,x+),(a,b) -> (x,a),(x+,b); reverse order[p+1..i]
+                    xp = order[p + 1]
+                    budget = cost[p] + cost[i] - 1 - 1
+                    gap = manhattan(xp, b)
+                    if budget < gap or gap > LOCAL_RADIUS:
+                        continue
+                    d_xb = lat.dist(xp, b, min(budget, 2 * LOCAL_RADIUS))
+                    if d_xb is None:
+                        continue
+                    _reverse(order, cost, pos, p + 1, i)
+                    cost[p] = 1
+                    cost[i] = d_xb
+                    done = True
+                    break
+            if done:
+                improved = True
+            i += 1
+    return _expand(lat, order)
+
+
+def _first_visits(path: Sequence[int], region: Sequence[bool], start: int) -> list[int]:
+    """The start, then each region cell in the order the path first reaches it."""
+    order = [start]
+    seen = {start}
+    for v in path:
+        if region[v] and v not in seen:
+            seen.add(v)
+            order.append(v)
+    return order
+
+
+OR_OPT_SEGMENT = 3
+"""Longest run of consecutive visits Or-opt moves elsewhere in the order."""
+
+OR_OPT_PASSES = 8
+"""Or-opt sweeps over the order at most (each sweep only looks next to jumps)."""
+
+
+def _or_opt(lat: _Lattice, order: list[int]) -> list[int]:
+    """Or-opt on the visit order with geodesic costs: move a run of up to OR_OPT_SEGMENT visits
+    next to a jump to a place where it fits better, either way round. Only runs touching a
+    jump can win (a run between unit steps frees at most what re-inserting it costs), and only
+    places next to a grid neighbour of the run's ends are tried, so a sweep is cheap. Every
+    move shortens the path, so the search ends; ``order[0]`` (the start) never moves."""
+    w = lat.w
+    offs = (-w, w, -1, 1)
+    n = len(order)
+    if n < 3:
+        return order
+
+    def dist(a: int, b: int, limit: int) -> int | None:
+        if a == b:
+            return 0
+        if abs(a - b) == 1 or abs(a - b) == w:
+            return 1 if limit >= 1 else None
+        return lat.dist(a, b, limit)
+
+    cost = [dist(order[i], order[i + 1], 1 << 30) or 0 for i in range(n - 1)]
+    for _ in range(OR_OPT_PASSES):
+        pos = {v: i for i, v in enumerate(order)}
+        changed = False
+        i = 1
+        while i < len(order):
+            moved = False
+            for length in range(1, OR_OPT_SEGMENT + 1):
+                s_, e_ = i, i + length - 1
+                if e_ >= len(order):
+                    break
+                last = e_ == len(order) - 1
+                before = cost[s_ - 1]
+                after = 0 if last else cost[e_]
+                if before <= 1 and after <= 1:
+                    continue
+                if last:
+                    removal = before
+                else:
+                    d_pn = dist(order[s_ - 1], order[e_ + 1], before + after)
+                    removal = before + after - (d_pn if d_pn is not None else before + after)
+                inner = sum(cost[s_:e_])
+                best = _best_insertion(order, cost, pos, s_, e_, removal, inner, offs, dist)
+                if best is None:
+                    continue
+                j, flip, d_in, d_out = best
+                seg = order[s_ : e_ + 1]
+                seg_cost = cost[s_:e_]
+                # cut the run out
+                if last:
+                    del order[s_:]
+                    del cost[s_ - 1 :]
+                else:
+                    assert d_pn is not None
+                    del order[s_ : e_ + 1]
+                    del cost[s_ - 1 : e_]
+                    cost[s_ - 1] = d_pn
+                if j > e_:
+                    j -= length
+                if flip:
+                    seg, seg_cost = seg[::-1], seg_cost[::-1]
+                # insert between order[j] and order[j + 1] (or at the end)
+                order[j + 1 : j + 1] = seg
+                if j + 1 + length < len(order):  # the run went in before order[j + 1]
+                    cost[j : j + 1] = [d_in, *seg_cost, d_out]
+                else:
+                    cost[j:j] = [d_in, *seg_cost]
+                pos = {v: k for k, v in enumerate(order)}
+                moved = changed = True
+                break
+            if not moved:
+                i += 1
+        if not changed:
+            break
+    return order
+
+
+def _best_insertion(
+    order: list[int],
+    cost: list[int],
+    pos: dict[int, int],
+    s_: int,
+    e_: int,
+    removal: int,
+    inner: int,
+    offs: Sequence[int],
+    dist: Callable[[int, int, int], int | None],
+) -> tuple[int, bool, int, int] | None:
+    """Where the run order[s_..e_] re-inserts for the largest saving below ``removal``:
+    (j, flipped, cost in, cost out) to go between order[j] and order[j + 1], or None."""
+    first, last_c = order[s_], order[e_]
+    n = len(order)
+    best: tuple[int, int, bool, int, int] | None = None  # saving, j, flip, in, out
+    for end, other, flip_after in ((first, last_c, False), (last_c, first, True)):
+        for o in offs:
+            u = end + o
+            j0 = pos.get(u)
+            if j0 is None or s_ - 1 <= j0 <= e_:
+                continue
+            # u then the run entering at ``end`` (after u), or the run leaving at ``end`` then u
+            for j, head, tail, flip in (
+                (j0, end, other, flip_after),
+                (j0 - 1, other, end, not flip_after),
+            ):
+                if j < 0 or s_ - 1 <= j <= e_:
+                    continue
+                a = order[j]
+                b = order[j + 1] if j + 1 < n else None
+                if b is not None and s_ <= pos[b] <= e_:
+                    continue
+                old = cost[j] if b is not None else 0
+                budget = removal + old - inner - 1  # what in + out may cost for a saving
+                d_in = dist(a, head, budget)
+                if d_in is None:
+                    continue
+                d_out = 0
+                if b is not None:
+                    got = dist(tail, b, budget - d_in)
+                    if got is None:
+                        continue
+                    d_out = got
+                saving = removal - (d_in + inner + d_out - old)
+                if saving > 0 and (best is None or saving > best[0]):
+                    best = (saving, j, flip, d_in, d_out)
+    if best is None:
+        return None
+    return best[1], best[2], best[3], best[4]
+
+
+def _reverse(order: list[int], cost: list[int], pos: dict[int, int], lo: int, hi: int) -> None:
+    """Reverse order[lo..hi] in place, keeping the inner edge costs and positions in step."""
+    order[lo : hi + 1] = order[lo : hi + 1][::-1]
+    cost[lo:hi] = cost[lo:hi][::-1]
+    for k in range(lo, hi + 1):
+        pos[order[k]] = k
