@@ -30,26 +30,8 @@ checks it against the exhaustive optimum on small maps), so makespan / lower bou
 honest distance from optimal. Beyond the bridges it still assumes every cell can be reached
 by a first visit, so on ragged floor plans part of the remaining gap may be unavoidable.
 
-JSON schema (``Plan.to_json``; cells are ``[row, col]`` with row 0 the top row of the map)::
-
-    {
-      "schema": "cleanfleet.plan/1",
-      "method": "default" | "paper",  "seed": int,
-      "grid": {"rows": int, "cols": int, "cell_size_m": float, "origin": [x, y],
-               "free": ["..#.", ...]   # one string per row, "." free, "#" not
-               "speed_m_s": float, "turn_s": float},
-      "dwell_table": {"edges": [float, ...], "seconds": [float, ...]},
-      "robots": [{"name": str,
-                  "start": [row, col],        # the cell the robot was given
-                  "entry": [row, col] | null, # where it enters its region
-                  "region": [[row, col], ...],
-                  "path": [{"cell": [row, col], "dwell_s": float}, ...],  # from start
-                  "time_s": float, "estimate_s": float, "distance_m": float,
-                  "moves": int, "turns": int}, ...],
-      "makespan_s": float, "lower_bound_s": float,
-      "balance": {"max_over_mean": float, "min_s": float, "mean_s": float, "max_s": float},
-      "unreachable": [[[row, col], ...], ...]  # free components no robot can reach
-    }
+The JSON form (``Plan.to_json`` / ``Plan.from_json``): every key, its type and how it is read
+back are in docs/plan-schema.md, which tests/planner/test_plan_schema.py holds to this code.
 """
 
 from __future__ import annotations
@@ -99,7 +81,7 @@ class RobotPlan:
 
 @dataclass(frozen=True)
 class Plan:
-    """A fleet plan; see the module docstring for the time model and the JSON schema."""
+    """A fleet plan; the module docstring gives the time model, docs/plan-schema.md the JSON."""
 
     grid: Grid
     speed_m_s: float
