@@ -91,6 +91,7 @@ class Body(Protocol):
 
 
 WHEEL_BASE_MM = 235.0
+ROBOT_RADIUS_MM = 348.5 / 2.0  # bumper diameter from the spec's drawing (p.5)
 
 
 class OpenFloorBody:

@@ -122,7 +122,6 @@ BAUD_RATES: dict[int, int] = {
 }
 BAUD_CODES: dict[int, int] = {rate: code for code, rate in BAUD_RATES.items()}
 STREAM_PERIOD_S = 0.015
-STREAM_HEADER = 19
 
 
 class MotorBits(enum.IntFlag):

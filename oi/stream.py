@@ -45,9 +45,17 @@ import numpy as np
 
 from oi.packets import PACKETS, TYPED_TABLES, members, struct_format
 
-HEADER = 19
+STREAM_HEADER = 19  # the first byte of every stream frame
 
-__all__ = ["HEADER", "Frame", "ReplyReader", "ReplyStats", "StreamParser", "StreamStats", "Text"]
+__all__ = [
+    "STREAM_HEADER",
+    "Frame",
+    "ReplyReader",
+    "ReplyStats",
+    "StreamParser",
+    "StreamStats",
+    "Text",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -241,7 +249,7 @@ class StreamParser:
         i = 0
         frames = 0
         while True:
-            j = find(HEADER, i)
+            j = find(STREAM_HEADER, i)
             if j < 0:
                 if i < n:
                     self._skip(buf, i, n, out)
@@ -288,7 +296,7 @@ class StreamParser:
 
     @staticmethod
     def _buf_has_header(buf: bytearray) -> bool:
-        return HEADER in buf
+        return STREAM_HEADER in buf
 
     def _partial_ok(self, buf: bytearray, i: int, n: int) -> bool:
         """Whether the bytes of an incomplete candidate so far pass the n-bytes and id checks."""

@@ -35,13 +35,9 @@ from controller.lidar.link import ByteLink, LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
 from controller.localization.se2 import between
-from controller.motion.follower import (
-    Cell,
-    CellCenters,
-    CellReservations,
-    MotionLimits,
-    clearance_offsets,
-)
+from controller.motion.cells import Cell, CellCenters
+from controller.motion.pursuit import MotionLimits
+from controller.motion.reservations import CellReservations, clearance_offsets
 from controller.robot.agent import AgentConfig, RobotAgent
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import Event, State

@@ -34,7 +34,7 @@ import structlog
 
 from controller.mapping.explore import SurveyMapper, cleaning_grid, next_frontier
 from controller.mapping.sweep import sweep_points
-from controller.motion.follower import Cell, PathStep, steps_from
+from controller.motion.cells import Cell, PathStep, steps_from
 from controller.robot.state import Event, State
 from controller.robot.turncost import TurnCost, store_key
 from controller.runtime.clock import on_virtual_time

@@ -1,4 +1,4 @@
-"""Motion — a pure-pursuit cell-path follower with dwell, and cell reservations.
+"""The cell-path follower: drives one robot through the planner's tour, with dwell, in wheel speeds.
 
 The follower is a synchronous object fed the latest pose and the clock's time; it returns the
 wheel speeds for Drive Direct and whether the cleaning motors should run.  The agent calls it
@@ -27,12 +27,12 @@ straight retry and the cell is then tried at its centre, where the cleaning grid
 robot fits, before it is given up: a point squeezed against a machine that the map or the
 pose is a few centimetres off about is not worth losing the cell for, nor worth ramming.
 
-:class:`CellReservations` is shared by every agent of a fleet (one event loop, so plain dicts
-are atomic).  A robot may only head for a cell it has reserved, so two robots never head for
-the same cell.  A robot that cannot reserve its next cell stops and waits; if the wait forms a
-cycle (A waits for B waits for A) or lasts longer than ``wait_timeout_s``, it re-routes around
-the blocked cell, and if there is no way round it gives the cell up and reports it skipped,
-so waiting can never deadlock the fleet.
+With :class:`~controller.motion.reservations.CellReservations` (shared by the fleet) the
+robot heads only for a cell it has reserved; it waits while another robot holds it, and after
+a wait-for cycle or ``wait_timeout_s`` re-routes round it or gives it up (reported skipped).
+Pure pursuit and the speed limits are in controller/motion/pursuit.py, the cell path itself in
+controller/motion/cells.py.  This file stays one (~650 lines): :class:`CellPathFollower` is one
+state machine whose legs, slow passes, reservations and recoveries all share its state.
 """
 
 from __future__ import annotations
@@ -40,399 +40,25 @@ from __future__ import annotations
 import enum
 import itertools
 import math
-from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from controller.motion.cells import Cell, CellGeometry, PathStep
+from controller.motion.pursuit import (
+    MIN_PASS_SPEED_M_S,
+    STOPPED,
+    MotionLimits,
+    PurePursuit,
+    Twist,
+    WheelSpeeds,
+    arc_lengths,
+)
+from controller.motion.reservations import CellReservations, detour
+from oi.body import ROBOT_RADIUS_MM
 from oi.odometry import Pose2D
-from oi.virtual_create2 import ROBOT_RADIUS_MM
-
-Cell = tuple[int, int]
-
-MAX_SPEED_M_S = 0.5  # the Create 2's top wheel speed (spec: Drive Direct ±500 mm/s)
-DEFAULT_CLEAN_SPEED_M_S = 0.25
-# Slowest slow pass: below it the robot stands at the cell's centre for the rest of the dwell.
-MIN_PASS_SPEED_M_S = 0.05
-WHEEL_BASE_M = 0.235
-
-
-class CellGeometry(Protocol):
-    """Anything that knows where a cell's centre is in world metres (planner.grid.Grid does)."""
-
-    def center_of(self, r: int, c: int) -> tuple[float, float]: ...
-
-
-class CellCenters:
-    """Adapts a bare ``center_of(r, c)`` function to :class:`CellGeometry`."""
-
-    def __init__(self, center_of: Callable[[int, int], tuple[float, float]]) -> None:
-        self._center_of = center_of
-
-    def center_of(self, r: int, c: int) -> tuple[float, float]:
-        return self._center_of(r, c)
-
-
-@dataclass(frozen=True)
-class PathStep:
-    cell: Cell
-    dwell_s: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.dwell_s) and self.dwell_s >= 0):
-            raise ValueError(f"dwell_s must be in [0, inf) seconds, got {self.dwell_s!r}")
-
-
-def steps_from(cells: Iterable[Cell], dwell_s: Iterable[float] | None = None) -> list[PathStep]:
-    """A cell path from the planner's tour cells and (optionally) per-cell dwell seconds."""
-    cs = [(int(r), int(c)) for r, c in cells]
-    ds = [0.0] * len(cs) if dwell_s is None else [float(d) for d in dwell_s]
-    if len(ds) != len(cs):
-        raise ValueError(f"dwell_s must have one value per cell ({len(cs)}), got {len(ds)}")
-    return [PathStep(c, d) for c, d in zip(cs, ds, strict=True)]
-
-
-@dataclass(frozen=True)
-class MotionLimits:
-    """Speed and acceleration limits of the follower."""
-
-    max_speed: float = DEFAULT_CLEAN_SPEED_M_S  # m/s, forward
-    max_accel: float = 0.5  # m/s², linear, both ways
-    max_turn_rate: float = 1.5  # rad/s
-    max_turn_accel: float = 4.0  # rad/s²
-    wheel_base: float = WHEEL_BASE_M
-    max_wheel_speed: float = MAX_SPEED_M_S
-
-    def __post_init__(self) -> None:
-        checks = (
-            ("max_speed", self.max_speed, 0.0, MAX_SPEED_M_S),
-            ("max_accel", self.max_accel, 0.0, 10.0),
-            ("max_turn_rate", self.max_turn_rate, 0.0, 10.0),
-            ("max_turn_accel", self.max_turn_accel, 0.0, 50.0),
-            ("wheel_base", self.wheel_base, 0.0, 2.0),
-            ("max_wheel_speed", self.max_wheel_speed, 0.0, MAX_SPEED_M_S),
-        )
-        for name, value, lo, hi in checks:
-            if not (math.isfinite(value) and lo < value <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {value!r}")
-
-
-@dataclass(frozen=True)
-class WheelSpeeds:
-    """Drive Direct arguments, mm/s, already within ±500."""
-
-    left_mm_s: int
-    right_mm_s: int
-
-    @classmethod
-    def from_twist(cls, v: float, omega: float, limits: MotionLimits) -> WheelSpeeds:
-        half = 0.5 * limits.wheel_base * omega
-        left, right = v - half, v + half
-        # Scale both wheels together so the curvature survives the wheel-speed limit.
-        peak = max(abs(left), abs(right))
-        if peak > limits.max_wheel_speed:
-            k = limits.max_wheel_speed / peak
-            left, right = left * k, right * k
-        return cls(round(left * 1000.0), round(right * 1000.0))
-
-
-STOPPED = WheelSpeeds(0, 0)
-
-
-class Twist:
-    """Acceleration-limited linear and angular velocity (the state of the rate limiter)."""
-
-    def __init__(self, limits: MotionLimits) -> None:
-        self.limits = limits
-        self.v = 0.0
-        self.omega = 0.0
-
-    def toward(self, v: float, omega: float, dt: float) -> tuple[float, float]:
-        lim = self.limits
-        dv = lim.max_accel * dt
-        dw = lim.max_turn_accel * dt
-        v = min(max(v, -lim.max_speed), lim.max_speed)
-        omega = min(max(omega, -lim.max_turn_rate), lim.max_turn_rate)
-        self.v += min(max(v - self.v, -dv), dv)
-        self.omega += min(max(omega - self.omega, -dw), dw)
-        return self.v, self.omega
-
-    def reset(self) -> None:
-        self.v = self.omega = 0.0
-
-
-def arc_lengths(points: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Arc length from the first point to every point of a polyline (n x 2)."""
-    return np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))))
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-class PurePursuit:
-    """Pure pursuit on a polyline, with rotate-in-place for large heading errors."""
-
-    def __init__(
-        self, lookahead_m: float = 0.3, rotate_above_rad: float = math.radians(60)
-    ) -> None:
-        if not 0.02 <= lookahead_m <= 5.0:
-            raise ValueError(f"lookahead_m must be in [0.02, 5] m, got {lookahead_m!r}")
-        if not 0.0 < rotate_above_rad <= math.pi:
-            raise ValueError(f"rotate_above_rad must be in (0, pi], got {rotate_above_rad!r}")
-        self.lookahead = lookahead_m
-        self.rotate_above = rotate_above_rad
-
-    @staticmethod
-    def progress(
-        points: npt.NDArray[np.float64],
-        x: float,
-        y: float,
-        start_seg: int,
-        window: int = 12,
-        cum: npt.NDArray[np.float64] | None = None,
-        horizon: float | None = None,
-    ) -> tuple[int, float]:
-        """Closest segment and arc length of the closest point, searching forward only.
-
-        Progress is monotonic (from ``start_seg``, at most ``window`` segments on) so that a
-        path that doubles back past itself is never short-cut.  ``horizon`` (m) also stops
-        the search at segments that begin more than that far along the path beyond the
-        closest point on ``start_seg``: a path that comes back to where the robot stands
-        within the window (a tour up one aisle lane and back down the next, 12 cells later)
-        would otherwise jump to the return and count the loop as driven.  ``cum`` (the arc
-        length at every point, as :func:`arc_lengths` gives) spares measuring the path on
-        every call.
-        """
-        if horizon is not None and not (horizon >= 0):
-            raise ValueError(f"horizon must be in [0, inf) m, got {horizon!r}")
-        n = len(points) - 1
-        if n <= 0:
-            return 0, 0.0
-        lo, hi = min(start_seg, n - 1), min(start_seg + window, n)
-        if cum is not None:
-            along = float(cum[lo])
-        else:
-            along = float(arc_lengths(points[: lo + 1])[-1]) if lo else 0.0
-        # Plain floats over the few segments of the window: this runs on every motion step,
-        # and a dozen numpy calls on a dozen segments cost more than the loop.
-        pts = points[lo : hi + 1].tolist()
-        ax, ay = pts[0]
-        best_d, best_k, best_s = math.inf, 0, along
-        limit = math.inf
-        for k in range(hi - lo):
-            if along > limit:
-                break
-            bx, by = pts[k + 1]
-            abx, aby = bx - ax, by - ay
-            l2 = abx * abx + aby * aby
-            t = ((x - ax) * abx + (y - ay) * aby) / l2 if l2 > 0 else 0.0
-            t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
-            seg = math.sqrt(l2)
-            d = math.hypot(ax + t * abx - x, ay + t * aby - y)
-            if d < best_d:  # the first of equals, as argmin
-                best_d, best_k, best_s = d, k, along + t * seg
-            if k == 0 and horizon is not None:
-                limit = along + t * seg + horizon
-            along += seg
-            ax, ay = bx, by
-        return lo + best_k, best_s
-
-    @staticmethod
-    def point_at(
-        points: npt.NDArray[np.float64], s: float, cum: npt.NDArray[np.float64] | None = None
-    ) -> tuple[float, float]:
-        """The point ``s`` metres along the path (its end beyond it); ``cum`` as for
-        :meth:`progress`."""
-        if len(points) == 1:
-            return float(points[0, 0]), float(points[0, 1])
-        if cum is None:
-            cum = arc_lengths(points)
-        if s >= cum[-1]:
-            return float(points[-1, 0]), float(points[-1, 1])
-        i = int(np.searchsorted(cum, s, side="right") - 1)
-        seg = float(cum[i + 1] - cum[i])
-        t = 0.0 if seg == 0 else (s - float(cum[i])) / seg
-        (x0, y0), (x1, y1) = points[i], points[i + 1]
-        return float(x0 + t * (x1 - x0)), float(y0 + t * (y1 - y0))
-
-    @staticmethod
-    def heading_error(pose: Pose2D, target: tuple[float, float]) -> float:
-        """Angle (rad, CCW positive) from the robot's heading to the direction of ``target``."""
-        dx, dy = target[0] - pose.x, target[1] - pose.y
-        if dx * dx + dy * dy < 1e-12:
-            return 0.0
-        return _wrap(math.atan2(dy, dx) - pose.theta)
-
-    def steer(
-        self,
-        pose: Pose2D,
-        target: tuple[float, float],
-        remaining_m: float,
-        limits: MotionLimits,
-        v_cap: float | None = None,
-    ) -> tuple[float, float]:
-        """Desired (v, omega) towards a lookahead ``target`` with ``remaining_m`` to the stop,
-        at most ``v_cap`` forward (a slow pass)."""
-        dx, dy = target[0] - pose.x, target[1] - pose.y
-        c, s = math.cos(pose.theta), math.sin(pose.theta)
-        xl, yl = c * dx + s * dy, -s * dx + c * dy
-        d2 = xl * xl + yl * yl
-        if d2 < 1e-12:
-            return 0.0, 0.0
-        alpha = math.atan2(yl, xl)
-        if abs(alpha) > self.rotate_above:
-            return 0.0, math.copysign(limits.max_turn_rate, alpha)
-        # Slow down so that the stop point is reached at the deceleration limit.
-        v = min(limits.max_speed, math.sqrt(2.0 * limits.max_accel * max(remaining_m, 0.0)))
-        if v_cap is not None:
-            v = min(v, v_cap)
-        v *= max(0.2, math.cos(alpha))
-        omega = v * 2.0 * yl / d2
-        if abs(omega) > limits.max_turn_rate:
-            v *= limits.max_turn_rate / abs(omega)
-            omega = math.copysign(limits.max_turn_rate, omega)
-        return v, omega
-
-
-# --- reservations -------------------------------------------------------------------------
-
-
-def clearance_offsets(cell_size: float, clearance_m: float) -> tuple[Cell, ...]:
-    """Cell offsets whose centres lie closer than ``clearance_m`` to a cell's centre.
-
-    Two robots in cells that close could touch: with 0.3 m cells and a 0.34 m body, robots
-    in side-by-side cells overlap by 4 cm; with 0.4 m cells no neighbour is that close."""
-    for name, v in (("cell_size", cell_size), ("clearance_m", clearance_m)):
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be in [0, inf) m, got {v!r}")
-    if cell_size <= 0:
-        raise ValueError(f"cell_size must be in (0, inf) m, got {cell_size!r}")
-    k = math.ceil(clearance_m / cell_size)
-    return tuple(
-        (dr, dc)
-        for dr in range(-k, k + 1)
-        for dc in range(-k, k + 1)
-        if (dr, dc) != (0, 0) and cell_size * math.hypot(dr, dc) < clearance_m
-    )
-
-
-class CellReservations:
-    """Which robot may head for which cell.  One instance per fleet, used from one loop.
-
-    ``spread``: offsets of cells a reserved cell keeps other robots out of as well (see
-    :func:`clearance_offsets`), so that robots in the cells they hold never touch."""
-
-    def __init__(self, spread: Iterable[Cell] = ()) -> None:
-        self._holder: dict[Cell, str] = {}
-        self._held: dict[str, set[Cell]] = {}
-        self._waiting: dict[str, Cell] = {}
-        self.spread = tuple((int(dr), int(dc)) for dr, dc in spread)
-
-    def holder(self, cell: Cell) -> str | None:
-        return self._holder.get(cell)
-
-    def shadow(self, robot: str) -> set[Cell]:
-        """The cells ``robot`` keeps the others out of: those it holds and their spread."""
-        held = self._held.get(robot, set())
-        return set(held) | {(r + dr, c + dc) for r, c in held for dr, dc in self.spread}
-
-    def blocker(self, robot: str, cell: Cell) -> str | None:
-        """Another robot holding ``cell`` or a cell within the spread of it, else None."""
-        owner = self._holder.get(cell)
-        if owner is not None and owner != robot:
-            return owner
-        r, c = cell
-        for dr, dc in self.spread:
-            owner = self._holder.get((r + dr, c + dc))
-            if owner is not None and owner != robot:
-                return owner
-        return None
-
-    def held_by(self, robot: str) -> frozenset[Cell]:
-        return frozenset(self._held.get(robot, ()))
-
-    def waiting_for(self, robot: str) -> Cell | None:
-        return self._waiting.get(robot)
-
-    def try_reserve(self, robot: str, cell: Cell) -> bool:
-        """Reserve ``cell`` for ``robot``; False (and ``robot`` is marked waiting) if another
-        robot holds it or a cell within its spread."""
-        if self.blocker(robot, cell) is None:
-            self._holder[cell] = robot
-            self._held.setdefault(robot, set()).add(cell)
-            if self._waiting.get(robot) == cell:
-                del self._waiting[robot]
-            return True
-        self._waiting[robot] = cell
-        return False
-
-    def stop_waiting(self, robot: str) -> None:
-        self._waiting.pop(robot, None)
-
-    def release(self, robot: str, cell: Cell) -> None:
-        if self._holder.get(cell) == robot:
-            del self._holder[cell]
-            self._held[robot].discard(cell)
-
-    def release_all(self, robot: str, keep: Iterable[Cell] = ()) -> None:
-        keep_set = set(keep)
-        for cell in list(self._held.get(robot, ())):
-            if cell not in keep_set:
-                self.release(robot, cell)
-        self._waiting.pop(robot, None)
-
-    def deadlock_cycle(self, robot: str) -> tuple[str, ...] | None:
-        """The robots of a wait-for cycle through ``robot`` (A waits for B waits for A)."""
-        chain: list[str] = []
-        current = robot
-        while current not in chain:
-            chain.append(current)
-            cell = self._waiting.get(current)
-            owner = None if cell is None else self.blocker(current, cell)
-            if owner is None:
-                return None
-            if owner == robot:
-                return tuple(chain)
-            current = owner
-        return None  # a cycle that does not pass through ``robot``: theirs to break
-
-    def deadlocked(self, robot: str) -> bool:
-        return self.deadlock_cycle(robot) is not None
-
-
-def detour(
-    start: Cell,
-    goal: Cell,
-    neighbors: Callable[[int, int], Iterable[Cell]],
-    blocked: Callable[[Cell], bool],
-    max_cells: int = 10_000,
-) -> list[Cell] | None:
-    """Shortest 4-connected path start→goal (inclusive) avoiding blocked cells, or None."""
-    if start == goal:
-        return [start]
-    prev: dict[Cell, Cell] = {start: start}
-    todo: deque[Cell] = deque([start])
-    while todo and len(prev) <= max_cells:
-        cell = todo.popleft()
-        for nb in neighbors(*cell):
-            nb = (int(nb[0]), int(nb[1]))
-            if nb in prev or (nb != goal and blocked(nb)):
-                continue
-            prev[nb] = cell
-            if nb == goal:
-                path = [nb]
-                while path[-1] != start:
-                    path.append(prev[path[-1]])
-                return path[::-1]
-            todo.append(nb)
-    return None
-
-
-# --- the follower -------------------------------------------------------------------------
 
 
 class Phase(enum.Enum):

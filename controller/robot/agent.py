@@ -23,15 +23,10 @@ from typing import Any
 
 import structlog
 
-from controller.motion.follower import (
-    Cell,
-    CellGeometry,
-    CellPathFollower,
-    CellReservations,
-    MotionLimits,
-    PathStep,
-    Phase,
-)
+from controller.motion.cells import Cell, CellGeometry, PathStep
+from controller.motion.follower import CellPathFollower, Phase
+from controller.motion.pursuit import MotionLimits
+from controller.motion.reservations import CellReservations
 from controller.robot.safety import Hazard, SafetyConfig, assess
 from controller.robot.state import (
     DRIVING_STATES,

@@ -12,10 +12,11 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 from oi import commands as c
 from oi import packets
 from oi.body import Behaviour, OpenFloorBody
+from oi.command_interpreter import BOOT_BANNER
 from oi.odometry import encoder_delta, parse_firmware
 from oi.packets import ChargingState, OIMode, PacketId
 from oi.stream import Frame, ReplyReader, StreamParser, Text
-from oi.virtual_create2 import BOOT_BANNER, COUNTS_PER_MM, VirtualCreate2
+from oi.virtual_create2 import COUNTS_PER_MM, VirtualCreate2
 
 
 def frames_of(parser: StreamParser, data: bytes) -> list[Frame]:
@@ -67,7 +68,7 @@ def test_compiled_layouts_encode_as_the_packet_table(
     ids: list[int], framed: bool, drive_s: float
 ) -> None:
     # The fast path (one struct per packet list) against packets.encode, packet by packet.
-    from oi.virtual_create2 import _layout
+    from oi.sensor_report import _layout
 
     dev = started(c.full() + c.drive(-300, 400))
     dev.step(drive_s)

@@ -9,7 +9,7 @@ import pytest
 
 from controller.app.control import ControlError
 from controller.mission.mission import set_map
-from controller.motion.follower import steps_from
+from controller.motion.cells import steps_from
 from controller.robot.state import Event, State
 from controller.robot.supervisor import STREAM_PERIOD_S, SensorFrame
 from oi import commands

@@ -15,7 +15,7 @@ import pytest
 from controller.fleet.fleet import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
 from controller.mission.mission import Mission, set_map
-from controller.motion.follower import steps_from
+from controller.motion.cells import steps_from
 from controller.robot.state import Event, State
 from controller.sim.worldfile import keepout_of
 from tests.support.harness import Harness, run_fleet, write_small_world

@@ -16,7 +16,7 @@ from typing import Any
 from controller.cli.sim import start_world, stop_world
 from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
 from controller.mission.mission import set_map
-from controller.motion.follower import steps_from
+from controller.motion.cells import steps_from
 from controller.robot.state import Event, State
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store

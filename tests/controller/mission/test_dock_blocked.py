@@ -8,7 +8,7 @@ from typing import Any
 
 from controller.fleet.fleet import FleetOptions
 from controller.mission.mission import _SEEK_BUMPS, _SEEK_STALL_S, Mission, set_map
-from controller.motion.follower import steps_from
+from controller.motion.cells import steps_from
 from controller.robot.state import Event, State
 from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
 

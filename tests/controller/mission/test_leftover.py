@@ -19,14 +19,9 @@ import pytest
 from controller.fleet.fleet import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
 from controller.mission.mission import Mission, set_map
-from controller.motion.follower import (
-    CellCenters,
-    CellPathFollower,
-    MotionLimits,
-    PathStep,
-    Phase,
-    steps_from,
-)
+from controller.motion.cells import CellCenters, PathStep, steps_from
+from controller.motion.follower import CellPathFollower, Phase
+from controller.motion.pursuit import MotionLimits
 from controller.robot.state import Event
 from controller.sim.worldfile import keepout_of
 from oi.odometry import Pose2D

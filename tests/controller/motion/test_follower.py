@@ -10,18 +10,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
-from controller.motion.follower import (
-    CellCenters,
-    CellPathFollower,
-    CellReservations,
-    MotionLimits,
-    PathStep,
-    Phase,
-    WheelSpeeds,
-    clearance_offsets,
-    detour,
-    steps_from,
-)
+from controller.motion.cells import CellCenters, PathStep, steps_from
+from controller.motion.follower import CellPathFollower, Phase
+from controller.motion.pursuit import MotionLimits, WheelSpeeds
+from controller.motion.reservations import CellReservations, clearance_offsets, detour
 from oi.odometry import Pose2D
 from planner.grid import Grid
 

@@ -10,14 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.motion.follower import (
-    CellPathFollower,
-    CellReservations,
-    MotionLimits,
-    Phase,
-    WheelSpeeds,
-    steps_from,
-)
+from controller.motion.cells import steps_from
+from controller.motion.follower import CellPathFollower, Phase
+from controller.motion.pursuit import MotionLimits, WheelSpeeds
+from controller.motion.reservations import CellReservations
 from oi.odometry import Pose2D
 from planner.grid import Grid
 from tests.controller.motion.test_follower import CELL, GEOM, RATE_HZ, Unicycle, centre

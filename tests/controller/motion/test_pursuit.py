@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.motion.follower import PurePursuit, arc_lengths
+from controller.motion.pursuit import PurePursuit, arc_lengths
 
 coord = st.floats(-5.0, 5.0, allow_nan=False)
 # Repeated points (zero-length segments) happen when a leg starts where the robot stands.

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.motion.follower import CellCenters, CellReservations, steps_from
+from controller.motion.cells import CellCenters, steps_from
+from controller.motion.reservations import CellReservations
 from controller.robot.agent import AgentConfig, RobotAgent
 from controller.robot.state import Event, State
 from controller.robot.supervisor import SupervisorConfig

@@ -1,0 +1,50 @@
+"""Cell paths: the planner's tour as ``(row, col)`` cells, each with a dwell time, and where cells lie.
+
+A :class:`PathStep` is one cell of the tour and the seconds to dwell in it;
+:class:`CellGeometry` is anything that gives a cell's centre in world metres (the motion code
+never needs more of a grid than that).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Protocol
+
+Cell = tuple[int, int]
+
+
+class CellGeometry(Protocol):
+    """Anything that knows where a cell's centre is in world metres (planner.grid.Grid does)."""
+
+    def center_of(self, r: int, c: int) -> tuple[float, float]: ...
+
+
+class CellCenters:
+    """Adapts a bare ``center_of(r, c)`` function to :class:`CellGeometry`."""
+
+    def __init__(self, center_of: Callable[[int, int], tuple[float, float]]) -> None:
+        self._center_of = center_of
+
+    def center_of(self, r: int, c: int) -> tuple[float, float]:
+        return self._center_of(r, c)
+
+
+@dataclass(frozen=True)
+class PathStep:
+    cell: Cell
+    dwell_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dwell_s) and self.dwell_s >= 0):
+            raise ValueError(f"dwell_s must be in [0, inf) seconds, got {self.dwell_s!r}")
+
+
+def steps_from(cells: Iterable[Cell], dwell_s: Iterable[float] | None = None) -> list[PathStep]:
+    """A cell path from the planner's tour cells and (optionally) per-cell dwell seconds."""
+    cs = [(int(r), int(c)) for r, c in cells]
+    ds = [0.0] * len(cs) if dwell_s is None else [float(d) for d in dwell_s]
+    if len(ds) != len(cs):
+        raise ValueError(f"dwell_s must have one value per cell ({len(cs)}), got {len(ds)}")
+    return [PathStep(c, d) for c, d in zip(cs, ds, strict=True)]
