@@ -15,7 +15,8 @@ import signal
 import sys
 
 from controller.runtime.clock import LoopClock
-from controller.sim.transports import serve_tcp
+from controller.sim.endpoints import close_endpoint, serve_device, serve_tcp
+from oi.link import DEFAULT_MAX_PENDING, memory_link_pair
 from oi.virtual_create2 import VirtualCreate2
 
 
@@ -46,17 +47,28 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 async def _serve(host: str, port: int, seed: int) -> None:
-    server = await serve_tcp(lambda: VirtualCreate2(seed=seed), host, port, LoopClock())
-    print(json.dumps({"oi": server.url}), flush=True)
+    host_end, device_end = memory_link_pair()
+    # A client that stops reading loses output once a link's worth is queued to it.
+    endpoint = await serve_tcp(
+        host_end, host, port, max_client_buffer=DEFAULT_MAX_PENDING, read_size=4096
+    )
+    # The robot lives whether or not anyone is connected.
+    robot = asyncio.create_task(serve_device(VirtualCreate2(seed=seed), device_end, LoopClock()))
+    print(json.dumps({"oi": endpoint.url}), flush=True)
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, task.cancel)
     try:
-        await server.serve_forever()
+        await robot
     finally:
-        await server.aclose()
+        robot.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await robot
+        await close_endpoint(endpoint)
+        host_end.close()
+        device_end.close()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -33,8 +33,8 @@ import numpy as np
 
 from controller.eval.experiment import cleanable_floor
 from controller.runtime.clock import ScaledClock
+from controller.sim.endpoints import Endpoint, close_endpoint, serve_pty, serve_tcp
 from controller.sim.inprocess import SimWorld
-from controller.sim.server import Endpoint, close_endpoint, serve_pty_link, serve_tcp_link
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
 
 
@@ -75,10 +75,10 @@ async def _serve(args: argparse.Namespace) -> int:
     robots: list[dict[str, Any]] = []
     for r in sim.robots:
         if args.pty:
-            oi_ep, la_ep = await serve_pty_link(r.oi), await serve_pty_link(r.laser)
+            oi_ep, la_ep = await serve_pty(r.oi), await serve_pty(r.laser)
         else:
-            oi_ep = await serve_tcp_link(r.oi, args.listen)
-            la_ep = await serve_tcp_link(r.laser, args.listen)
+            oi_ep = await serve_tcp(r.oi, args.listen)
+            la_ep = await serve_tcp(r.laser, args.listen)
         endpoints += [oi_ep, la_ep]
         robots.append(
             {

@@ -31,7 +31,7 @@ import numpy.typing as npt
 import structlog
 
 from controller.app.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
-from controller.lidar.link import ByteLink, LaserClient, LaserError
+from controller.lidar.link import LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
 from controller.localization.se2 import between
@@ -54,6 +54,7 @@ from controller.runtime.config import (
 from controller.runtime.lagprobe import LagProbe
 from controller.runtime.store import Store
 from oi.link import Link, LinkError, open_link
+from oi.link import Link as ByteLink
 from oi.odometry import Pose2D
 from oi.packets import PacketId
 from planner.dwell import PAPER_DWELL, DwellTable

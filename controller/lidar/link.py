@@ -5,8 +5,8 @@ any stream, RS, VV, PP for the geometry, BM, then MD over the whole field of vie
 the sensor's MD stream into :class:`~controller.lidar.scan.Scan` values.  :func:`serve_urg` is
 the device end: it moves a :class:`~controller.lidar.urg.VirtualURG04LX` through clock time
 and carries its bytes, so the simulator's lasers reach the controller exactly as a real one
-would (docs/design.md §5).  Any object with ``async read(n)``, ``async write(b)`` and ``close()`` is a
-link: ``oi.link.Link`` over a serial port, a pty or ``socket://``, or an in-memory pair.
+would (docs/design.md §5).  The link is an :class:`oi.link.Link`: over a serial port, a pty or
+``socket://``, or an in-memory pair.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import asyncio
 import contextlib
 import math
 from collections.abc import AsyncIterator, Callable
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -35,19 +34,10 @@ from controller.lidar.scip_host import (
 from controller.lidar.urg import SCAN_PERIOD_US, VirtualURG04LX
 from controller.robot.timesync import MinDelaySync
 from controller.runtime.clock import Clock
+from oi.link import Link
 
 READ_SIZE = 4096
 SCAN_PERIOD_S = SCAN_PERIOD_US / 1e6  # one revolution of the URG-04LX (600 rpm)
-
-
-class ByteLink(Protocol):
-    """The transport interface shared with ``oi.link.Link``; ``read`` returns b"" at end of stream."""
-
-    async def read(self, max_bytes: int) -> bytes: ...
-
-    async def write(self, data: bytes) -> None: ...
-
-    def close(self) -> None: ...
 
 
 class LaserError(RuntimeError):
@@ -66,7 +56,7 @@ class LaserClient:
 
     def __init__(
         self,
-        link: ByteLink,
+        link: Link,
         clock: Clock,
         *,
         timeout: float = 1.0,
@@ -320,7 +310,7 @@ class LaserClient:
 
 async def serve_urg(
     device: VirtualURG04LX,
-    link: ByteLink,
+    link: Link,
     clock: Clock,
     *,
     on_step: Callable[[float], None] | None = None,

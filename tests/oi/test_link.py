@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import time
 
 import pytest
 
 from controller.runtime.clock import LoopClock, run_virtual
-from controller.sim.transports import open_pty_pair, serve_device
+from controller.sim.endpoints import close_endpoint, open_pty, serve_device, serve_pty
 from oi import commands as c
 from oi.link import LinkError, LinkFullError, memory_link_pair, open_link
 from oi.packets import OIMode
@@ -139,10 +140,22 @@ async def _flood(link: object, chunk: bytes, limit: int) -> int:
 STALL_BOUND_S = 0.050
 
 
+async def _read_master(fd: int, max_bytes: int = 4096) -> bytes:
+    """What the pty's master has, once it has any (a peer that reads only when asked)."""
+    loop = asyncio.get_running_loop()
+    ready = loop.create_future()
+    loop.add_reader(fd, lambda: ready.done() or ready.set_result(None))
+    try:
+        await ready
+    finally:
+        loop.remove_reader(fd)
+    return os.read(fd, max_bytes)
+
+
 def test_pty_peer_that_stops_reading_never_stalls_the_loop() -> None:
     async def main() -> None:
-        path, device_end = await open_pty_pair()
-        host = await open_link(path, max_pending=4096)
+        pty = open_pty()
+        host = await open_link(pty.path, max_pending=4096)
         with LagProbe() as probe:
             accepted = await _flood(host, bytes(range(256)) * 4, 100_000)
             await LoopClock().sleep(0.05)
@@ -151,33 +164,36 @@ def test_pty_peer_that_stops_reading_never_stalls_the_loop() -> None:
         # Everything accepted arrives, in order, once the peer reads again; drain completes.
         received = bytearray()
         while len(received) < accepted:
-            received += await asyncio.wait_for(device_end.read(65536), 5.0)
+            received += await asyncio.wait_for(_read_master(pty.master, 65536), 5.0)
         await asyncio.wait_for(host.drain(), 5.0)
         assert received == (bytes(range(256)) * 4) * (accepted // 1024)
         # After a drained partial write the fd is not left registered (the spin bug).
         await host.write(b"\x80")
-        assert await asyncio.wait_for(device_end.read(), 5.0) == b"\x80"
+        assert await asyncio.wait_for(_read_master(pty.master), 5.0) == b"\x80"
         with LagProbe() as idle:
             await LoopClock().sleep(0.1)
         assert idle.ticks > 10
         await host.aclose()
-        await device_end.aclose()
+        os.close(pty.master)
+        os.close(pty.slave)
 
     asyncio.run(main())
 
 
 def test_device_end_drops_output_when_the_host_stops_reading() -> None:
     async def main() -> None:
-        path, device_end = await open_pty_pair(max_pending=4096)
-        host = await open_link(path)
+        host_end, device_end = memory_link_pair(4096)
+        ep = await serve_pty(host_end)
+        host = await open_link(ep.url)
         with LagProbe() as probe:
             for _ in range(2000):
                 await device_end.write(bytes(512))
                 await asyncio.sleep(0)
-        assert device_end.dropped_bytes > 0 and device_end.pending() <= 4096
+        assert ep.dropped > 0 and device_end.pending() <= 4096
         assert probe.worst < STALL_BOUND_S, probe.worst
         await host.aclose()
-        await device_end.aclose()
+        await close_endpoint(ep)
+        device_end.close()
 
     asyncio.run(main())
 

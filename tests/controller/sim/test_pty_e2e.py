@@ -6,9 +6,9 @@ import asyncio
 import contextlib
 
 from controller.runtime.clock import LoopClock
-from controller.sim.transports import open_pty_pair, serve_device
+from controller.sim.endpoints import close_endpoint, serve_device, serve_pty
 from oi import commands as c
-from oi.link import StreamLink, open_link
+from oi.link import StreamLink, memory_link_pair, open_link
 from oi.packets import OIMode, PacketId
 from oi.stream import Frame, StreamParser
 from oi.virtual_create2 import VirtualCreate2
@@ -35,7 +35,9 @@ async def _until_quiet(link: StreamLink, gap: float) -> bytes:
 
 def test_drive_over_a_real_pty() -> None:
     async def main() -> None:
-        path, device_end = await open_pty_pair()
+        host_end, device_end = memory_link_pair()
+        endpoint = await serve_pty(host_end)
+        path = endpoint.url
         device = VirtualCreate2(seed=7)
         server = asyncio.create_task(serve_device(device, device_end, LoopClock()))
         host = await open_link(path)
@@ -69,5 +71,6 @@ def test_drive_over_a_real_pty() -> None:
         server.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await server
+        await close_endpoint(endpoint)
 
     asyncio.run(main())
