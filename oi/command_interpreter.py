@@ -1,4 +1,4 @@
-"""How the virtual Create 2 carries out host commands: framing, modes, built-in behaviours, one handler per opcode.
+"""How the virtual Create 2 carries out host commands: modes, behaviours, one handler per opcode.
 
 :class:`CommandInterpreter` is the part of :class:`~oi.virtual_create2.VirtualCreate2` that
 executes complete commands (framed by their data-byte counts in

@@ -1,4 +1,4 @@
-"""What the virtual Create 2 reports: every sensor packet's value, as Sensors, Query List and Stream bytes.
+"""What the virtual Create 2 reports: sensor packet values and the bytes of replies and frames.
 
 :class:`SensorReport` is the part of :class:`~oi.virtual_create2.VirtualCreate2` that turns
 the body's senses and the device's state into packet values (one snapshot list, indexed by
