@@ -67,11 +67,11 @@ def _dock_pose(dock: Any) -> tuple[float, float, float]:
 
 
 async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> dict[str, Any]:
-    from controller.cli.sim import start_world, stop_world
     from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
     from controller.localization.localizer import Localizer
     from controller.mapping.mapfiles import load_ros_map
     from controller.runtime.store import Store
+    from controller.sim.launch import start_world, stop_world
 
     with tempfile.TemporaryDirectory(prefix="cleanfleet-bench-") as tmp:
         args = argparse.Namespace(world=world, robots=n, speed=1.0, seed=0)

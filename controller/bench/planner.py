@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.cli.plan import default_starts
 from controller.mapping.mapfiles import load_grid
+from controller.mapping.starts import default_starts
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
 from planner.partition import lower_bound

@@ -16,21 +16,17 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from controller.eval.arms import ARMS, MAX_SEED, ArmSpec
 from controller.eval.experiment import (
-    ARMS,
-    MAX_SEED,
-    METHODS,
-    ArmSpec,
     ExperimentConfig,
     default_jobs,
-    markdown_table,
     run_arm,
     run_experiment,
-    run_survey,
     save_arm,
     survey_dir_of,
-    targets_text,
 )
+from controller.eval.fleet_arms import METHODS, run_survey
+from controller.eval.tables import markdown_table, targets_text
 from controller.sim.worldfile import DEFAULT_WORLD
 
 

@@ -1,10 +1,7 @@
 """`cleanfleet plan` — the offline planner (map + expected dirt → plan JSON and
 an optional picture).
 
-Default starts, when ``--starts`` is not given: farthest-point spreading on the largest free
-component — the first robot at that component's first free cell in row-major order (top
-left), each next one at the cell geodesically farthest from the robots placed so far (ties to
-the first in row-major order). Deterministic, and a 2-approximation of the k-centre spread.
+Default starts, when ``--starts`` is not given: :func:`controller.mapping.starts.default_starts`.
 """
 
 from __future__ import annotations
@@ -17,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from controller.mapping.starts import TooFewCells, default_starts
 from controller.robot.turncost import DEFAULT_TURN_S, MAX_TURN_S
 from controller.runtime.config import DEFAULT_CELL_SIZE_M, DEFAULT_CLEANING_SPEED_M_S
 from planner.grid import Grid
@@ -127,24 +125,6 @@ def _parse_starts(texts: list[str], grid: Grid) -> list[tuple[int, int]]:
     return starts
 
 
-def default_starts(grid: Grid, n: int) -> list[tuple[int, int]]:
-    """Farthest-point spread of ``n`` starts over the largest free component (module doc)."""
-    labels = grid.components()
-    free_labels = labels[grid.free]
-    largest = int(np.bincount(free_labels).argmax())
-    nodes = np.flatnonzero(free_labels == largest)
-    if n > len(nodes):
-        raise BadInput(f"{n} robots but the largest free component has only {len(nodes)} cells")
-    cells = grid.free_cells()
-    chosen = [int(nodes[0])]
-    nearest = grid.node_distances([chosen[0]])[0, nodes].astype(np.float64)
-    while len(chosen) < n:
-        nxt = int(nodes[int(np.argmax(nearest))])
-        chosen.append(nxt)
-        nearest = np.minimum(nearest, grid.node_distances([nxt])[0, nodes])
-    return [(int(cells[i, 0]), int(cells[i, 1])) for i in chosen]
-
-
 def _run(args: argparse.Namespace) -> int:
     grid = _load_grid(args.map, args.cell_size)
     if args.grid_info:
@@ -176,7 +156,10 @@ def _run(args: argparse.Namespace) -> int:
     if n > grid.n_free:
         raise BadInput(f"{n} robots but the map has only {grid.n_free} free cells")
     if starts is None:
-        starts = default_starts(grid, n)
+        try:
+            starts = default_starts(grid, n)
+        except TooFewCells as exc:
+            raise BadInput(str(exc)) from None
     from planner.dwell import PAPER_DWELL
     from planner.plan import plan
 

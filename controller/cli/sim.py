@@ -19,7 +19,6 @@ import datetime as dt
 import json
 import math
 import resource
-import select
 import signal
 import subprocess
 import sys
@@ -31,6 +30,7 @@ from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
 from controller.robot.supervisor import STREAM_PERIOD_S
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store
+from controller.sim.launch import start_world, stop_world
 
 _BAR = 30
 # Wall seconds of scheduling jitter the watchdogs tolerate in a sim run: two processes on a
@@ -109,30 +109,6 @@ def _check(args: argparse.Namespace) -> None:
 # --- the world subprocess --------------------------------------------------------------------
 
 
-def start_world(
-    args: argparse.Namespace, truth: Path, log: IO[str]
-) -> tuple[subprocess.Popen[bytes], dict[str, Any]]:
-    """Start ``cleanfleet sim-world`` and read its JSON line (30 s at most)."""
-    cmd = [
-        sys.executable, "-m", "controller", "sim-world",
-        "--world", str(args.world), "--robots", str(args.robots),
-        "--speed", str(args.speed), "--seed", str(args.seed),
-        "--truth", str(truth), "--truth-period", "0.25", "--control-stdin",
-    ]  # fmt: skip
-    # Its own session: a Ctrl-C reaches this process only, which stops the robots first and
-    # then the world.
-    proc = subprocess.Popen(
-        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, start_new_session=True
-    )
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], 30.0)
-    line = proc.stdout.readline() if ready else b""
-    if not line:
-        stop_world(proc)
-        raise RuntimeError(f"sim-world printed nothing (exit code {proc.poll()}); see {log.name}")
-    return proc, json.loads(line)
-
-
 def world_night(args: argparse.Namespace) -> float:
     """Seconds of dirt per night: ``--night``, else the world file's dirt cycle."""
     if args.night is not None:
@@ -154,16 +130,6 @@ async def night_in_world(
     if not reply.get("ok"):
         raise RuntimeError(f"sim-world refused the night: {reply.get('error')}")
     clock.skip_wall(seconds)
-
-
-def stop_world(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 # --- progress on the terminal ----------------------------------------------------------------
@@ -251,7 +217,8 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
 async def _control(
     args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
 ) -> dict[str, Any]:
-    from controller.eval.runreport import read_truth, write_run_dir
+    from controller.eval.runreport import write_run_dir
+    from controller.eval.truthscore import read_truth
     from controller.sim.worldfile import keepout_of
 
     clock = ScaledClock(args.speed)
@@ -332,7 +299,7 @@ async def _control(
         },
     )
     if fleet.occupancy is not None:
-        from controller.eval.runreport import map_error
+        from controller.eval.truthscore import map_error
         from controller.sim.worldfile import load_world
 
         # The map against the world it was made of: a map off the world is every robot's

@@ -31,8 +31,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from controller.eval.experiment import cleanable_floor
 from controller.runtime.clock import ScaledClock
+from controller.sim.cleanable import cleanable_floor
 from controller.sim.inprocess import SimWorld
 from controller.sim.server import Endpoint, close_endpoint, serve_pty_link, serve_tcp_link
 from controller.sim.worldfile import DEFAULT_WORLD, load_world

@@ -1,21 +1,18 @@
-"""A small simulated hall and an in-process fleet on it, in virtual time, for the fleet and mission tests."""
+"""A small simulated hall for the fleet and mission tests, a fleet run on it in virtual time, and test-only links and truth."""
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import json
 import math
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec, memory_openers
-from controller.runtime.clock import LoopClock, run_virtual
-from controller.runtime.store import Store
+from controller.eval.fleet_on_sim import Harness, fleet_on_sim
+from controller.fleet.fleet import FleetOptions
+from controller.runtime.clock import run_virtual
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import load_world
 from oi.link import Link
@@ -75,14 +72,6 @@ def map_from_world(world_json: Path) -> tuple[np.ndarray, float, tuple[float, fl
     return occ[::-1].copy(), res, origin
 
 
-@dataclass
-class Harness:
-    sim: SimWorld
-    fleet: Fleet
-    clock: LoopClock
-    links: dict[str, Link] = field(default_factory=dict)
-
-
 Scenario = Callable[[Harness], Awaitable[Any]]
 
 
@@ -97,67 +86,33 @@ def run_fleet(
     wrap_oi: Callable[[str, Link], Link] | None = None,
     start: float = 0.0,
 ) -> Any:
-    """Run ``scenario`` against a fleet on an in-process SimWorld, in virtual time."""
+    """Run ``scenario`` against a fleet on an in-process SimWorld, in virtual time
+    (:func:`controller.eval.fleet_on_sim.fleet_on_sim`, the experiment's harness)."""
 
     async def main() -> Any:
         world, dirt = load_world(world_json)
         sim = SimWorld(world, robots, seed=seed, dirt=dirt)
-        # Calendar time = virtual time: a second run started later (``start``) continues the
-        # first one's history, as a real restart does.
-        clock = LoopClock(wall_offset=0.0)
-        oi = {f"memory://{r.name}/oi": r.oi for r in sim.robots}
-        if wrap_oi is not None:
-            oi = {k: wrap_oi(k, v) for k, v in oi.items()}
-        laser = {f"memory://{r.name}/laser": r.laser for r in sim.robots}
-        open_oi, open_laser = memory_openers(oi, laser)
-        specs = [
-            RobotSpec(
-                r.name,
-                f"memory://{r.name}/oi",
-                f"memory://{r.name}/laser",
-                r.dock_pose or (0.0, 0.0, 0.0),
-            )
-            for r in sim.robots
-        ]
-        store = Store(state_dir)
-        fleet = Fleet(
-            specs,
-            store,
-            clock=clock,
-            options=options
-            or FleetOptions(
-                survey_passes=2,
-                seed=seed,
-                localization_workers=1,
-                # A night of dirt between the survey passes and before the clean, as
-                # ``cleanfleet sim`` runs it: each pass reads what fell since the last.
-                survey_interval_s=NIGHT_S,
-                wait_before_clean_s=NIGHT_S,
-            ),
-            oi_opener=open_oi,
-            laser_opener=open_laser,
-        )
-        night_rng = np.random.default_rng([seed, 7])
-
-        async def night(seconds: float) -> None:
-            sim.world.dirt.deposit(seconds, night_rng)
-            clock.skip_wall(seconds)
-
-        fleet.skip_time = night
-        world_task = asyncio.create_task(sim.run(clock))
-        fleet_task = asyncio.create_task(fleet.run())
-        h = Harness(sim, fleet, clock, oi)
         try:
-            await fleet.started()
-            return await scenario(h)
+            # Calendar time = virtual time: a second run started later (``start``) continues
+            # the first one's history, as a real restart does.
+            async with fleet_on_sim(
+                sim,
+                state_dir,
+                options
+                or FleetOptions(
+                    survey_passes=2,
+                    seed=seed,
+                    localization_workers=1,
+                    # A night of dirt between the survey passes and before the clean, as
+                    # ``cleanfleet sim`` runs it: each pass reads what fell since the last.
+                    survey_interval_s=NIGHT_S,
+                    wait_before_clean_s=NIGHT_S,
+                ),
+                nights=np.random.default_rng([seed, 7]),
+                wrap_oi=wrap_oi,
+            ) as h:
+                return await scenario(h)
         finally:
-            await fleet.shutdown()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await asyncio.wait_for(fleet_task, 5.0)
-            world_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await world_task
-            await store.aclose()
             sim.close()
 
     return run_virtual(main, start=start)

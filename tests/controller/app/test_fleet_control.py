@@ -8,6 +8,7 @@ from typing import Any
 import pytest
 
 from controller.app.control import ControlError
+from controller.eval.fleet_on_sim import Harness
 from controller.mission.mission import set_map
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
@@ -15,7 +16,7 @@ from controller.robot.supervisor import STREAM_PERIOD_S, SensorFrame
 from oi import commands
 from oi.packets import OIMode, PacketId
 from tests.controller.mission.test_sim_mission import until
-from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
+from tests.support.harness import map_from_world, run_fleet, write_small_world
 
 _CLIFFS = (
     PacketId.CLIFF_LEFT,

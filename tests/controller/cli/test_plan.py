@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.cli import main
-from controller.cli.plan import default_starts
+from controller.mapping.starts import default_starts
 from controller.robot.turncost import DEFAULT_TURN_S
 from planner.grid import Grid
 from planner.plan import Plan

@@ -12,21 +12,17 @@ import numpy as np
 import pytest
 
 from controller.cli import main as cli_main
+from controller.eval.arms import ARMS, ArmSpec
 from controller.eval.experiment import (
-    ARMS,
     MAX_JOBS,
-    ArmSpec,
     ExperimentConfig,
-    check_targets,
     default_jobs,
-    markdown_table,
     run_arm,
     run_experiment,
     run_seeds,
-    summarise,
-    targets_text,
 )
 from controller.eval.plots import write_figures
+from controller.eval.tables import check_targets, markdown_table, summarise, targets_text
 from controller.fleet.fleet import FleetOptions
 
 ROOM_W_PX, ROOM_H_PX = 60, 48  # 3.0 m x 2.4 m at 5 cm
@@ -312,7 +308,7 @@ def test_table_and_targets() -> None:
 
 
 def test_floor_plan_holds_the_dock_towers(tmp_path: Path) -> None:
-    from controller.eval.experiment import floor_plan
+    from controller.eval.fleet_arms import floor_plan
     from controller.sim.inprocess import SimWorld
     from controller.sim.worldfile import load_world
 
@@ -331,7 +327,7 @@ def test_floor_plan_holds_the_dock_towers(tmp_path: Path) -> None:
 
 
 def test_batched_coverage_marks_what_each_tick_would(tmp_path: Path) -> None:
-    from controller.eval.experiment import CoverageTracker
+    from controller.eval.measure import CoverageTracker
     from controller.sim.body import FOOTPRINT
     from controller.sim.inprocess import SimWorld
     from controller.sim.worldfile import load_world

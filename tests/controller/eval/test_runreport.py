@@ -13,12 +13,8 @@ import numpy.typing as npt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.eval.runreport import (
-    laser_origins,
-    localization_scores,
-    map_error,
-    write_localization,
-)
+from controller.eval.run_pictures import write_localization
+from controller.eval.truthscore import laser_origins, localization_scores, map_error
 
 F64 = npt.NDArray[np.float64]
 
@@ -62,7 +58,7 @@ def test_a_world_falling_behind_does_not_look_like_a_lost_robot(
     """The controller's clock runs ahead of the world's by a lag that changes during the
     run (the world caught up, fell behind): perfect estimates score zero on the laser's
     clock, and are off on the host clock however it is aligned."""
-    from controller.eval.runreport import _truth_tracks
+    from controller.eval.truthscore import _truth_tracks
 
     laser_t = np.arange(1.0, 95.0, 0.2)
     # Piecewise-constant lag over the run.
@@ -83,7 +79,7 @@ def test_a_world_falling_behind_does_not_look_like_a_lost_robot(
 
 
 def test_a_robot_really_off_is_off_on_both_clocks() -> None:
-    from controller.eval.runreport import _truth_tracks
+    from controller.eval.truthscore import _truth_tracks
 
     laser_t = np.arange(1.0, 95.0, 0.2)
     truth = _truth()
@@ -98,7 +94,7 @@ def test_a_robot_really_off_is_off_on_both_clocks() -> None:
 
 
 def test_scans_without_a_laser_clock_are_scored_on_the_host_clock_only() -> None:
-    from controller.eval.runreport import _truth_tracks
+    from controller.eval.truthscore import _truth_tracks
 
     laser_t = np.arange(1.0, 95.0, 0.2)
     tr = _trace(laser_t, laser_t)
@@ -119,7 +115,7 @@ def test_scans_without_a_laser_clock_are_scored_on_the_host_clock_only() -> None
 def test_a_laser_reset_mid_run_moves_the_origin() -> None:
     """The laser restarts at world time 50 s and counts from there: both halves of the trace
     map to the right world times."""
-    from controller.eval.runreport import _truth_tracks
+    from controller.eval.truthscore import _truth_tracks
 
     truth = _truth()
     for line in truth:

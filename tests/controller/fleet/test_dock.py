@@ -12,13 +12,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
 from controller.mission.mission import Mission, set_map
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from controller.sim.worldfile import keepout_of
-from tests.support.harness import Harness, run_fleet, write_small_world
+from tests.support.harness import run_fleet, write_small_world
 
 _BOUND_S = 120.0  # per robot, from the dock command to the contacts
 _FACTORY = Path(__file__).resolve().parents[3] / "config" / "worlds" / "factory.json"

@@ -13,13 +13,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-from controller.cli.sim import start_world, stop_world
 from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
 from controller.mission.mission import set_map
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store
+from controller.sim.launch import start_world, stop_world
 from tests.support.harness import map_from_world, write_small_world
 
 SPEED = 2.0

@@ -6,11 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mission.mission import _SEEK_BUMPS, _SEEK_STALL_S, Mission, set_map
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
-from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
+from tests.support.harness import map_from_world, run_fleet, write_small_world
 
 
 def test_seek_dock_into_a_charging_neighbour_gives_up_after_a_few_bumps(tmp_path: Path) -> None:

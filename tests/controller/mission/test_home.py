@@ -7,10 +7,11 @@ from typing import Any
 
 import pytest
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mission.mission import set_map
 from controller.robot.state import State
-from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
+from tests.support.harness import map_from_world, run_fleet, write_small_world
 
 
 @pytest.fixture(scope="module")

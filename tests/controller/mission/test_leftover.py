@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
 from controller.mission.mission import Mission, set_map
@@ -30,7 +31,7 @@ from controller.motion.follower import (
 from controller.robot.state import Event
 from controller.sim.worldfile import keepout_of
 from oi.odometry import Pose2D
-from tests.support.harness import Harness, run_fleet
+from tests.support.harness import run_fleet
 
 _FACTORY = Path(__file__).resolve().parents[3] / "config" / "worlds" / "factory.json"
 

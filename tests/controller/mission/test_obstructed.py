@@ -7,9 +7,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mission.mission import set_map
-from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
+from tests.support.harness import map_from_world, run_fleet, write_small_world
 
 
 def test_a_cell_with_an_unmapped_obstacle_is_reported_obstructed(tmp_path: Path) -> None:

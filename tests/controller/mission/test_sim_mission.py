@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 
+from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet import FleetOptions
 from controller.mission.mission import set_map
 from controller.robot.state import State
@@ -22,7 +23,6 @@ from oi.link import Link
 from planner.dirt import DirtModel
 from tests.support.harness import (
     FaultyLink,
-    Harness,
     map_from_world,
     run_fleet,
     truth_dirt_on,

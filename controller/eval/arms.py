@@ -1,0 +1,51 @@
+"""The experiment's arms, and the spec that determines one arm of one run (and so its numbers)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from controller.sim.worldfile import DEFAULT_WORLD, dock_count
+
+ARMS: dict[str, str] = {
+    "a": "built-in Clean, 1 robot",
+    "b": "paper system",
+    "c": "cleanfleet",
+}
+MAX_SEED = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """Everything that determines one arm of one run (and so its numbers)."""
+
+    arm: str
+    seed: int
+    robots: int = 3
+    world: str = str(DEFAULT_WORLD)
+    live_dirt: bool = False
+    survey_dir: str | None = None  # where this fleet arm's survey of this run is kept
+    explore: bool = False  # the fleet maps the world itself instead of being given the plan
+
+    def __post_init__(self) -> None:
+        if self.arm not in ARMS:
+            raise ValueError(f"arm must be one of {sorted(ARMS)}, got {self.arm!r}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be in 0..{MAX_SEED}, got {self.seed!r}")
+        if not 1 <= self.robots <= 32:
+            raise ValueError(f"robots must be in 1..32, got {self.robots!r}")
+        if self.arm != "a":
+            _check_docks(self.world, self.robots)
+
+
+def _check_docks(world: str, robots: int) -> None:
+    """A fleet arm needs a dock per robot: one the world starts on free floor would be given
+    a dock at the map's origin and sent home there."""
+    try:
+        docks = dock_count(world)
+    except (OSError, ValueError):
+        return  # not readable here: loading the world reports it properly
+    if robots > docks:
+        raise ValueError(
+            f"robots must be in 1..{docks} for {Path(world).name} (a dock per robot), got {robots}"
+        )
