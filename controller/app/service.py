@@ -16,8 +16,10 @@ from typing import Any
 
 import structlog
 
+from controller.app.commands import command
 from controller.app.control import ControlServer
-from controller.fleet.fleet import Fleet, FleetOptions
+from controller.fleet.fleet import Fleet
+from controller.fleet.options import FleetOptions
 from controller.runtime.clock import Clock, LoopClock
 from controller.runtime.config import ConfigError, FleetConfig
 from controller.runtime.sdnotify import Notifier
@@ -53,8 +55,8 @@ def options_of(cfg: FleetConfig) -> FleetOptions:
 
 def adopt_map_file(fleet: Fleet, cfg: FleetConfig) -> None:
     """Use the configured map (ROS map_server YAML) instead of surveying one."""
+    from controller.fleet.fleet_map import set_map
     from controller.mapping.mapfiles import load_ros_map
-    from controller.mission.mission import set_map
 
     assert cfg.map is not None
     try:
@@ -98,7 +100,7 @@ async def serve(
     fleet_box: list[Fleet] = []
 
     async def handler(method: str, params: dict[str, Any]) -> Any:
-        return await fleet_box[0].command(method, params)
+        return await command(fleet_box[0], method, params)
 
     control = ControlServer(handler, cfg.control_socket, tcp=cfg.tcp_control)
     fleet = fleet_from_config(cfg, store, clock, control.publish, **fleet_kw)

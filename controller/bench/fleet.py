@@ -68,7 +68,8 @@ def _dock_pose(dock: Any) -> tuple[float, float, float]:
 
 async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> dict[str, Any]:
     from controller.cli.sim import start_world, stop_world
-    from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
+    from controller.fleet.fleet import Fleet
+    from controller.fleet.options import FleetOptions, RobotSpec
     from controller.localization.localizer import Localizer
     from controller.mapping.mapfiles import load_ros_map
     from controller.runtime.store import Store
@@ -211,7 +212,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     if not sizes or min(sizes) < 1 or max(sizes) > 64:
         raise SystemExit(f"--sizes must be 1..64 robots each, got {args.sizes!r}")
-    from controller.fleet.fleet import FleetOptions
+    from controller.fleet.options import FleetOptions
 
     skip = FleetOptions.laser_scan_skip if args.laser_skip is None else int(args.laser_skip)
     if not 0 <= skip <= 9:

@@ -27,7 +27,9 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
+from controller.app.commands import start_mission
+from controller.fleet.fleet import Fleet
+from controller.fleet.options import FleetOptions, RobotSpec
 from controller.robot.supervisor import STREAM_PERIOD_S
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store
@@ -293,8 +295,8 @@ async def _control(
         t_sim = await _truth_time(truth_path)
         if t_sim is not None:
             offset = t_sim - clock.now()
-        fleet.start_mission()
-        mission_task = fleet._mission_task
+        start_mission(fleet)
+        mission_task = fleet.mission_task
         assert mission_task is not None
         deadline = wall0 + args.timeout
         while not mission_task.done():

@@ -562,7 +562,7 @@ def survey_seed(seed: int) -> int:
 
 
 def fleet_options(world: str, seed: int, method: str) -> Any:
-    from controller.fleet.fleet import FleetOptions
+    from controller.fleet.options import FleetOptions
 
     # The paper's arm plans what the paper plans -- partition, tours and dwell over its grid
     # of whole cells -- on cleanfleet's controller, which drives each planned cell (hugging
@@ -591,7 +591,9 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
 
 async def _mission(fleet: Any, phases: Sequence[str], max_s: float) -> tuple[Any, dict[str, Any]]:
     """Run one mission to its end, or cancel it after ``max_s`` simulated seconds."""
-    mission = fleet.start_mission(phases)
+    from controller.app.commands import start_mission
+
+    mission = start_mission(fleet, phases)
     try:
         summary: dict[str, Any] = await asyncio.wait_for(fleet.wait_mission(), max_s)
     except TimeoutError:
@@ -702,7 +704,9 @@ async def _fleet_on_sim(
     the survey's calendar end plus the deposit's age, sees the dirt model's own time line.
     With ``nights`` the fleet's waits for dirt are skipped: the world's dirt falls for that
     long (drawn from ``nights``) and calendar time jumps, as ``cleanfleet sim`` does."""
-    from controller.fleet.fleet import Fleet, RobotSpec, memory_openers
+    from controller.fleet.fleet import Fleet
+    from controller.fleet.links import memory_openers
+    from controller.fleet.options import RobotSpec
     from controller.runtime.store import Store
 
     clock = LoopClock(wall_offset=0.0)
@@ -785,7 +789,7 @@ def run_survey(
     async def main() -> dict[str, Any]:
         async with _fleet_on_sim(sim, state, options, None, nights) as fleet:
             if not explore:
-                from controller.mission.mission import save_map, set_map
+                from controller.fleet.fleet_map import save_map, set_map
 
                 set_map(fleet, *floor_plan(sim))
                 await save_map(fleet, None)
@@ -858,7 +862,7 @@ def run_fleet(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]
 def _timed_clean(
     spec: ArmSpec, method: str, state: Path, survey: dict[str, Any]
 ) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]]]:
-    from controller.mission.mission import load_stored_map
+    from controller.fleet.fleet_map import load_stored_map
 
     world, settings = load_world(spec.world)
     sim = SimWorld(world, spec.robots, seed=spec.seed, dirt=settings)

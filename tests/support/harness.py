@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec, memory_openers
+from controller.fleet.fleet import Fleet
+from controller.fleet.links import memory_openers
+from controller.fleet.options import FleetOptions, RobotSpec
 from controller.runtime.clock import LoopClock, run_virtual
 from controller.runtime.store import Store
 from controller.sim.inprocess import SimWorld

@@ -7,8 +7,9 @@ from typing import Any
 
 import pytest
 
+from controller.app.commands import command
 from controller.app.control import ControlError
-from controller.mission.mission import set_map
+from controller.fleet.fleet_map import set_map
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from controller.robot.supervisor import STREAM_PERIOD_S, SensorFrame
@@ -32,31 +33,31 @@ def test_control_commands(tmp_path: Path) -> None:
         f, clock = h.fleet, h.clock
         assert await f.wait_connected() == []
         await until(lambda: all(u.state is State.CHARGING for u in f.units.values()), clock)
-        out: dict[str, Any] = {"status": await f.command("status")}
+        out: dict[str, Any] = {"status": await command(f, "status")}
         with pytest.raises(ControlError, match="unknown method"):
-            await f.command("fly")
+            await command(f, "fly")
         with pytest.raises(ControlError, match="robot must be one of"):
-            await f.command("robot_disable", {"robot": "r9"})
+            await command(f, "robot_disable", {"robot": "r9"})
         with pytest.raises(ControlError, match="level"):
-            await f.command("log_level", {"level": "loud"})
+            await command(f, "log_level", {"level": "loud"})
         with pytest.raises(ValueError, match="no map"):
-            await f.command("plan")
+            await command(f, "plan")
         set_map(f, *map_from_world(world))
-        dry = await f.command("plan")
+        dry = await command(f, "plan")
         out["plan_cells"] = sum(len(r["region"]) for r in dry["robots"])
-        out["disable"] = await f.command("robot_disable", {"robot": "r2"})
+        out["disable"] = await command(f, "robot_disable", {"robot": "r2"})
         out["active"] = [u.name for u in f.active_units()]
-        await f.command("robot_enable", {"robot": "r2"})
+        await command(f, "robot_enable", {"robot": "r2"})
         # E-stop beats everything and holds until reset.
-        out["estop"] = await f.command("estop")
+        out["estop"] = await command(f, "estop")
         await clock.sleep(0.2)
         out["after_estop"] = {u.name: u.state for u in f.units.values()}
         out["wheels"] = [(d.actuators.left_mm_s, d.actuators.right_mm_s) for d in h.sim.devices]
-        await f.command("clean")
+        await command(f, "clean")
         await clock.sleep(0.5)
         out["after_clean"] = {u.name: u.state for u in f.units.values()}
-        out["reset"] = await f.command("reset")
-        saved = await f.command("map_save", {"path": str(tmp_path / "saved" / "map.yaml")})
+        out["reset"] = await command(f, "reset")
+        saved = await command(f, "map_save", {"path": str(tmp_path / "saved" / "map.yaml")})
         out["saved"] = saved
         await f.shutdown()
         await clock.sleep(0.1)

@@ -27,7 +27,7 @@ from controller.eval.experiment import (
     targets_text,
 )
 from controller.eval.plots import write_figures
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.options import FleetOptions
 
 ROOM_W_PX, ROOM_H_PX = 60, 48  # 3.0 m x 2.4 m at 5 cm
 

@@ -12,9 +12,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
-from controller.mission.mission import Mission, set_map
+from controller.mission.dock import dock_one
+from controller.mission.mission import Mission
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from controller.sim.worldfile import keepout_of
@@ -52,7 +54,7 @@ def _dock_from(world_json: Path, state_dir: Path, out: dict[str, tuple[float, fl
         took: dict[str, float] = {}
 
         async def home(name: str) -> bool:
-            ok = await m.dock_one(f.units[name])
+            ok = await dock_one(m, f.units[name])
             took[name] = clock.now() - t0
             return ok
 

@@ -6,7 +6,7 @@ import asyncio
 
 import numpy as np
 
-from controller.fleet.fleet import KeepOpenLink
+from controller.fleet.links import KeepOpenLink
 from controller.mapping.explore import cleaning_grid, next_frontier
 from oi.link import memory_link_pair
 from tests.support.harness import RES

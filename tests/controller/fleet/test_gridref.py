@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.fleet.fleet import GridRef
+from controller.fleet.gridref import GridRef
 from planner.grid import Grid
 
 # 4 x 5 cells of 0.4 m; the held cells are '.', the partial ones (machines) '#'.

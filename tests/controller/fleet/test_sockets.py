@@ -13,9 +13,11 @@ import math
 from pathlib import Path
 from typing import Any
 
+from controller.app.commands import command
 from controller.cli.sim import start_world, stop_world
-from controller.fleet.fleet import Fleet, FleetOptions, RobotSpec
-from controller.mission.mission import set_map
+from controller.fleet.fleet import Fleet
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions, RobotSpec
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from controller.runtime.clock import ScaledClock
@@ -61,7 +63,7 @@ async def _mission(world: dict[str, Any], world_json: Path, state: Path) -> dict
             target=grid.center_of(*path[-1]),
             stats=r1.agent.supervisor.stats.as_dict(),
             matched=r1.tracker.stats.matched,
-            status=await fleet.command("status"),
+            status=await command(fleet, "status"),
         )
     finally:
         await fleet.shutdown()

@@ -1,6 +1,6 @@
 """The cleaning grid of a map: where its lattice of cells is laid, no-go zones, the fleet's
-adoption of it (controller.mapping.explore.cleaning_grid, controller.mission.mission.map_cells), and stored
-readings finding their floor on a grid laid elsewhere (controller.mission.mission.history_cells)."""
+adoption of it (controller.mapping.explore.cleaning_grid, controller.fleet.fleet_map.map_cells), and stored
+readings finding their floor on a grid laid elsewhere (controller.mission.history.history_cells)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.fleet_map import map_cells
+from controller.fleet.options import FleetOptions
 from controller.mapping.explore import KEEPOUT_MARGIN_M, _without_keepout, cleaning_grid
-from controller.mission.mission import history_cells, map_cells
+from controller.mission.history import history_cells
 from controller.runtime.store import CellSeries
 from planner.grid import from_occupancy, from_occupancy_placements
 

@@ -1,13 +1,15 @@
 """Seek Dock homing on a neighbour's dock stops after a few bumps instead of ramming the robot
-charging there (controller.mission.mission.Mission._seek)."""
+charging there (controller.mission.dock._seek)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-from controller.fleet.fleet import FleetOptions
-from controller.mission.mission import _SEEK_BUMPS, _SEEK_STALL_S, Mission, set_map
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
+from controller.mission.dock import _SEEK_BUMPS, _SEEK_STALL_S, _seek
+from controller.mission.mission import Mission
 from controller.motion.follower import steps_from
 from controller.robot.state import Event, State
 from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
@@ -33,7 +35,7 @@ def test_seek_dock_into_a_charging_neighbour_gives_up_after_a_few_bumps(tmp_path
         before = r1.agent.bump_count
         r1.agent.command(Event.DOCK)
         t0 = clock.now()
-        await m._seek(r1, 60.0)
+        await _seek(m, r1, 60.0)
         return {
             "took": clock.now() - t0,
             "bumps": r1.agent.bump_count - before,

@@ -1,4 +1,4 @@
-"""Stored readings re-filed on today's grid (controller.mission.mission.history_events): a reading
+"""Stored readings re-filed on today's grid (controller.mission.history.history_events): a reading
 that knows its cell's centre and size is shared among the cells its square overlaps, so the
 dirt per square metre survives a new map, a lattice laid elsewhere, or another cell size."""
 
@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.mission.mission import history_events, model_of_history
+from controller.mission.history import history_events, model_of_history
 from controller.runtime.store import CellSeries
 from planner.dirt import DirtModel
 from planner.grid import Grid

@@ -7,8 +7,9 @@ from typing import Any
 
 import pytest
 
-from controller.fleet.fleet import FleetOptions
-from controller.mission.mission import set_map
+from controller.app.commands import start_mission
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from controller.robot.state import State
 from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
 
@@ -25,7 +26,7 @@ def test_robots_go_home_when_done_or_all_together(
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
         set_map(f, *map_from_world(world_dir))
-        m = f.start_mission()
+        m = start_mission(f)
         home_while_cleaning: set[str] = set()
         clean_seen = False
         while m.status == "running":

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
-from controller.mission.mission import Mission, set_map
+from controller.mission.mission import Mission
 from controller.motion.follower import (
     CellCenters,
     CellPathFollower,

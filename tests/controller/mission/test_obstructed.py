@@ -7,8 +7,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from controller.fleet.fleet import FleetOptions
-from controller.mission.mission import set_map
+from controller.app.commands import start_mission
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from tests.support.harness import Harness, map_from_world, run_fleet, write_small_world
 
 
@@ -23,7 +24,7 @@ def test_a_cell_with_an_unmapped_obstacle_is_reported_obstructed(tmp_path: Path)
     async def scenario(h: Harness) -> dict[str, Any]:
         f = h.fleet
         set_map(f, *map_from_world(world))
-        f.start_mission()
+        start_mission(f)
         summary = await f.wait_mission()
         g = f.grid.require()
         summary["centres"] = [g.center_of(r, c) for r, c in summary["obstructed_cells"]]

@@ -13,8 +13,9 @@ from typing import Any
 
 import pytest
 
-from controller.fleet.fleet import FleetOptions
-from controller.mission.mission import set_map
+from controller.app.commands import start_mission
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from controller.robot.state import State
 from controller.robot.turncost import store_key
 from controller.runtime.clock import Clock
@@ -55,7 +56,7 @@ def test_full_mission_maps_cleans_docks_and_rides_out_a_stall_and_garbage(
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
         assert f.grid.grid is None  # nothing stored: the first robot must map the floor
-        m = f.start_mission()
+        m = start_mission(f)
         r2 = f.units["r2"]
         link = faulty["memory://r2/oi"]
         await until(lambda: m.phase == "clean", clock)
@@ -141,7 +142,7 @@ def test_mission_covers_everything_when_a_robot_dies_mid_clean(
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
         set_map(f, *map_from_world(world_dir))
-        f.start_mission()
+        start_mission(f)
         r3 = f.units["r3"]
 
         def out_in_the_hall() -> bool:
@@ -202,10 +203,10 @@ def test_restart_mid_mission_rebuilds_the_dirt_model_from_the_store(
             add(robot, cell, t, reading, mid, **kw)
 
         f.store.add_dirt = spy  # type: ignore[method-assign]
-        from controller.mission.mission import save_map
+        from controller.fleet.fleet_map import save_map
 
         await save_map(f, None)
-        m = f.start_mission(("survey",))
+        m = start_mission(f, ("survey",))
         await until(lambda: m.phase == "survey_dirt", clock)
         await clock.sleep(25.0)  # mid-survey: the controller goes down here
         return clock.now()
@@ -217,10 +218,12 @@ def test_restart_mid_mission_rebuilds_the_dirt_model_from_the_store(
     assert len(observed) > 20
 
     async def second(h: Harness) -> tuple[DirtModel, bool]:
-        from controller.mission.mission import Mission, load_stored_map
+        from controller.fleet.fleet_map import load_stored_map
+        from controller.mission.mission import Mission
+        from controller.mission.plan import dirt_model
 
         loaded = await load_stored_map(h.fleet)
-        return await Mission(h.fleet, ("plan",)).dirt_model(), loaded
+        return await dirt_model(Mission(h.fleet, ("plan",))), loaded
 
     rebuilt, loaded = run_fleet(world_dir, state, second, start=t_crash + 5.0)
     assert loaded

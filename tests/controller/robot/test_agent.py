@@ -296,7 +296,7 @@ def test_dirt_is_read_only_with_the_vacuum_on(tmp_path: Path) -> None:
 def test_a_robot_sent_home_by_a_low_battery_takes_no_task_until_charged() -> None:
     from types import SimpleNamespace
 
-    from controller.fleet.fleet import RobotUnit
+    from controller.fleet.unit import RobotUnit
 
     seen: dict[str, object] = {}
 

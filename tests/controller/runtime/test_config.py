@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.options import FleetOptions
 from controller.runtime.config import ConfigError, load_config, parse_config
 from planner.dwell import PAPER_DWELL
 

@@ -1,0 +1,126 @@
+"""A robot's map pose: the last scan-matched pose carried forward by odometry."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.lidar.scan import Scan
+from controller.localization.se2 import between
+from oi.odometry import Pose2D
+
+F64 = npt.NDArray[np.float64]
+
+
+def pose_array(p: Pose2D) -> F64:
+    return np.array([p.x, p.y, p.theta], dtype=np.float64)
+
+
+def _pose(a: npt.ArrayLike) -> Pose2D:
+    v = np.asarray(a, dtype=np.float64)
+    return Pose2D(float(v[0]), float(v[1]), float(v[2]))
+
+
+@dataclass
+class TrackerStats:
+    scans: int = 0
+    matched: int = 0
+    skipped_busy: int = 0  # a scan arrived while the previous match was still running
+    skipped_still: int = 0  # the robot had not moved enough since the last match
+    match_seconds: float = 0.0  # wall time spent matching (thread time)
+    low_confidence: int = 0
+    relocalized: int = 0
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+class PoseTracker:
+    """Map pose = the last scan-matched pose, carried forward by odometry since that scan.
+
+    ``matcher`` is any object with ``update(scan, odom) -> (pose, confidence)`` (a
+    :class:`Localizer`, or the survey's SLAM adapter); it runs on a thread pool, one match
+    per robot in flight, and only when the robot moved ``every_m`` or turned ``every_rad``
+    since the last match, so an idle fleet costs nothing and a moving one is matched at least
+    that often.
+    """
+
+    def __init__(self, start: Pose2D, every_m: float, every_rad: float) -> None:
+        self.anchor_map = pose_array(start)
+        self.anchor_odom = np.zeros(3)
+        self.every_m = every_m
+        self.every_rad = every_rad
+        self.matcher: Any = None
+        self.confidence = 1.0
+        self.stats = TrackerStats()
+        # Matched poses: t, x, y, theta, and the scan's time on the laser's clock (nan if none).
+        self.trace: list[tuple[float, float, float, float, float]] = []
+        self._busy = False
+        self._last_odom: F64 | None = None
+
+    def pose(self, odom: Pose2D) -> Pose2D:
+        # Scalar math: this runs on every frame and motion step, numpy would cost 10x.
+        ax, ay, ath = self.anchor_odom.tolist()
+        dx, dy = odom.x - ax, odom.y - ay
+        c, s = math.cos(ath), math.sin(ath)
+        ix, iy = c * dx + s * dy, -s * dx + c * dy
+        mx, my, mth = self.anchor_map.tolist()
+        c, s = math.cos(mth), math.sin(mth)
+        th = (mth + odom.theta - ath + math.pi) % (2.0 * math.pi) - math.pi
+        return Pose2D(mx + c * ix - s * iy, my + s * ix + c * iy, th)
+
+    def reset(self, map_pose: Pose2D, odom: Pose2D) -> None:
+        self.anchor_map = pose_array(map_pose)
+        self.anchor_odom = pose_array(odom)
+        self._last_odom = None
+
+    def wants(self, odom: Pose2D) -> bool:
+        if self.matcher is None:
+            return False
+        if self._busy:
+            self.stats.skipped_busy += 1
+            return False
+        if self._last_odom is None:
+            return True
+        inc = between(self._last_odom, pose_array(odom))
+        if math.hypot(inc[0], inc[1]) >= self.every_m or abs(inc[2]) >= self.every_rad:
+            return True
+        self.stats.skipped_still += 1
+        return False
+
+    async def match(
+        self, scan: Scan, odom: Pose2D, t: float, executor: ThreadPoolExecutor | None
+    ) -> None:
+        matcher = self.matcher
+        od = pose_array(odom)
+        self._busy = True
+        try:
+
+            def work() -> tuple[F64, float, float]:
+                t0 = time.perf_counter()
+                pose, conf = matcher.update(scan, od)
+                return np.asarray(pose, dtype=np.float64), float(conf), time.perf_counter() - t0
+
+            loop = asyncio.get_running_loop()
+            pose, conf, spent = await loop.run_in_executor(executor, work)
+        finally:
+            self._busy = False
+        if matcher is not self.matcher:
+            return  # the matcher was swapped while this ran (survey → localization)
+        self.stats.matched += 1
+        self.stats.match_seconds += spent
+        self.anchor_map = pose
+        self.anchor_odom = od
+        self._last_odom = od
+        self.confidence = conf
+        dev = math.nan if scan.device_t is None else float(scan.device_t)
+        self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
+        if len(self.trace) > 200_000:
+            del self.trace[:100_000]
