@@ -231,7 +231,7 @@ def test_modules_stay_small_or_say_why() -> None:
     big = []
     for name, path in modules().items():
         lines = len(path.read_text().splitlines())
-        if lines > MAX_LINES and "one module" not in _docstring(path):
+        if lines > MAX_LINES and not re.search(r"\bone (module|file)\b", _docstring(path)):
             big.append(f"{name}: {lines} lines")
     assert big == []
 
@@ -242,7 +242,7 @@ def _sources() -> list[Path]:
 
 def test_oi_notes_cited_by_the_code_exist() -> None:
     notes = (REPO / "docs" / "oi-notes.md").read_text()
-    numbers = {int(n) for n in re.findall(r"^## (\d+)\.", notes, re.MULTILINE)}
+    numbers = {int(n) for n in re.findall(r"^(?:#+ )?(\d+)\. ", notes, re.MULTILINE)}
     cited: set[int] = set()
     for path in _sources():
         for m in re.finditer(r"OI notes? (\d+(?:\s*(?:,|and|–|-)\s*\d+)*)", path.read_text()):

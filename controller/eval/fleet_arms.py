@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from controller.app.commands import start_mission
 from controller.eval.arms import ARMS, MAX_SEED, ArmSpec
 from controller.eval.fleet_on_sim import fleet_on_sim
 from controller.eval.measure import (
@@ -70,7 +71,7 @@ def survey_seed(seed: int) -> int:
 
 
 def fleet_options(world: str, seed: int, method: str) -> Any:
-    from controller.fleet.fleet import FleetOptions
+    from controller.fleet.options import FleetOptions
 
     # The paper's arm plans what the paper plans -- partition, tours and dwell over its grid
     # of whole cells -- on cleanfleet's controller, which drives each planned cell (hugging
@@ -99,7 +100,7 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
 
 async def _mission(fleet: Any, phases: Sequence[str], max_s: float) -> tuple[Any, dict[str, Any]]:
     """Run one mission to its end, or cancel it after ``max_s`` simulated seconds."""
-    mission = fleet.start_mission(phases)
+    mission = start_mission(fleet, phases)
     try:
         summary: dict[str, Any] = await asyncio.wait_for(fleet.wait_mission(), max_s)
     except TimeoutError:
@@ -241,7 +242,7 @@ def run_survey(
         async with fleet_on_sim(sim, state, options, nights=nights) as on_sim:
             fleet = on_sim.fleet
             if not explore:
-                from controller.mission.mission import save_map, set_map
+                from controller.fleet.fleet_map import save_map, set_map
 
                 set_map(fleet, *floor_plan(sim))
                 await save_map(fleet, None)
@@ -314,7 +315,7 @@ def run_fleet(spec: ArmSpec) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]
 def _timed_clean(
     spec: ArmSpec, method: str, state: Path, survey: dict[str, Any]
 ) -> tuple[dict[str, Any], dict[str, npt.NDArray[Any]]]:
-    from controller.mission.mission import load_stored_map
+    from controller.fleet.fleet_map import load_stored_map
 
     world, settings = load_world(spec.world)
     sim = SimWorld(world, spec.robots, seed=spec.seed, dirt=settings)

@@ -16,7 +16,8 @@ from controller.sim.inprocess import SimWorld
 from oi.link import Link
 
 if TYPE_CHECKING:
-    from controller.fleet.fleet import Fleet, FleetOptions
+    from controller.fleet.fleet import Fleet
+    from controller.fleet.options import FleetOptions
 
 
 @dataclass
@@ -50,7 +51,9 @@ async def fleet_on_sim(
     does.  ``on_tick`` runs after every world tick; ``wrap_oi`` wraps each robot's host-side
     OI link (a test's faulty link).  On the way out the fleet is shut down, the world stopped
     and the store closed; the caller closes ``sim``."""
-    from controller.fleet.fleet import Fleet, RobotSpec, memory_openers
+    from controller.fleet.fleet import Fleet
+    from controller.fleet.links import memory_openers
+    from controller.fleet.options import RobotSpec
     from controller.runtime.store import Store
 
     clock = LoopClock(wall_offset=0.0)

@@ -31,7 +31,7 @@ With :class:`~controller.motion.reservations.CellReservations` (shared by the fl
 robot heads only for a cell it has reserved; it waits while another robot holds it, and after
 a wait-for cycle or ``wait_timeout_s`` re-routes round it or gives it up (reported skipped).
 Pure pursuit and the speed limits are in controller/motion/pursuit.py, the cell path itself in
-controller/motion/cells.py.  This file stays one (~650 lines): :class:`CellPathFollower` is one
+controller/motion/cells.py.  This stays one module (~650 lines): :class:`CellPathFollower` is one
 state machine whose legs, slow passes, reservations and recoveries all share its state.
 """
 

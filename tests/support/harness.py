@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from controller.eval.fleet_on_sim import Harness, fleet_on_sim
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.options import FleetOptions
 from controller.runtime.clock import run_virtual
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import load_world

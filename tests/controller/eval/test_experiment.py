@@ -23,7 +23,7 @@ from controller.eval.experiment import (
 )
 from controller.eval.plots import write_figures
 from controller.eval.tables import check_targets, markdown_table, summarise, targets_text
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.options import FleetOptions
 
 ROOM_W_PX, ROOM_H_PX = 60, 48  # 3.0 m x 2.4 m at 5 cm
 

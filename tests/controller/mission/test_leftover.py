@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from controller.eval.fleet_on_sim import Harness
-from controller.fleet.fleet import FleetOptions
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
 from controller.mapping.mapfiles import load_ros_map
-from controller.mission.mission import Mission, set_map
+from controller.mission.mission import Mission
 from controller.motion.cells import CellCenters, PathStep, steps_from
 from controller.motion.follower import CellPathFollower, Phase
 from controller.motion.pursuit import MotionLimits
