@@ -1,6 +1,6 @@
 """The async SCIP 2.0 client over a byte link, and the pump that serves a virtual URG.
 
-:class:`LaserClient` is the host end: it runs the driver recipe of scip2.md §10 (QT to stop
+:class:`LaserClient` is the host end: it runs the driver recipe of docs/scip-notes.md §10 (QT to stop
 any stream, RS, VV, PP for the geometry, BM, then MD over the whole field of view) and turns
 the sensor's MD stream into :class:`~controller.lidar.scan.Scan` values.  :func:`serve_urg` is
 the device end: it moves a :class:`~controller.lidar.urg.VirtualURG04LX` through clock time

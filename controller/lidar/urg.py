@@ -48,7 +48,7 @@ RangeFn = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]]
 
 
 def urg04lx_identity(serial: str = "H0614967") -> DeviceIdentity:
-    """VV/PP/II strings of a Classic URG-04LX as captured (scip2.md E1-E3)."""
+    """VV/PP/II strings of a Classic URG-04LX as captured (docs/scip-notes.md §9, E1-E3)."""
     return DeviceIdentity(
         version={
             "VEND": "Hokuyo Automatic Co.,Ltd.",

@@ -137,7 +137,7 @@ def cleaning_grid(
 
     The cells start at the map's lower-left corner, unless ``align``: then the lattice goes
     where it holds the most free cells, of every whole-pixel placement (first of equals, in
-    planner.grid's order).  A mapping survey's map starts wherever its scans reached, so its
+    planner.raster's order).  A mapping survey's map starts wherever its scans reached, so its
     lattice falls at random against the walls and machines; half a cell off, every machine
     side loses a band of cells.  Measured on a `cleanfleet sim` map: 273 cells at the corner,
     334 at the best of 64 placements (the floor plan has 344 at its corner).  Exploration

@@ -1,5 +1,5 @@
 """Reading and writing map files (ROS map_server YAML + PGM/PNG, MovingAI
-``.map``, IPA floor-plan PNG) — the file I/O around planner.grid's pure parsers.
+``.map``, IPA floor-plan PNG) — the file I/O around planner.mapformats' pure parsers.
 
 Occupancy arrays here keep image order: row 0 is the top row of the map (ROS's
 ``OccupancyGrid.data`` is bottom-up; we flip only at the ROS boundary, i.e. never, since the

@@ -18,7 +18,7 @@ from typing import Any
 # cleanfleet's cleaning cell and tour speed (controller.fleet.options.FleetOptions takes them from here).
 # Lanes one cell apart under the 0.30 m head: at 0.4 m cells and 0.25 m/s a quarter of the
 # open floor lay between lanes; 0.3 m cells at 0.4 m/s pass over all of it in the same time.
-# Measured on the experiment (README, "The paper's experiment"), not chosen by eye.
+# Measured on the experiment (docs/experiment.md), not chosen by eye.
 DEFAULT_CELL_SIZE_M = 0.3
 DEFAULT_CLEANING_SPEED_M_S = 0.4
 # Battery thresholds (percent of capacity), one source for the config file and FleetOptions.

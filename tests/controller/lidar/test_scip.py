@@ -1,4 +1,4 @@
-"""SCIP 2.0 sans-I/O: codecs, checksums, the scip2.md byte examples, parser robustness."""
+"""SCIP 2.0 sans-I/O: codecs, checksums, the byte examples of docs/scip-notes.md §9, parser robustness."""
 
 from __future__ import annotations
 
