@@ -31,6 +31,7 @@ from controller.robot.safety import Hazard, SafetyConfig, assess
 from controller.robot.state import (
     DRIVING_STATES,
     Action,
+    DropRecovery,
     Event,
     RobotStateMachine,
     State,
@@ -38,8 +39,10 @@ from controller.robot.state import (
 )
 from controller.robot.supervisor import (
     LinkEvent,
+    LinkLoss,
     LinkSupervisor,
     Opener,
+    PoseLost,
     SensorFrame,
     SupervisorConfig,
     _default_opener,
@@ -51,6 +54,9 @@ from oi.odometry import Pose2D, wrap_angle
 from oi.packets import ChargingSources, ChargingState, OIMode, PacketId
 
 _HALTING = Hazard.ESTOP | Hazard.CLIFF | Hazard.WHEEL_DROP
+# What drops Safe to Passive, or must be gone before a task resumes after a drop.
+_DROP_CAUSES = Hazard.CLIFF | Hazard.WHEEL_DROP | Hazard.BUMP
+_SAFE_MODES = frozenset({OIMode.SAFE, OIMode.FULL})
 _HOME_BASE = int(ChargingSources.HOME_BASE)
 # States a task ends in where the robot stands: its follower keeps only the cells its body
 # is in (CellPathFollower.stand_down), the others may have the rest.
@@ -67,6 +73,7 @@ class AgentConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     limits: MotionLimits = field(default_factory=MotionLimits)
     wait_timeout_s: float = 5.0
+    drop_recovery: DropRecovery = field(default_factory=DropRecovery)
 
     def __post_init__(self) -> None:
         if not 20.0 <= self.motion_rate_hz <= 200.0:
@@ -133,7 +140,11 @@ class RobotAgent:
         self.mission_id = mission_id
         self.on_report = on_report
         self.log = structlog.get_logger("cleanfleet.agent").bind(robot=name)
-        self.machine = RobotStateMachine()
+        self.machine = RobotStateMachine(recovery=self.config.drop_recovery)
+        #: Clock time of the first loss of the link outage in progress (None: the link is
+        #: up): the fleet's fail_after_s counts from here, through reopens and flapping.
+        self.link_lost_since: float | None = None
+        self.link_loss: LinkLoss | None = None
         self.supervisor = LinkSupervisor(
             name, link, self.clock, opener=opener, on_frame=self._on_frame, on_event=self._on_link
         )
@@ -185,6 +196,16 @@ class RobotAgent:
             self._estop = False
         return self._handle(event)
 
+    @property
+    def needs_relocalization(self) -> PoseLost | None:
+        """Set when odometry could not bridge a link gap (a reboot, a possible counter wrap):
+        the pose is a guess until the robot is relocalized; clear with :meth:`relocalized`."""
+        return self.supervisor.pose_lost
+
+    def relocalized(self) -> None:
+        """The fleet has found the robot again: its pose is trusted."""
+        self.supervisor.clear_pose_lost()
+
     def pose(self) -> Pose2D | None:
         """World pose: localization's if given, else odometry from the start pose."""
         if self.pose_source is not None:
@@ -206,6 +227,12 @@ class RobotAgent:
             "dirt_observations": self.dirt_observations,
             "cells_remaining": len(self.remaining),
             "hazards": str(self._hazards),
+            "link_lost_since": self.link_lost_since,
+            "needs_relocalization": (
+                None
+                if self.needs_relocalization is None
+                else self.needs_relocalization.reason.value
+            ),
             "stats": self.supervisor.stats.as_dict(),
         }
 
@@ -265,6 +292,22 @@ class RobotAgent:
         else:
             self._charged_reported = False
         self._observe_dirt(f)
+        m = self.machine
+        if m.drop_tries:
+            m.tick(f.t, self._safe_restored())
+        else:
+            m.now = f.t
+
+    def _safe_restored(self) -> bool:
+        """After a drop to Passive: Safe confirmed by packet 35 and the drop's cause gone."""
+        sup = self.supervisor
+        return (
+            sup.connected
+            and sup.mode_confirmed
+            and sup.desired_mode in _SAFE_MODES
+            and not self._hazards & _DROP_CAUSES
+            and not self._on_dock
+        )
 
     def _observe_dirt(self, f: SensorFrame) -> None:
         if self.cell_of is None:
@@ -318,13 +361,25 @@ class RobotAgent:
 
     def _on_link(self, event: LinkEvent, detail: dict[str, Any]) -> None:
         if event is LinkEvent.UP:
+            self.link_lost_since = None
+            self.link_loss = None
             self._handle(Event.LINK_UP)
             # Restarting the link sent Start/Safe again: put the robot back in the state's mode.
             want = self.machine.desired_mode
             if want is not None and want is not self.supervisor.desired_mode:
                 self.supervisor.set_desired_mode(want)
         elif event is LinkEvent.STALE:
+            # Silence and a link that ended alike: one STALE at the first loss of an outage.
+            self.link_lost_since = self.clock.now()
+            cause = detail.get("cause")
+            self.link_loss = cause if isinstance(cause, LinkLoss) else None
             self._handle(Event.LINK_STALE)
+        elif event is LinkEvent.POSE_LOST:
+            lost = detail.get("pose_lost")
+            if isinstance(lost, PoseLost):
+                self._report(
+                    "pose_lost", {"reason": lost.reason.value, "gap_s": lost.gap_s, "t": lost.t}
+                )
         elif event is LinkEvent.MODE_DROPPED:
             self._handle(Event.MODE_DROPPED)
         elif event is LinkEvent.FIRMWARE:

@@ -5,9 +5,21 @@ Start, Safe and the stream request (checked against the baud budget, OI note 6),
 firmware from a boot banner if one goes by (OI note 18), and then watch:
 
 * a watchdog: no valid frame for ``stale_periods`` stream periods (45 ms) makes the link
-  STALE — motors stop, the supervisor backs off (exponential, capped) and resends Start and
-  the stream (OI notes 15, 16); if the link itself died, or resending does not help, it is
-  reopened;
+  STALE — motors stop, the supervisor backs off (exponential, capped, jittered) and resends
+  Start and the stream (OI notes 15, 16); if the link itself died, or resending does not
+  help, it is reopened;
+* an outage: silence and a link that ends (EOF, reset, a read or write error) raise the same
+  :attr:`LinkEvent.STALE`, once, at the first loss; the outage ends, with
+  :attr:`LinkEvent.UP`, only when a stream has run ``stable_after_s`` unbroken, so a link
+  that flaps stays one outage.  A connection that dies before that counts as a failed open
+  for the back-off;
+* every handshake begins with a stop (Drive 0 and motors off, laid out so that a command
+  cut short on the wire cannot swallow it) before Start, the mode and the stream request:
+  the Create has no command watchdog and keeps driving on its last command;
+* the encoders across a gap: their counts are cumulative while the robot stays powered, so
+  the first frame after a gap gives the wheels' travel during it; a reboot (boot banner,
+  mode Off, counts back at ~0) or a gap long enough for the 16-bit counters to wrap makes
+  the pose unknown instead (:attr:`LinkEvent.POSE_LOST`, :attr:`LinkSupervisor.pose_lost`);
 * packet 35: Safe dropping silently to Passive (OI note 3) is reported, never hidden;
 * the stream parser's counters: frames, checksum errors, resynchronisations.
 
@@ -24,47 +36,39 @@ import asyncio
 import contextlib
 import enum
 import math
+import random
 from collections import deque
-from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import structlog
 
+from controller.robot.linkconfig import (
+    DEFAULT_STREAM,
+    STREAM_PERIOD_S,
+    WATCH_MAX_WAIT_S,
+    SensorFrame,
+    SupervisorConfig,
+    SupervisorStats,
+    _mode,
+)
+from controller.robot.linkfaults import (
+    STOP_SEQUENCE,
+    Backoff,
+    LinkLoss,
+    PoseLossReason,
+    PoseLost,
+    judge_gap,
+)
 from controller.robot.timesync import MinDelaySync, PoseHistory
 from controller.runtime.clock import Clock, LoopClock
 from oi import commands
 from oi.commands import Opcode
 from oi.link import Link, LinkError, open_link
-from oi.odometry import FirmwareVersion, Odometry, Pose2D, parse_firmware
-from oi.packets import OIMode, PacketId, members
+from oi.odometry import FirmwareVersion, Pose2D, encoder_delta, parse_firmware
+from oi.packets import OIMode, PacketId
 from oi.stream import Frame, StreamParser, Text
 
-#: The default stream: everything the safety layer, odometry, docking and the dirt map need
-#: (a 47-byte frame: under a third of the 172-byte budget of one period at 115200 baud).
-DEFAULT_STREAM: tuple[int, ...] = (
-    PacketId.BUMPS_WHEEL_DROPS,
-    PacketId.CLIFF_LEFT,
-    PacketId.CLIFF_FRONT_LEFT,
-    PacketId.CLIFF_FRONT_RIGHT,
-    PacketId.CLIFF_RIGHT,
-    PacketId.WHEEL_OVERCURRENTS,
-    PacketId.DIRT_DETECT,
-    PacketId.IR_OMNI,
-    PacketId.CHARGING_STATE,
-    PacketId.VOLTAGE,
-    PacketId.CURRENT,
-    PacketId.TEMPERATURE,
-    PacketId.BATTERY_CHARGE,
-    PacketId.BATTERY_CAPACITY,
-    PacketId.CHARGING_SOURCES,
-    PacketId.OI_MODE,
-    PacketId.LEFT_ENCODER_COUNTS,
-    PacketId.RIGHT_ENCODER_COUNTS,
-    PacketId.LIGHT_BUMPER,
-)
-
-STREAM_PERIOD_S = 0.015
 _MOTION_OPCODES = frozenset({Opcode.DRIVE, Opcode.DRIVE_DIRECT, Opcode.DRIVE_PWM})
 # A partial command left on the wire swallows the next bytes as data (OI note 19); the
 # longest command is Song with 16 notes, 35 bytes, so 35 Starts refill any pending slots.
@@ -80,130 +84,30 @@ class LinkState(enum.Enum):
 
 
 class LinkEvent(enum.Enum):
-    UP = "up"  # first frame after (re)starting
-    STALE = "stale"
+    UP = "up"  # first frame of a connection; after an outage: the stream is stable again
+    STALE = "stale"  # an outage began: silence or a link that ended (detail: LinkLoss)
     MODE_DROPPED = "mode_dropped"
     FIRMWARE = "firmware"
     TEXT = "text"
+    POSE_LOST = "pose_lost"  # odometry could not bridge a gap (detail: PoseLost)
 
 
-@dataclass(frozen=True)
-class SensorFrame:
-    """One accepted stream frame, stamped with clock time, sequence number and odometry pose."""
-
-    seq: int
-    t: float
-    values: Mapping[int, int]
-    pose: Pose2D
-
-    def get(self, pid: int, default: int = 0) -> int:
-        return self.values.get(pid, default)
-
-    @property
-    def mode(self) -> OIMode | None:
-        return _mode(self.values.get(PacketId.OI_MODE))
-
-    @property
-    def battery_frac(self) -> float | None:
-        cap = self.get(PacketId.BATTERY_CAPACITY)
-        if cap <= 0 or PacketId.BATTERY_CHARGE not in self.values:
-            return None
-        return self.get(PacketId.BATTERY_CHARGE) / cap
-
-
-def _mode(raw: int | None, offset: int = 0) -> OIMode | None:
-    """Packet 35 with the 6xx off-by-one workaround; invalid values read as unknown (OI note 4)."""
-    if raw is None:
-        return None
-    v = int(raw) - offset
-    return _MODES[v] if 0 <= v <= 3 else None
-
-
-_MODES = tuple(OIMode(v) for v in range(4))  # by value: an enum lookup per frame is slow
-
-
-@dataclass(frozen=True)
-class SupervisorConfig:
-    url: str
-    baudrate: int = 115200
-    packet_ids: tuple[int, ...] = DEFAULT_STREAM
-    stale_periods: int = 3
-    backoff_initial_s: float = 0.05
-    backoff_max_s: float = 2.0
-    restarts_before_reopen: int = 4  # stale restarts without a frame before reopening
-    mode_report_offset: int = 0  # 1 for 6xx firmware that reports mode + 1 (OI note 4)
-    odometry: Callable[[], Odometry] = Odometry
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.stale_periods <= 1000:
-            raise ValueError(f"stale_periods must be in 1..1000, got {self.stale_periods!r}")
-        if not 0.0 < self.backoff_initial_s <= self.backoff_max_s <= 600.0:
-            raise ValueError(
-                "backoff_initial_s and backoff_max_s must satisfy 0 < initial <= max <= 600, "
-                f"got {self.backoff_initial_s!r}, {self.backoff_max_s!r}"
-            )
-        if not 1 <= self.restarts_before_reopen <= 1000:
-            raise ValueError(
-                f"restarts_before_reopen must be in 1..1000, got {self.restarts_before_reopen!r}"
-            )
-        if self.mode_report_offset not in (0, 1):
-            raise ValueError(f"mode_report_offset must be 0 or 1, got {self.mode_report_offset!r}")
-        # Raises ValueError naming the budget if the list does not fit the baud rate.
-        commands.stream(self.packet_ids, self.baudrate)
-        for need in (PacketId.LEFT_ENCODER_COUNTS, PacketId.RIGHT_ENCODER_COUNTS):
-            if need not in _flat(self.packet_ids):
-                raise ValueError(f"packet_ids must include {need.name} ({int(need)}) for odometry")
-
-    @property
-    def stale_after_s(self) -> float:
-        return self.stale_periods * STREAM_PERIOD_S
-
-
-#: The longest the watchdog sleeps between looks at a healthy link.
-WATCH_MAX_WAIT_S = 4 * STREAM_PERIOD_S
-
-
-def _flat(ids: Sequence[int]) -> set[int]:
-    out: set[int] = set()
-    for pid in ids:
-        out.update(members(pid))
-    return out
-
-
-@dataclass
-class SupervisorStats:
-    frames: int = 0
-    checksum_errors: int = 0
-    false_headers: int = 0
-    skipped_bytes: int = 0
-    resyncs: int = 0  # frames preceded by skipped bytes: the parser had to find its way back
-    stale_episodes: int = 0
-    restarts: int = 0  # Start + stream resent
-    reopens: int = 0
-    open_failures: int = 0
-    mode_drops: int = 0
-    commands: int = 0
-    stops: int = 0  # priority stop commands
-    text_lines: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
-
-
-class Backoff:
-    """Exponential back-off, doubling from ``initial`` to at most ``maximum``."""
-
-    def __init__(self, initial: float, maximum: float) -> None:
-        self.initial, self.maximum = initial, maximum
-        self._next = initial
-
-    def next(self) -> float:
-        d = self._next
-        self._next = min(self.maximum, self._next * 2.0)
-        return d
-
-    def reset(self) -> None:
-        self._next = self.initial
+__all__ = [
+    "DEFAULT_STREAM",
+    "STOP_SEQUENCE",
+    "STREAM_PERIOD_S",
+    "WATCH_MAX_WAIT_S",
+    "Backoff",
+    "LinkEvent",
+    "LinkLoss",
+    "LinkState",
+    "LinkSupervisor",
+    "PoseLossReason",
+    "PoseLost",
+    "SensorFrame",
+    "SupervisorConfig",
+    "SupervisorStats",
+]
 
 
 Opener = Callable[[str, int], Awaitable[Link]]
@@ -218,6 +122,10 @@ async def _default_opener(url: str, baudrate: int) -> Link:
 class _Reopen(Exception):
     """Internal: the link must be closed and opened again."""
 
+    def __init__(self, cause: LinkLoss) -> None:
+        super().__init__(cause.value)
+        self.cause = cause
+
 
 class LinkSupervisor:
     """Keeps one robot's OI link up; publishes frames; the only writer of its commands."""
@@ -231,6 +139,7 @@ class LinkSupervisor:
         opener: Opener = _default_opener,
         on_frame: FrameCallback | None = None,
         on_event: EventCallback | None = None,
+        rng: random.Random | None = None,
     ) -> None:
         self.name = name
         self.config = config
@@ -272,7 +181,30 @@ class LinkSupervisor:
         self._last_frame_t = -1.0
         self._skipped_at_last_frame = 0
         self._closing = False
-        self._backoff = Backoff(config.backoff_initial_s, config.backoff_max_s)
+        # Seeded by name by default (a str seed is stable across runs): replays repeat.
+        self._backoff = Backoff(
+            config.backoff_initial_s,
+            config.backoff_max_s,
+            config.backoff_jitter,
+            rng if rng is not None else random.Random(f"backoff:{name}"),
+        )
+        #: Clock time of the first loss of the outage in progress (None: no outage).  It
+        #: stays set through reopens and short-lived connections until a stream is stable.
+        self.outage_since: float | None = None
+        self._ever_up = False
+        self._streaming_since = 0.0
+        self._stable = False  # this stream has run stable_after_s unbroken
+        self._held = False  # ... at least once since this connection was opened
+        self._writable = False  # the handshake (which begins with the stop) has gone out
+        # The encoders across a gap: the last counts seen and when, whether the next frame
+        # follows a gap, and whether a boot banner went by since the last frame.
+        self._last_counts: tuple[int, int] | None = None
+        self._last_counts_t = 0.0
+        self._gap = False
+        self._rebooted = False
+        #: Set when a gap could not be bridged (a reboot, a possible wrap); the fleet clears
+        #: it with :meth:`clear_pose_lost` once the robot is relocalized.
+        self.pose_lost: PoseLost | None = None
         self.pose_offset: Pose2D | None = None
         self.writes: list[tuple[float, bytes]] | None = None  # set to a list to record writes
 
@@ -339,6 +271,15 @@ class LinkSupervisor:
     def connected(self) -> bool:
         return self.state is LinkState.STREAMING
 
+    @property
+    def mode_confirmed(self) -> bool:
+        """Packet 35 has reported :attr:`desired_mode` since it was last set or lost."""
+        return self._mode_confirmed
+
+    def clear_pose_lost(self) -> None:
+        """The robot's pose is known again (relocalized): forget :attr:`pose_lost`."""
+        self.pose_lost = None
+
     # --- running ---------------------------------------------------------------------------
 
     async def run(self) -> None:
@@ -348,12 +289,21 @@ class LinkSupervisor:
                 link = await self._open()
                 if link is None:
                     return
+                self._held = False
                 try:
                     await self._session(link)
-                except _Reopen:
+                except _Reopen as exc:
                     self.stats.reopens += 1
+                    self._lost(exc.cause)
                 finally:
                     await self._close_link(link)
+                if not self._held and not self._closing:
+                    # Connected, then lost before the stream held: as good as a failed open
+                    # (a peer that accepts and resets at once was reopened 66 times a second).
+                    self.stats.short_sessions += 1
+                    delay = self._backoff.next()
+                    self.log.warning("link_short_lived", retry_in_s=round(delay, 3))
+                    await self.clock.sleep(delay)
         finally:
             self._set_state(LinkState.CLOSED)
 
@@ -390,8 +340,10 @@ class LinkSupervisor:
 
     async def _session(self, link: Link) -> None:
         self._link = link
+        # What was queued for the old link is stale (the handshake's stop comes first).
         self._prio.clear()
         self._normal.clear()
+        self._writable = False
         reader = asyncio.create_task(self._read_loop(link), name=f"{self.name}:read")
         writer = asyncio.create_task(self._write_loop(link), name=f"{self.name}:write")
         try:
@@ -407,10 +359,13 @@ class LinkSupervisor:
         self._set_state(LinkState.STARTING)
         self._parser.reset()
         self._frame_k = 0  # a new stream: its frames count from here
-        # Odometry restarts from the pose it had: counts may have moved while we were away.
-        self.odometry.reset(self.odometry.pose)
+        # The first frame of the new stream is checked against the last counts seen before
+        # it (see _bridge_gap): the motion while we were away is in them.
+        self._gap = True
         self._mode_confirmed = False
-        data = commands.start() * _RESYNC_STARTS
+        # Stop first: a robot reached again after a gap (or by a new process after a crash)
+        # may still be driving on its last command; Start and Safe come after.
+        data = STOP_SEQUENCE + commands.start() * _RESYNC_STARTS
         if self.desired_mode is not OIMode.PASSIVE:
             data += _mode_command(self.desired_mode)
         data += commands.stream(self.config.packet_ids, self.config.baudrate)
@@ -419,9 +374,13 @@ class LinkSupervisor:
             await link.write(data)
         except LinkError as exc:
             self.log.warning("link_write_failed", error=str(exc))
-            raise _Reopen from exc
+            raise _Reopen(LinkLoss.WRITE_ERROR) from exc
         self._record(data)
         self._last_frame_t = self.clock.now()
+        if not self._writable:
+            self._writable = True
+            if self._prio or self._normal:
+                self._wake.set()
 
     async def _watch(
         self, link: Link, reader: asyncio.Task[None], writer: asyncio.Task[None]
@@ -434,8 +393,9 @@ class LinkSupervisor:
             await self.clock.sleep(wait)
             wait = period
             if reader.done() or writer.done():
-                self.log.warning("link_lost", state=self.state.value)
-                raise _Reopen
+                cause = _loss_cause(reader, writer)
+                self.log.warning("link_lost", state=self.state.value, cause=cause.value)
+                raise _Reopen(cause)
             silent = self.clock.now() - self._last_frame_t
             if silent <= self.config.stale_after_s:
                 if self.state is LinkState.STREAMING:
@@ -446,13 +406,13 @@ class LinkSupervisor:
                 wait = min(max(period, self.config.stale_after_s - silent), WATCH_MAX_WAIT_S)
                 continue
             if self.state is not LinkState.STALE:
-                self.stats.stale_episodes += 1
                 self._set_state(LinkState.STALE, silent_s=round(silent, 3))
-                self._emit(LinkEvent.STALE, {"silent_s": silent})
+                self._stable = False
+                self._lost(LinkLoss.SILENT, silent)
             self.stop_motors()
             quiet_restarts += 1
             if quiet_restarts > self.config.restarts_before_reopen:
-                raise _Reopen
+                raise _Reopen(LinkLoss.SILENT)
             await self.clock.sleep(self._backoff.next())
             if self._closing:
                 return
@@ -479,7 +439,7 @@ class LinkSupervisor:
 
     async def _write_loop(self, link: Link) -> None:
         while True:
-            while not self._prio and not self._normal:
+            while not self._writable or (not self._prio and not self._normal):
                 self._wake.clear()
                 await self._wake.wait()
             data = self._prio.popleft() if self._prio else self._normal.popleft()
@@ -491,6 +451,26 @@ class LinkSupervisor:
             self.stats.commands += 1
             self._record(data)
 
+    def _lost(self, cause: LinkLoss, silent_s: float | None = None) -> None:
+        """The link was lost: the first loss of an outage is its one STALE (never before the
+        first frame ever, nor while closing)."""
+        if self._closing:
+            return
+        if not self._ever_up:
+            if cause is LinkLoss.SILENT:
+                self.stats.stale_episodes += 1  # a silent start: counted, nobody to tell
+            return
+        if self.outage_since is not None:
+            return  # the outage goes on: it was reported when it began
+        now = self.clock.now()
+        if silent_s is None:
+            silent_s = now - self._last_frame_t
+        self.outage_since = now
+        self.stats.stale_episodes += 1
+        self._set_state(LinkState.STALE, cause=cause.value)
+        self.log.warning("link_outage", cause=cause.value, silent_s=round(silent_s, 3))
+        self._emit(LinkEvent.STALE, {"cause": cause, "silent_s": silent_s})
+
     def _record(self, data: bytes) -> None:
         if self.writes is not None:
             self.writes.append((self.clock.now(), data))
@@ -500,6 +480,10 @@ class LinkSupervisor:
     def _on_text(self, line: str) -> None:
         self.stats.text_lines += 1
         fw = parse_firmware(line)
+        if fw is not None:
+            # A boot banner: the robot restarted, its encoder counters with it.
+            self._rebooted = True
+            self._gap = True
         if fw is not None and fw != self.firmware:
             self.firmware = fw
             self.log.info("firmware", version=f"{fw.major}.{fw.minor}.{fw.patch}", build=fw.build)
@@ -516,12 +500,16 @@ class LinkSupervisor:
             self._frame_k = 0  # frames may have been lost: count afresh
         self._skipped_at_last_frame = skipped
         self._last_frame_t = now
+        left = int(frame[PacketId.LEFT_ENCODER_COUNTS])
+        right = int(frame[PacketId.RIGHT_ENCODER_COUNTS])
+        if self._gap:
+            self._bridge_gap(frame, left, right, now)
         try:
-            pose = self.odometry.update(
-                int(frame[PacketId.LEFT_ENCODER_COUNTS]), int(frame[PacketId.RIGHT_ENCODER_COUNTS])
-            )
+            pose = self.odometry.update(left, right)
         except ValueError:
             pose = self.odometry.pose
+        else:
+            self._last_counts, self._last_counts_t = (left, right), now
         sf = SensorFrame(self.stats.frames, now, frame, pose)
         self.latest = sf
         # (A count restarted at 0 makes the sync forget its offset; never back in time.)
@@ -530,9 +518,22 @@ class LinkSupervisor:
         self._frame_t = max(self._frame_t, sent)
         self.odom_history.add(self._frame_t, pose)
         if self.state is not LinkState.STREAMING:
-            self._backoff.reset()
             self._set_state(LinkState.STREAMING)
-            self._emit(LinkEvent.UP, {})
+            self._streaming_since = now
+            self._stable = False
+            if not self._ever_up:
+                self._ever_up = True
+                self._emit(LinkEvent.UP, {})
+        if not self._stable and now - self._streaming_since >= self.config.stable_after_s:
+            self._stable = self._held = True
+            self._backoff.reset()
+            if self.outage_since is not None:
+                # Only a stream that held ends the outage: a link that flaps stays one
+                # outage for the agent (and for the fleet's fail_after_s).
+                outage_s = now - self.outage_since
+                self.outage_since = None
+                self.log.info("link_restored", outage_s=round(outage_s, 3))
+                self._emit(LinkEvent.UP, {"outage_s": outage_s})
         self._check_mode(sf)
         if self.on_frame is not None:
             try:
@@ -544,6 +545,37 @@ class LinkSupervisor:
         for w in waiters:
             if not w.done():
                 w.set_result(sf)
+
+    def _bridge_gap(self, frame: Frame, left: int, right: int, now: float) -> None:
+        """The first frame after a gap: keep the wheels' travel in it, or say it is lost."""
+        self._gap = False
+        rebooted, self._rebooted = self._rebooted, False
+        last = self._last_counts
+        if last is None:
+            return  # nothing seen yet: this frame only starts odometry
+        gap_s = now - self._last_counts_t
+        mode = _mode(frame.get(PacketId.OI_MODE), self.config.mode_report_offset)
+        reason = judge_gap(
+            last, (left, right), gap_s, self.config.max_wheel_mm_s, rebooted, mode is OIMode.OFF
+        )
+        if reason is None:
+            # Odometry still holds the counts from before the gap: this frame's update
+            # integrates the travel in between (one arc: the best a single reading allows).
+            if gap_s > 2.0 * STREAM_PERIOD_S:
+                self.stats.gaps_bridged += 1
+                self.log.info(
+                    "gap_bridged",
+                    gap_s=round(gap_s, 3),
+                    left_counts=encoder_delta(last[0], left),
+                    right_counts=encoder_delta(last[1], right),
+                )
+            return
+        self.odometry.reset(self.odometry.pose)
+        self.stats.poses_lost += 1
+        lost = PoseLost(reason, now, gap_s)
+        self.pose_lost = lost
+        self.log.warning("pose_lost", reason=reason.value, gap_s=round(gap_s, 3))
+        self._emit(LinkEvent.POSE_LOST, {"pose_lost": lost})
 
     def _check_mode(self, sf: SensorFrame) -> None:
         mode = _mode(sf.values.get(PacketId.OI_MODE), self.config.mode_report_offset)
@@ -575,6 +607,12 @@ class LinkSupervisor:
             return
         old, self.state = self.state, state
         self.log.info("link_state", old=old.value, new=state.value, **kw)
+
+
+def _loss_cause(reader: asyncio.Task[None], writer: asyncio.Task[None]) -> LinkLoss:
+    if reader.done() and not reader.cancelled():
+        return LinkLoss.READ_ERROR if reader.exception() is not None else LinkLoss.ENDED
+    return LinkLoss.WRITE_ERROR
 
 
 def _mode_command(mode: OIMode) -> bytes:

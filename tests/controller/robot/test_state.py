@@ -8,6 +8,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from controller.robot.safety import Hazard, SafetyConfig, assess, hazards_of
 from controller.robot.state import (
+    _DROP_ONLY,
     DRIVING_ACTIONS,
     DRIVING_STATES,
     PREVIOUS,
@@ -109,9 +110,13 @@ class RobotTable(RuleBasedStateMachine):
     @rule(event=st.sampled_from(list(Event)))
     def send(self, event: Event) -> None:
         before = self.m.state
-        row = lookup(before, event)
         t = self.m.handle(event)
         assert t.source is before
+        if t.event is not event:  # a drop past its tries is a fault
+            assert (event, t.event) == (Event.MODE_DROPPED, Event.DROP_LIMIT)
+        row = lookup(before, t.event)
+        if row is not None and event in _DROP_ONLY and t.actions == () and t.target is before:
+            row = None  # guarded: an operator's pause ignores the drop rows
         if row is None:
             assert t.target is before and t.actions == ()
         else:

@@ -29,59 +29,75 @@ TICK = 0.015
 class DevicePump:
     """Serves a VirtualCreate2 on the device end of a link, on the clock's 15 ms rhythm.
 
-    Test knobs: ``stalled`` drops the device's output (a dead UART), ``garbage`` is injected
-    into the byte stream once, ``hang_up`` closes the link (a pulled cable).
+    The device runs on from the first open whether a link is up or not (a robot keeps
+    driving on its last command while nobody talks to it).  Test knobs: ``stalled`` drops
+    the device's output (a dead UART), ``garbage`` is injected into the byte stream once,
+    ``refuse`` makes opens fail, closing ``link`` hangs up (a pulled cable).  ``received``
+    holds, per link opened, the bytes the device got on it.
     """
 
     def __init__(self, device: VirtualCreate2, clock: Clock, seed: int = 0) -> None:
         self.device = device
         self.clock = clock
         self.stalled = False
+        self.refuse = False
         self.garbage = b""
         self.rng = random.Random(seed)
         self.links = 0
         self.link: MemoryLink | None = None
+        self.received: list[bytearray] = []
         self.bunch = 1  # deliver the output of this many ticks at once (a USB latency timer)
         self._held = b""
         self._ticks = 0
+        self._tasks: list[asyncio.Task[None]] = []
 
     async def opener(self, url: str, baudrate: int) -> Link:
+        if self.refuse:
+            raise ConnectionRefusedError("refused")
         host, dev = memory_link_pair(name=url)
         if self.link is not None:
             self.link.close()
         self.link = dev
         self.links += 1
-        asyncio.get_running_loop().create_task(self._serve(dev))
+        self.received.append(bytearray())
+        loop = asyncio.get_running_loop()
+        self._tasks = [t for t in self._tasks if not t.done()]
+        self._tasks.append(loop.create_task(self._rx(dev, self.received[-1])))
+        if self.links == 1:
+            self._tasks.append(loop.create_task(self._serve()))
         return host
 
-    async def _serve(self, link: MemoryLink) -> None:
-        rx = asyncio.create_task(self._rx(link))
-        try:
-            while not rx.done():
-                await self.clock.sleep(TICK)
-                self.device.step(TICK)
-                out = self.device.output()
-                if self.stalled:
-                    continue
-                if self.garbage:
-                    # Splice the garbage into the middle of the output, as line noise would.
-                    k = len(out) // 2
-                    out, self.garbage = out[:k] + self.garbage + out[k:], b""
-                self._held += out
-                self._ticks += 1
-                if self._ticks % self.bunch:
-                    continue
-                out, self._held = self._held, b""
-                with contextlib.suppress(Exception):
-                    await link.write(out)
-        finally:
-            rx.cancel()
+    def hang_up(self) -> None:
+        if self.link is not None:
+            self.link.close()
+            self.link = None
 
-    async def _rx(self, link: MemoryLink) -> None:
+    async def _serve(self) -> None:
+        while True:
+            await self.clock.sleep(TICK)
+            self.device.step(TICK)
+            out = self.device.output()
+            link = self.link
+            if self.stalled or link is None:
+                continue
+            if self.garbage:
+                # Splice the garbage into the middle of the output, as line noise would.
+                k = len(out) // 2
+                out, self.garbage = out[:k] + self.garbage + out[k:], b""
+            self._held += out
+            self._ticks += 1
+            if self._ticks % self.bunch:
+                continue
+            out, self._held = self._held, b""
+            with contextlib.suppress(Exception):
+                await link.write(out)
+
+    async def _rx(self, link: MemoryLink, log: bytearray) -> None:
         while True:
             data = await link.read()
             if not data:
                 return
+            log += data
             self.device.receive(data)
 
 
@@ -170,6 +186,8 @@ def test_stalled_link_goes_stale_stops_and_recovers() -> None:
         assert dev.actuators.left_mm_s == 0 and dev.actuators.right_mm_s == 0
         pump.stalled = False
         await until(lambda: sup.connected, sup.clock)
+        assert sup.outage_since is not None  # streaming, but not yet for stable_after_s
+        await until(lambda: sup.outage_since is None, sup.clock)
 
     sup, events = run_scenario(scenario)
     assert sup.stats.stale_episodes == 1
@@ -199,9 +217,13 @@ def test_hang_up_reopens() -> None:
         assert pump.link is not None
         pump.link.close()
         await until(lambda: pump.links == 2 and sup.connected, sup.clock)
+        await until(lambda: sup.outage_since is None, sup.clock)
 
     sup, events = run_scenario(scenario)
     assert sup.stats.reopens == 1 and events.count(LinkEvent.UP) == 2
+    # The hang-up is an outage like silence: one STALE, at the loss, then UP once stable.
+    assert events == [LinkEvent.UP, LinkEvent.STALE, LinkEvent.UP]
+    assert sup.stats.stale_episodes == 1
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -301,7 +323,10 @@ def test_open_failures_back_off_and_never_raise() -> None:
             raise OSError("no such device")
 
         sup = LinkSupervisor(
-            "r1", SupervisorConfig("/dev/nope", backoff_max_s=1.0), clock, opener=failing
+            "r1",
+            SupervisorConfig("/dev/nope", backoff_max_s=1.0, backoff_jitter=0.0),
+            clock,
+            opener=failing,
         )
         task = asyncio.create_task(sup.run())
         await clock.sleep(5.0)
