@@ -3,12 +3,20 @@
 Request ``{"id": 1, "method": "status", "params": {}}`` → reply ``{"id": 1, "result": ...}``
 or ``{"id": 1, "error": {"code": ..., "message": ...}}``.  ``{"method": "subscribe"}`` turns
 the connection into an event feed as well: ``{"event": "state", ...}`` lines arrive between
-replies.  A Unix-domain socket (mode 0660, in a 0750 directory) is the only listener unless a
-loopback TCP port is configured.
+replies.  A Unix-domain socket (mode 0660; its directory is made 0750 only when the server
+creates it) is the only listener unless a loopback TCP port is configured.  A socket file that
+something still answers on is never taken over (a second instance fails, naming the path); a
+stale one, left by a crash, is removed.
 
 Hostile or slow clients cannot hurt the fleet: lines are bounded (64 KiB), connections are
 bounded, each client's outgoing queue is bounded (events are dropped and counted for a
 client that does not read), and a malformed line gets an error reply, never an exception.
+A connection that sends no complete line for ``idle_timeout_s`` (60 s) is closed; a
+subscriber is exempt while it is subscribed -- it is there to read events, and its queue bound
+already keeps it from costing more than a fixed amount.  When ``max_clients`` connections are
+open, ``reserved`` more (1) are still accepted for the operator's way out: such a connection may
+run only ``estop``, ``stop`` and ``status`` (anything else gets a BUSY error) and is closed
+after ``reserved_idle_s`` (5 s) of silence, so the slot frees itself.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import asyncio
 import contextlib
 import json
 import os
+import socket
 import stat
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -29,6 +38,13 @@ log = structlog.get_logger("control")
 MAX_LINE = 64 * 1024
 MAX_CLIENTS = 16
 QUEUE_LIMIT = 256
+IDLE_TIMEOUT_S = 60.0
+RESERVED_SLOTS = 1
+RESERVED_IDLE_S = 5.0
+#: What a connection in a reserved slot may run: the way out, and a look at the fleet.
+RESERVED_METHODS = frozenset({"estop", "stop", "status"})
+#: sun_path is 108 bytes on Linux, one of them the terminating NUL.
+SUN_PATH_MAX = 107
 
 Handler = Callable[[str, dict[str, Any]], Awaitable[Any]]
 
@@ -50,9 +66,39 @@ INTERNAL_ERROR = -32603
 BUSY = -32000
 
 
+class ControlSocketError(OSError):
+    """The control socket cannot be set up (in use, too long a path, not a socket)."""
+
+
+def check_socket_path(path: Path) -> None:
+    """Raise :class:`ControlSocketError` when ``path`` cannot be a Unix socket's address."""
+    n = len(os.fsencode(str(path)))
+    if n > SUN_PATH_MAX:
+        raise ControlSocketError(
+            f"control socket path {str(path)!r} is {n} bytes; a Unix socket path holds at most "
+            f"{SUN_PATH_MAX}"
+        )
+
+
+def _probe(path: Path) -> bool:
+    """True when something accepts a connection on the socket file ``path``."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(1.0)
+    try:
+        s.connect(str(path))
+    except (ConnectionRefusedError, FileNotFoundError):
+        return False
+    except TimeoutError:
+        return True  # a listener with a full backlog is still alive
+    finally:
+        s.close()
+    return True
+
+
 class _Client:
-    def __init__(self, writer: asyncio.StreamWriter) -> None:
+    def __init__(self, writer: asyncio.StreamWriter, *, reserved: bool = False) -> None:
         self.writer = writer
+        self.reserved = reserved
         self.queue: asyncio.Queue[bytes | None] = asyncio.Queue(QUEUE_LIMIT)
         self.subscribed = False
         self.dropped = 0
@@ -80,24 +126,59 @@ class ControlServer:
         tcp: tuple[str, int] | None = None,
         max_clients: int = MAX_CLIENTS,
         group: int | None = None,
+        idle_timeout_s: float | None = IDLE_TIMEOUT_S,
+        reserved: int = RESERVED_SLOTS,
+        reserved_idle_s: float = RESERVED_IDLE_S,
     ) -> None:
         self.handler = handler
         self.socket_path = socket_path
         self.tcp = tcp
         self.max_clients = max_clients
         self.group = group
+        self.idle_timeout_s = idle_timeout_s
+        self.reserved = reserved
+        self.reserved_idle_s = reserved_idle_s
         self._clients: set[_Client] = set()
         self._servers: list[asyncio.Server] = []
-        self.stats = {"connections": 0, "refused": 0, "bad_requests": 0, "events_dropped": 0}
+        self._owns_socket = False
+        self.stats = {
+            "connections": 0,
+            "refused": 0,
+            "bad_requests": 0,
+            "events_dropped": 0,
+            "idle_closed": 0,
+            "reserved_used": 0,
+        }
+
+    def _prepare_path(self, path: Path) -> None:
+        check_socket_path(path)
+        parent = path.parent
+        if not parent.exists():
+            parent.mkdir(parents=True, exist_ok=True)
+            # Only a directory this server made is its to lock down: chmod of an existing
+            # one (``/tmp`` for ``/tmp/x.sock``) would break every other user of it.
+            os.chmod(parent, 0o750)
+        try:
+            st = path.lstat()
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(st.st_mode):
+            raise ControlSocketError(
+                f"control socket path {str(path)!r} exists and is not a socket"
+            )
+        if _probe(path):
+            raise ControlSocketError(
+                f"control socket {str(path)!r} is in use: another cleanfleet serves it "
+                "(stop that one first)"
+            )
+        # Nobody answers: a crash left it behind.
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
     async def start(self) -> None:
         if self.socket_path is not None:
             path = self.socket_path
-            path.parent.mkdir(parents=True, exist_ok=True)
-            os.chmod(path.parent, 0o750)
-            with contextlib.suppress(FileNotFoundError):
-                if stat.S_ISSOCK(path.lstat().st_mode):
-                    path.unlink()
+            await asyncio.to_thread(self._prepare_path, path)
             old = os.umask(0o117)  # the socket is born 0660: no window where others can connect
             try:
                 server = await asyncio.start_unix_server(
@@ -105,6 +186,7 @@ class ControlServer:
                 )
             finally:
                 os.umask(old)
+            self._owns_socket = True
             os.chmod(path, 0o660)
             if self.group is not None:
                 with contextlib.suppress(PermissionError):
@@ -135,7 +217,9 @@ class ControlServer:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(s.wait_closed(), 1.0)
         self._servers.clear()
-        if self.socket_path is not None:
+        if self.socket_path is not None and self._owns_socket:
+            # Only the socket this server bound: never another instance's.
+            self._owns_socket = False
             with contextlib.suppress(FileNotFoundError):
                 self.socket_path.unlink()
 
@@ -155,22 +239,42 @@ class ControlServer:
             client.writer.write(line)
             await client.writer.drain()
 
+    def _timeout(self, client: _Client) -> float | None:
+        if client.reserved:
+            return self.reserved_idle_s
+        if client.subscribed:
+            return None
+        return self.idle_timeout_s
+
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        if len(self._clients) >= self.max_clients:
+        normal = sum(1 for c in self._clients if not c.reserved)
+        in_reserve = len(self._clients) - normal
+        if normal >= self.max_clients and in_reserve >= self.reserved:
             self.stats["refused"] += 1
             writer.write(b'{"id":null,"error":{"code":-32000,"message":"too many clients"}}\n')
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(writer.drain(), 1.0)
             writer.close()
             return
-        client = _Client(writer)
+        client = _Client(writer, reserved=normal >= self.max_clients)
+        if client.reserved:
+            self.stats["reserved_used"] += 1
         self._clients.add(client)
         self.stats["connections"] += 1
         wtask = asyncio.create_task(self._writer_task(client))
         try:
             while True:
                 try:
-                    line = await reader.readuntil(b"\n")
+                    line = await asyncio.wait_for(reader.readuntil(b"\n"), self._timeout(client))
+                except TimeoutError:
+                    self.stats["idle_closed"] += 1
+                    client.send(_error(None, BUSY, "idle too long: connection closed"))
+                    # Let the writer flush the notice; it ends on the None below.
+                    with contextlib.suppress(asyncio.QueueFull):
+                        client.queue.put_nowait(None)
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(wtask, 1.0)
+                    return
                 except asyncio.LimitOverrunError as e:
                     # Discard the oversized line up to its end (or the buffer), tell the client.
                     self.stats["bad_requests"] += 1
@@ -224,6 +328,16 @@ class ControlServer:
             self.stats["bad_requests"] += 1
             client.send(
                 _error(rid, INVALID_REQUEST, 'need "method" (string) and "params" (object)')
+            )
+            return
+        if client.reserved and method not in RESERVED_METHODS:
+            client.send(
+                _error(
+                    rid,
+                    BUSY,
+                    f"too many clients: this connection holds the reserved slot and may run only "
+                    f"{', '.join(sorted(RESERVED_METHODS))}, not {method!r}",
+                )
             )
             return
         if method == "subscribe":

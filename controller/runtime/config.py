@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import re
 import tomllib
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,13 @@ DEFAULT_RESUME_ABOVE_PCT = 95.0
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,31}$")
 BAUDS = (115200, 19200)
+#: pyserial's URL handlers (serial.urlhandler.protocol_*): ``SCHEME://...``; anything else
+#: without ``://`` is a device path.
+URL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep", "cp2110")
+#: sun_path holds 108 bytes on Linux, one of them the terminating NUL.
+SOCKET_PATH_MAX = 107
+#: Keep-out coordinates are map metres; anything past this is a typo, not a building.
+COORD_MAX_M = 10_000.0
 
 
 class ConfigError(ValueError):
@@ -49,6 +58,38 @@ class RobotConfig:
     dock: tuple[float, float, float]  # x m, y m, heading rad, in the map frame
     baud: int = 115200
     enabled: bool = True
+
+
+@dataclass(frozen=True)
+class KeepoutRect:
+    """A no-go rectangle in map metres (``[[keepout]]`` with x0, y0, x1, y1; x0 < x1, y0 < y1)."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    name: str | None = None
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax)."""
+        return (self.x0, self.y0, self.x1, self.y1)
+
+
+@dataclass(frozen=True)
+class KeepoutPolygon:
+    """A no-go polygon in map metres (``[[keepout]]`` with ``points = [[x, y], ...]``)."""
+
+    points: tuple[tuple[float, float], ...]
+    name: str | None = None
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """The bounding rectangle (xmin, ymin, xmax, ymax): all of the polygon and more."""
+        xs = [p[0] for p in self.points]
+        ys = [p[1] for p in self.points]
+        return (min(xs), min(ys), max(xs), max(ys))
+
+
+Keepout = KeepoutRect | KeepoutPolygon
 
 
 @dataclass(frozen=True)
@@ -83,10 +124,11 @@ class FleetConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     battery: BatteryConfig = field(default_factory=BatteryConfig)
     dwell: DwellConfig = field(default_factory=DwellConfig)
+    keepout: tuple[Keepout, ...] = ()
     source: str = "<memory>"
 
 
-_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell"}
+_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell", "keepout"}
 _FLEET_KEYS = {
     "name",
     "state_dir",
@@ -97,6 +139,7 @@ _FLEET_KEYS = {
     "log_level",
 }
 _ROBOT_KEYS = {"name", "oi", "laser", "dock", "baud", "enabled"}
+_KEEPOUT_KEYS = {"name", "x0", "y0", "x1", "y1", "points"}
 _LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -161,6 +204,137 @@ class _Checker:
         return tuple(out)
 
 
+def url_problem(url: str) -> str | None:
+    """Why ``url`` is not a serial URL pyserial opens (None when it is one).
+
+    ``SCHEME://...`` for one of pyserial's handlers (:data:`URL_SCHEMES`), with a
+    ``HOST:PORT`` for ``socket://`` and ``rfc2217://`` and a URL inside for ``spy://`` and
+    ``alt://``; otherwise an absolute device path (``/dev/...``, a pty)."""
+    if url != url.strip() or any(ch.isspace() or ord(ch) < 32 for ch in url):
+        return f"must not contain spaces or control characters, got {url!r}"
+    if "://" in url:
+        scheme, _, rest = url.partition("://")
+        if scheme.lower() not in URL_SCHEMES:
+            return (
+                f"unknown scheme {scheme!r} in {url!r} (pyserial opens a device path or "
+                f"{', '.join(s + '://' for s in URL_SCHEMES)})"
+            )
+        scheme = scheme.lower()
+        if scheme in ("socket", "rfc2217"):
+            try:
+                parts = urllib.parse.urlsplit(url)
+                port = parts.port
+            except ValueError:
+                port = None
+                parts = None
+            if parts is None or not parts.hostname or port is None or not 1 <= port <= 65535:
+                return f"must be {scheme}://HOST:PORT with a port in 1..65535, got {url!r}"
+            if parts.path not in ("", "/"):
+                return f"{scheme}:// takes HOST:PORT and no path, got {url!r}"
+        elif scheme in ("spy", "alt"):
+            inner = rest.split("?", 1)[0]
+            why = url_problem(inner) if inner else "is empty"
+            if why is not None:
+                return f"{scheme}:// wraps a port URL, which {why}"
+        elif scheme == "hwgrep":
+            pattern = rest.split("&", 1)[0]
+            if not pattern:
+                return f"hwgrep:// needs a pattern, got {url!r}"
+            try:
+                re.compile(pattern)
+            except re.error as e:
+                return f"hwgrep:// pattern {pattern!r} is not a regular expression: {e}"
+        elif scheme == "cp2110" and not rest:
+            return f"cp2110:// needs a HID device path, got {url!r}"
+        return None
+    if not url.startswith("/"):
+        return (
+            f"must be an absolute device path (/dev/...) or SCHEME://... "
+            f"({', '.join(URL_SCHEMES)}), got {url!r}"
+        )
+    return None
+
+
+def _url_identity(url: str) -> str:
+    """What makes two URLs one port: the resolved device path, or the lower-cased URL."""
+    if "://" not in url:
+        return os.path.realpath(url)
+    scheme, _, rest = url.partition("://")
+    return f"{scheme.lower()}://{rest.split('?', 1)[0].lower()}"
+
+
+def _path_problems(
+    c: _Checker, state_dir: Path, control_socket: Path, map_path: Path | None
+) -> None:
+    if state_dir.exists() and not state_dir.is_dir():
+        raise c.fail("fleet.state_dir", f"{state_dir} exists and is not a directory")
+    n = len(os.fsencode(str(control_socket)))
+    if n > SOCKET_PATH_MAX:
+        raise c.fail(
+            "fleet.control_socket",
+            f"{n} bytes long; a Unix socket path holds at most {SOCKET_PATH_MAX}",
+        )
+    parent = control_socket.parent
+    if parent.exists() and not parent.is_dir():
+        raise c.fail("fleet.control_socket", f"{parent} exists and is not a directory")
+    if control_socket.exists() and control_socket.is_dir():
+        raise c.fail("fleet.control_socket", f"{control_socket} is a directory")
+    if map_path is not None:
+        if not map_path.exists():
+            raise c.fail("fleet.map", f"no such file: {map_path}")
+        if not map_path.is_file():
+            raise c.fail("fleet.map", f"{map_path} is not a file")
+
+
+def _keepouts(c: _Checker, raw: Any) -> tuple[Keepout, ...]:
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise c.fail("keepout", "must be an array of tables ([[keepout]])")
+    out: list[Keepout] = []
+    for i, k in enumerate(raw):
+        key = f"keepout[{i}]"
+        if not isinstance(k, dict):
+            raise c.fail(key, f"must be a table, got {type(k).__name__}")
+        c.unknown(k, _KEEPOUT_KEYS, key)
+        name = c.string(k, "name", f"{key}.name") if "name" in k else None
+        corners = [x for x in ("x0", "y0", "x1", "y1") if x in k]
+        if "points" in k:
+            if corners:
+                raise c.fail(f"{key}.{corners[0]}", "a keep-out is a rectangle or points, not both")
+            pts_raw = k["points"]
+            if not isinstance(pts_raw, list) or len(pts_raw) < 3:
+                raise c.fail(
+                    f"{key}.points", f"must be a list of 3 or more [x, y], got {pts_raw!r}"
+                )
+            pts = []
+            for j, p in enumerate(pts_raw):
+                xy = c.numbers(p, f"{key}.points[{j}]", 2)
+                for v in xy:
+                    if abs(v) > COORD_MAX_M:
+                        raise c.fail(f"{key}.points[{j}]", f"must be within ±{COORD_MAX_M:g} m")
+                pts.append((xy[0], xy[1]))
+            area2 = sum(
+                a[0] * b[1] - b[0] * a[1] for a, b in zip(pts, pts[1:] + pts[:1], strict=True)
+            )
+            if abs(area2) < 1e-9:
+                raise c.fail(f"{key}.points", "encloses no area")
+            out.append(KeepoutPolygon(tuple(pts), name))
+            continue
+        for x in ("x0", "y0", "x1", "y1"):
+            if x not in k:
+                raise c.fail(
+                    f"{key}.{x}", "missing (a keep-out is x0, y0, x1, y1 or points = [[x, y], ...])"
+                )
+        box = {q: c.number(k, q, f"{key}.{q}", 0.0, -COORD_MAX_M, COORD_MAX_M) for q in corners}
+        if box["x1"] <= box["x0"]:
+            raise c.fail(f"{key}.x1", f"must be greater than x0 ({box['x0']}), got {box['x1']}")
+        if box["y1"] <= box["y0"]:
+            raise c.fail(f"{key}.y1", f"must be greater than y0 ({box['y0']}), got {box['y1']}")
+        out.append(KeepoutRect(box["x0"], box["y0"], box["x1"], box["y1"], name))
+    return tuple(out)
+
+
 def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetConfig:
     """Validate a parsed TOML document; raise :class:`ConfigError` naming file and key."""
     c = _Checker(path)
@@ -203,6 +377,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         raise c.fail("robots", "must be a non-empty array of tables ([[robots]])")
     robots: list[RobotConfig] = []
     seen: set[str] = set()
+    ports: dict[str, str] = {}  # a port's identity -> the key that named it first
     for i, r in enumerate(robots_raw):
         key = f"robots[{i}]"
         if not isinstance(r, dict):
@@ -216,6 +391,18 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         seen.add(rname)
         oi_url = c.string(r, "oi", f"{key}.oi")
         laser = c.string(r, "laser", f"{key}.laser") if "laser" in r else None
+        for which, url in (("oi", oi_url), ("laser", laser)):
+            if url is None:
+                continue
+            why = url_problem(url)
+            if why is not None:
+                raise c.fail(f"{key}.{which}", why)
+            ident = _url_identity(url)
+            if ident in ports:
+                raise c.fail(
+                    f"{key}.{which}", f"{url!r} is already {ports[ident]}: one port, one use"
+                )
+            ports[ident] = f"{key}.{which}"
         if "dock" not in r:
             raise c.fail(f"{key}.dock", "missing (dock pose [x_m, y_m, heading_rad])")
         dock = c.numbers(r["dock"], f"{key}.dock", 3)
@@ -272,6 +459,9 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
     if any(s < 0 or s > 60 for s in seconds):
         raise c.fail("dwell.seconds", f"each must be in 0..60 s, got {list(seconds)}")
 
+    keepout = _keepouts(c, data.get("keepout"))
+    _path_problems(c, state_dir, control_socket, map_path)
+
     return FleetConfig(
         name=name,
         robots=tuple(robots),
@@ -284,6 +474,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         motion=MotionConfig(clean_speed, max_speed, accel),
         battery=BatteryConfig(dock_below, resume),
         dwell=DwellConfig(edges, seconds),
+        keepout=keepout,
         source=str(path),
     )
 

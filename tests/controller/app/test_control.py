@@ -12,15 +12,25 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.app.control import MAX_LINE, ControlClient, ControlError, ControlServer
+from controller.app.control import (
+    MAX_LINE,
+    RESERVED_METHODS,
+    ControlClient,
+    ControlError,
+    ControlServer,
+    ControlSocketError,
+)
 
 
 async def _handler(method: str, params: dict[str, Any]) -> Any:
     if method == "status":
         return {"robots": {"r1": "IDLE"}}
+    if method in ("estop", "stop"):
+        return {"r1": "ESTOP" if method == "estop" else "IDLE"}
     if method == "echo":
         return params
     if method == "boom":
@@ -95,10 +105,14 @@ def test_too_many_clients_refused() -> None:
         b = await ControlClient.connect(path)
         await a.call("status")
         await b.call("status")
+        # The third gets the reserved slot; the fourth is refused.
+        reserved = await ControlClient.connect(path)
+        assert "result" in await reserved.call("status")
         r, w = await asyncio.open_unix_connection(str(path))
         line = await asyncio.wait_for(r.readline(), 2)
         assert json.loads(line)["error"]["message"] == "too many clients"
         w.close()
+        await reserved.close()
         await a.close()
         await b.close()
         await srv.close()
@@ -175,3 +189,146 @@ def test_tcp_listener_is_loopback_only() -> None:
         await srv2.close()
 
     _run(main())
+
+
+async def _idle(path: Path) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    return await asyncio.open_unix_connection(str(path))
+
+
+def test_estop_answers_within_100ms_with_16_idle_clients() -> None:
+    """16 connections that never speak hold every normal slot; estop still gets in and
+    answers at once, other methods on that slot get a clear error."""
+
+    async def main(tmp: Path) -> list[float]:
+        path = tmp / "c.sock"
+        srv = ControlServer(_handler, path)  # default: 16 clients, 1 reserved, 60 s idle
+        await srv.start()
+        idle = [await _idle(path) for _ in range(16)]
+        await asyncio.sleep(0.05)
+        took: list[float] = []
+        loop = asyncio.get_running_loop()
+        for _ in range(5):
+            t0 = loop.time()
+            c = await ControlClient.connect(path)
+            reply = await c.call("estop", timeout=2.0)
+            took.append(loop.time() - t0)
+            assert reply["result"] == {"r1": "ESTOP"}
+            assert "result" in await c.call("stop")
+            assert "result" in await c.call("status")
+            denied = await c.call("clean")
+            assert denied["error"]["code"] == -32000
+            for m in RESERVED_METHODS:
+                assert m in denied["error"]["message"]
+            await c.close()
+            await asyncio.sleep(0.02)  # the slot is released when the server sees EOF
+        assert srv.stats["reserved_used"] == 5
+        for _r, w in idle:
+            w.close()
+        await srv.close()
+        return took
+
+    with _short_dir() as tmp:
+        took = _run(main(tmp))
+    print(f"estop with 16 idle clients: connect+reply {max(took) * 1000:.1f} ms at worst")
+    assert max(took) < 0.1, took
+
+
+def test_idle_clients_are_closed_and_subscribers_are_not() -> None:
+    async def main(tmp: Path) -> None:
+        path = tmp / "c.sock"
+        srv = ControlServer(_handler, path, idle_timeout_s=0.2)
+        await srv.start()
+        r, w = await _idle(path)
+        sub = await ControlClient.connect(path)
+        await sub.call("subscribe")
+        msg = json.loads(await asyncio.wait_for(r.readline(), 2))
+        assert "idle" in msg["error"]["message"]
+        assert await asyncio.wait_for(r.read(), 2) == b""  # closed by the server
+        await asyncio.sleep(0.4)  # twice the timeout: the subscriber is still served
+        srv.publish({"event": "state", "robot": "r1", "state": "CLEAN"})
+        assert (await asyncio.wait_for(sub.events.get(), 2))["state"] == "CLEAN"
+        assert "result" in await sub.call("status")
+        assert srv.stats["idle_closed"] == 1
+        w.close()
+        await sub.close()
+        await srv.close()
+
+    with _short_dir() as tmp:
+        _run(main(tmp))
+
+
+def test_a_silent_holder_of_the_reserved_slot_is_closed() -> None:
+    async def main(tmp: Path) -> None:
+        path = tmp / "c.sock"
+        srv = ControlServer(_handler, path, max_clients=2, reserved_idle_s=0.2)
+        await srv.start()
+        idle = [await _idle(path) for _ in range(3)]  # two normal, one in the reserve
+        await asyncio.sleep(0.05)
+        r, w = await _idle(path)
+        assert "too many" in json.loads(await asyncio.wait_for(r.readline(), 2))["error"]["message"]
+        w.close()
+        await asyncio.sleep(0.4)  # the reserved slot's silent holder is gone now
+        c = await ControlClient.connect(path)
+        assert (await c.call("estop"))["result"] == {"r1": "ESTOP"}
+        await c.close()
+        for _r, w2 in idle:
+            w2.close()
+        await srv.close()
+
+    with _short_dir() as tmp:
+        _run(main(tmp))
+
+
+def test_existing_parent_directory_keeps_its_mode() -> None:
+    async def main(tmp: Path) -> None:
+        os.chmod(tmp, 0o1777)  # like /tmp
+        srv = ControlServer(_handler, tmp / "x.sock")
+        await srv.start()
+        assert stat.S_IMODE(os.stat(tmp).st_mode) == 0o1777
+        await srv.close()
+        made = tmp / "new" / "run"
+        srv2 = ControlServer(_handler, made / "x.sock")
+        await srv2.start()
+        assert stat.S_IMODE(os.stat(made).st_mode) == 0o750
+        await srv2.close()
+
+    with _short_dir() as tmp:
+        _run(main(tmp))
+
+
+def test_a_live_socket_is_never_taken_over_and_a_stale_one_is() -> None:
+    import socket
+
+    async def main(tmp: Path) -> None:
+        path = tmp / "c.sock"
+        first = ControlServer(_handler, path)
+        await first.start()
+        second = ControlServer(_handler, path)
+        with pytest.raises(ControlSocketError, match=str(path)):
+            await second.start()
+        await second.close()  # closing the one that failed must not unlink the live socket
+        c = await ControlClient.connect(path)
+        assert "result" in await c.call("status")
+        await c.close()
+        await first.close()
+        # A crash leaves the file with nobody listening: it is stale and gets replaced.
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.bind(str(path))
+        s.close()
+        assert path.exists()
+        third = ControlServer(_handler, path)
+        await third.start()
+        c = await ControlClient.connect(path)
+        assert "result" in await c.call("status")
+        await c.close()
+        await third.close()
+        # Something that is not a socket is never removed.
+        path.write_text("precious")
+        with pytest.raises(ControlSocketError, match="not a socket"):
+            await ControlServer(_handler, path).start()
+        assert path.read_text() == "precious"
+        with pytest.raises(ControlSocketError, match="at most 107"):
+            await ControlServer(_handler, tmp / ("x" * 120)).start()
+
+    with _short_dir() as tmp:
+        _run(main(tmp))
