@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import math
 import signal
 from collections.abc import Callable
 from typing import Any
@@ -20,7 +22,8 @@ from controller.app.commands import command
 from controller.app.control import ControlServer
 from controller.fleet.fleet import Fleet
 from controller.fleet.options import FleetOptions
-from controller.runtime.clock import Clock, LoopClock
+from controller.robot.supervisor import STREAM_PERIOD_S
+from controller.runtime.clock import Clock, LoopClock, ScaledClock
 from controller.runtime.config import ConfigError, FleetConfig
 from controller.runtime.sdnotify import Notifier
 from controller.runtime.store import Store
@@ -28,21 +31,50 @@ from planner.dwell import DwellTable
 
 log = structlog.get_logger("service")
 
+#: Wall seconds of scheduling jitter the watchdogs tolerate when the service runs against a
+#: simulated world in scaled time (``--speed``): the same allowance as ``cleanfleet sim``'s
+#: (controller.cli.sim.JITTER_S, measured there).  Real robots (no ``--speed``) keep the
+#: fleet's own three stream periods.
+SCALED_JITTER_S = 0.1
+
 
 def fleet_from_config(
     cfg: FleetConfig,
     store: Store,
     clock: Clock,
     publish: Callable[[dict[str, Any]], None],
+    *,
+    speed: float | None = None,
     **kw: Any,
 ) -> Fleet:
     return Fleet(
-        list(cfg.robots), store, clock=clock, options=options_of(cfg), publish=publish, **kw
+        list(cfg.robots),
+        store,
+        clock=clock,
+        options=options_of(cfg, speed=speed),
+        publish=publish,
+        **kw,
     )
 
 
-def options_of(cfg: FleetConfig) -> FleetOptions:
-    """The fleet options a config file asks for: every key that tunes the fleet lands here."""
+def options_of(cfg: FleetConfig, *, speed: float | None = None) -> FleetOptions:
+    """The fleet options a config file asks for: every key that tunes the fleet lands here.
+
+    The keep-out zones become the fleet's no-go rectangles (a polygon keeps out its bounding
+    rectangle: the fleet plans round rectangles only).  ``speed`` (a simulated world run
+    faster than real time) widens the link and laser watchdogs as ``cleanfleet sim`` does."""
+    opts = _options_of(cfg)
+    if speed is None:
+        return opts
+    return dataclasses.replace(
+        opts,
+        stale_periods=max(3, math.ceil(SCALED_JITTER_S * speed / STREAM_PERIOD_S)),
+        laser_timeout_s=max(1.0, 10 * SCALED_JITTER_S * speed),
+        laser_scan_timeout_s=max(1.6, 10 * SCALED_JITTER_S * speed),
+    )
+
+
+def _options_of(cfg: FleetConfig) -> FleetOptions:
     return FleetOptions(
         cell_size_m=cfg.cell_size_m,
         clean_speed_m_s=cfg.motion.cleaning_speed_m_s,
@@ -50,6 +82,7 @@ def options_of(cfg: FleetConfig) -> FleetOptions:
         dock_below_frac=cfg.battery.dock_below_pct / 100.0,
         charged_frac=cfg.battery.resume_above_pct / 100.0,
         dwell_table=DwellTable(cfg.dwell.edges, cfg.dwell.seconds),
+        keepout=tuple(k.bounds() for k in cfg.keepout),
     )
 
 
@@ -82,9 +115,18 @@ async def serve(
     notifier: Notifier | None = None,
     connect_timeout_s: float = 30.0,
     stop: asyncio.Event | None = None,
+    speed: float | None = None,
     **fleet_kw: Any,
 ) -> int:
-    """Run the fleet until SIGTERM/SIGINT (or ``stop`` is set); return the exit code."""
+    """Run the fleet until SIGTERM/SIGINT (or ``stop`` is set); return the exit code.
+
+    ``speed``: the robots are a simulated world run that many times faster than real time
+    (``cleanfleet run --speed``); the clock defaults to a ScaledClock of it.  The control
+    socket is bound before any robot link is opened: a second instance on the same socket
+    fails with :class:`~controller.app.control.ControlSocketError` and never talks to the
+    robots the first one drives."""
+    if clock is None and speed is not None:
+        clock = ScaledClock(speed)
     clock = clock or LoopClock()
     notifier = notifier or Notifier()
     stop = stop or asyncio.Event()
@@ -103,13 +145,22 @@ async def serve(
         return await command(fleet_box[0], method, params)
 
     control = ControlServer(handler, cfg.control_socket, tcp=cfg.tcp_control)
-    fleet = fleet_from_config(cfg, store, clock, control.publish, **fleet_kw)
+    fleet = fleet_from_config(cfg, store, clock, control.publish, speed=speed, **fleet_kw)
     fleet_box.append(fleet)
-    if cfg.map is not None:
-        adopt_map_file(fleet, cfg)
+    try:
+        if cfg.map is not None:
+            adopt_map_file(fleet, cfg)
+        await control.start()
+    except BaseException:
+        # Nothing was opened to a robot: close what was, and say why (run.py: exit 2).
+        with contextlib.suppress(Exception):
+            await control.close()
+        await asyncio.to_thread(store.close)
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        raise
     run_task = asyncio.ensure_future(fleet.run())
     try:
-        await control.start()
         notifier.status("connecting to " + ", ".join(r.name for r in cfg.robots if r.enabled))
         await fleet.started()
         missing = await fleet.wait_connected(connect_timeout_s)

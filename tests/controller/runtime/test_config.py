@@ -45,6 +45,31 @@ BREAKS: list[tuple[tuple[Any, ...], Any, str]] = [
     (("dwell", "edges"), [13, 5], "dwell.edges"),
     (("dwell", "seconds"), [0, 1], "dwell.seconds"),
     (("extra",), {}, "extra"),
+    (("robots", 0, "oi"), "htp:/nonsense", "robots[0].oi"),
+    (("robots", 0, "oi"), "http://example.com", "robots[0].oi"),
+    (("robots", 0, "oi"), "socket://host", "robots[0].oi"),
+    (("robots", 0, "oi"), "socket://host:0", "robots[0].oi"),
+    (("robots", 0, "oi"), "socket://host:99999", "robots[0].oi"),
+    (("robots", 0, "oi"), "rfc2217://:23", "robots[0].oi"),
+    (("robots", 0, "oi"), "spy://htp:/x", "robots[0].oi"),
+    (("robots", 0, "oi"), "hwgrep://(", "robots[0].oi"),
+    (("robots", 0, "oi"), "dev/ttyUSB0", "robots[0].oi"),
+    (("robots", 0, "oi"), "/dev/tty USB0", "robots[0].oi"),
+    (("robots", 0, "laser"), "htp:/nonsense", "robots[0].laser"),
+    (("robots", 0, "laser"), "socket://127.0.0.1:1", "robots[0].laser"),  # the OI's port
+    (("fleet", "control_socket"), "/run/" + "x" * 110 + ".sock", "fleet.control_socket"),
+    (("fleet", "map"), "/nonexistent/factory.yaml", "fleet.map"),
+    (("keepout",), {"x0": 1}, "keepout"),
+    (("keepout",), [5], "keepout[0]"),
+    (("keepout",), [{"x0": 0, "y0": 0, "x1": 1}], "keepout[0].y1"),
+    (("keepout",), [{"x0": 1, "y0": 0, "x1": 0, "y1": 1}], "keepout[0].x1"),
+    (("keepout",), [{"x0": 0, "y0": 1, "x1": 1, "y1": 1}], "keepout[0].y1"),
+    (("keepout",), [{"x0": "a", "y0": 0, "x1": 1, "y1": 1}], "keepout[0].x0"),
+    (("keepout",), [{"x0": 0, "y0": 0, "x1": 1, "y1": 1, "z": 1}], "keepout[0].z"),
+    (("keepout",), [{"points": [[0, 0], [1, 1]]}], "keepout[0].points"),
+    (("keepout",), [{"points": [[0, 0], [1, 1], [2, 2]]}], "keepout[0].points"),
+    (("keepout",), [{"points": [[0, 0], [1, 0], [1, "x"]]}], "keepout[0].points[2][1]"),
+    (("keepout",), [{"points": [[0, 0], [1, 0], [0, 1]], "x0": 0}], "keepout[0].x0"),
 ]
 
 
@@ -81,6 +106,8 @@ def test_example_config_is_valid_and_complete() -> None:
         "dock",
         "baud",
         "enabled",
+        "keepout",
+        "points",
     ):
         assert key in text, f"example does not document {key}"
 
@@ -176,3 +203,202 @@ def test_every_tuning_key_reaches_the_fleet() -> None:
     assert base.max_accel_m_s2 == fleet_default.max_accel_m_s2
     assert base.charged_frac == fleet_default.charged_frac
     assert base.dock_below_frac == fleet_default.dock_below_frac
+
+
+def test_pyserial_urls_are_accepted() -> None:
+    from controller.runtime.config import url_problem
+
+    for url in (
+        "/dev/serial/by-id/usb-FTDI_FT231X_USB_UART_DN01ABCD-if00-port0",
+        "/dev/pts/7",
+        "socket://192.0.2.12:8881",
+        "socket://localhost:1?logging=debug",
+        "socket://[::1]:7000",
+        "rfc2217://robot3.local:2217?ign_set_control",
+        "loop://",
+        "loop://?logging=debug",
+        "spy:///dev/ttyUSB0?file=/tmp/spy.txt",
+        "alt:///dev/ttyUSB0?class=PosixPollSerial",
+        "hwgrep://0403:6015&skip_busy",
+        "cp2110:///dev/hidraw0",
+    ):
+        assert url_problem(url) is None, url
+    why = url_problem("htp:/nonsense")
+    assert why is not None and "absolute device path" in why
+
+
+def test_two_robots_may_not_share_a_port(tmp_path: Path) -> None:
+    doc = copy.deepcopy(GOOD)
+    doc["robots"].append({"name": "r2", "oi": "SOCKET://127.0.0.1:1", "dock": [1, 0, 0]})
+    with pytest.raises(ConfigError, match=r"robots\[1\]\.oi: .* is already robots\[0\]\.oi"):
+        parse_config(doc, "d.toml")
+    # Two names of one device are one port too.
+    dev = tmp_path / "ttyUSB0"
+    dev.touch()
+    (tmp_path / "by-id").symlink_to(dev)
+    doc["robots"] = [
+        {"name": "r1", "oi": str(dev), "dock": [0, 0, 0]},
+        {"name": "r2", "oi": "socket://h:2", "laser": str(tmp_path / "by-id"), "dock": [1, 0, 0]},
+    ]
+    with pytest.raises(ConfigError, match=r"robots\[1\]\.laser"):
+        parse_config(doc, "d.toml")
+
+
+def test_paths_are_checked(tmp_path: Path) -> None:
+    doc = copy.deepcopy(GOOD)
+    afile = tmp_path / "state"
+    afile.write_text("")
+    doc["fleet"]["state_dir"] = str(afile)
+    with pytest.raises(ConfigError, match=r"fleet\.state_dir: .* is not a directory"):
+        parse_config(doc, "p.toml")
+    doc["fleet"]["state_dir"] = str(tmp_path / "state.d")  # absent is fine: the store makes it
+    doc["fleet"]["control_socket"] = str(afile / "control.sock")
+    with pytest.raises(ConfigError, match=r"fleet\.control_socket: .* is not a directory"):
+        parse_config(doc, "p.toml")
+    doc["fleet"]["control_socket"] = "/run/cf/" + "s" * (107 - len("/run/cf/"))  # 107 bytes fit
+    doc["fleet"]["map"] = str(tmp_path)
+    with pytest.raises(ConfigError, match=r"fleet\.map: .* is not a file"):
+        parse_config(doc, "p.toml")
+    (tmp_path / "m.yaml").write_text("image: m.pgm\n")
+    doc["fleet"]["map"] = str(tmp_path / "m.yaml")
+    assert parse_config(doc, "p.toml").map == tmp_path / "m.yaml"
+
+
+def test_keepouts_are_typed_and_reach_the_fleet() -> None:
+    from controller.app.service import options_of
+    from controller.runtime.config import KeepoutPolygon, KeepoutRect
+
+    cfg = load_config(EXAMPLE)
+    assert cfg.keepout == (
+        KeepoutRect(4.0, 2.0, 5.5, 3.0, "loading pit"),
+        KeepoutPolygon(((8.0, 1.0), (9.5, 1.0), (9.5, 2.5)), "stairwell"),
+    )
+    assert options_of(cfg).keepout == ((4.0, 2.0, 5.5, 3.0), (8.0, 1.0, 9.5, 2.5))
+    assert options_of(parse_config(copy.deepcopy(GOOD))).keepout == ()
+
+
+# -- a property over whole files: what the checker accepts loads; one bad key is named --------
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(v)
+
+
+def _to_toml(doc: dict[str, Any]) -> str:
+    """Enough of a TOML writer for the documents below (tables, arrays of tables)."""
+    lines: list[str] = []
+    for top, body in doc.items():
+        if isinstance(body, list):
+            for item in body:
+                lines.append(f"[[{top}]]")
+                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+        else:
+            lines.append(f"[{top}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+    return "\n".join(lines) + "\n"
+
+
+_coord = st.floats(-50, 50, allow_nan=False).map(lambda v: round(v, 3))
+
+
+@st.composite
+def _documents(draw: st.DrawFn) -> dict[str, Any]:
+    n = draw(st.integers(1, 4))
+    robots = []
+    for i in range(n):
+        r: dict[str, Any] = {
+            "name": f"r{i}",
+            "oi": draw(
+                st.sampled_from(
+                    [f"socket://127.0.0.1:{8000 + i}", f"/dev/cf-r{i}-oi", f"rfc2217://h{i}:23"]
+                )
+            ),
+            "dock": [draw(_coord), draw(_coord), 0.0],
+        }
+        if draw(st.booleans()):
+            r["laser"] = draw(st.sampled_from([f"socket://127.0.0.1:{9000 + i}", f"/dev/cf-{i}-l"]))
+        if draw(st.booleans()):
+            r["baud"] = draw(st.sampled_from([115200, 19200]))
+        robots.append(r)
+    keepouts = []
+    for _ in range(draw(st.integers(0, 3))):
+        x0, y0 = draw(_coord), draw(_coord)
+        if draw(st.booleans()):
+            keepouts.append({"x0": x0, "y0": y0, "x1": x0 + 0.5, "y1": y0 + 1.0})
+        else:
+            keepouts.append({"points": [[x0, y0], [x0 + 1, y0], [x0, y0 + 2]]})
+    doc: dict[str, Any] = {
+        "fleet": {
+            "name": draw(st.sampled_from(["f", "factory", "hall-2"])),
+            "cell_size_m": draw(st.sampled_from([0.3, 0.4, 0.25])),
+        },
+        "robots": robots,
+    }
+    if keepouts:
+        doc["keepout"] = keepouts
+    if draw(st.booleans()):
+        doc["battery"] = {"dock_below_pct": 15, "resume_above_pct": 90}
+    return doc
+
+
+# One key per kind of value: a bad value for each, and the key the error must name.
+_MUTATIONS: list[tuple[str, Any]] = [
+    ("fleet.name", "no spaces"),
+    ("fleet.cell_size_m", 5.0),
+    ("fleet.control_socket", "/" + "c" * 120),
+    ("fleet.map", "/no/such/map.yaml"),
+    ("robots[*].oi", "htp:/nonsense"),
+    ("robots[*].oi", "socket://nohost"),
+    ("robots[*].dock", [0, 0]),
+    ("robots[*].baud", 57600),
+    ("keepout[*].x1", -1000.0),
+    ("keepout[*].points", [[0, 0]]),
+    ("battery.resume_above_pct", 1.0),
+]
+
+
+@given(_documents(), st.sampled_from(_MUTATIONS), st.data())
+def test_accepted_configs_load_and_one_bad_key_is_named(
+    doc: dict[str, Any], mutation: tuple[str, Any], data: st.DataObject
+) -> None:
+    import tempfile
+
+    cfg = parse_config(copy.deepcopy(doc), "gen.toml")
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "gen.toml"
+        f.write_text(_to_toml(doc))
+        loaded = load_config(f)
+    assert loaded == cfg.__class__(**{**cfg.__dict__, "source": str(f)})
+
+    key, bad = mutation
+    top, _, leaf = key.partition(".")
+    if top.endswith("[*]"):
+        table = top[:-3]
+        if table not in doc:
+            return  # nothing of that kind in this document
+        i = data.draw(st.integers(0, len(doc[table]) - 1))
+        if leaf == "x1" and "points" in doc[table][i]:
+            leaf = "points"
+            bad = [[0, 0]]
+        if leaf == "points" and "x0" in doc[table][i]:
+            leaf = "x1"
+            bad = -1000.0
+        doc[table][i][leaf] = bad
+        named = f"{table}[{i}].{leaf}"
+    else:
+        doc.setdefault(top, {})[leaf] = bad
+        named = key
+    with pytest.raises(ConfigError) as e:
+        parse_config(doc, "gen.toml")
+    assert e.value.key == named
+    assert str(e.value).startswith(f"gen.toml: {named}: ")
