@@ -9,21 +9,37 @@ experiment) starts a mission on a fleet, which runs it without knowing what a mi
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import weakref
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Any
+
+import structlog
 
 from controller.app.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
 from controller.fleet.events import FleetEvent
 from controller.fleet.fleet import Fleet
 from controller.fleet.fleet_map import save_map
 from controller.fleet.unit import RobotUnit
-from controller.mission.context import cell_mask
+from controller.mission.context import POLL_S, cell_mask
+from controller.mission.dock import dock_one, dock_zone
 from controller.mission.mission import Mission
 from controller.mission.plan import expected_dirt, plan_cells
 from controller.robot.state import Event, State
 
+log = structlog.get_logger("commands")
+
 #: One command: the fleet and the request's params to the reply's result.
 Command = Callable[[Fleet, dict[str, Any]], Awaitable[Any]]
+
+#: Robots an operator's ``dock ROBOT`` took out of the running mission: disabled until the
+#: mission ends, then given back (unless the operator disabled them meanwhile).
+_WITHDRAWN: weakref.WeakKeyDictionary[Fleet, set[str]] = weakref.WeakKeyDictionary()
+#: How long ``dock`` (the whole fleet) waits for a running mission to wind down.
+MISSION_END_WAIT_S = 10.0
+#: Background tasks taking withdrawn robots home (kept so they are not garbage-collected).
+_HOMING: set[asyncio.Task[Any]] = set()
 
 
 def start_mission(
@@ -100,11 +116,75 @@ async def _cmd_clean(fleet: Fleet, params: dict[str, Any]) -> Any:
     return {"mission": m.name, "phases": list(phases)}
 
 
+def _withdraw(fleet: Fleet, unit: RobotUnit) -> None:
+    """Leave ``unit`` out of the running mission's further rounds and its dock phase; it
+    comes back to the fleet when that mission ends."""
+    task = fleet.mission_task
+    if task is None or task.done() or not unit.enabled:
+        return
+    names = _WITHDRAWN.setdefault(fleet, set())
+    if not names:
+
+        def give_back(_t: asyncio.Task[Any]) -> None:
+            for name in _WITHDRAWN.pop(fleet, set()):
+                if name in fleet.units:
+                    fleet.units[name].enabled = True
+
+        task.add_done_callback(give_back)
+    names.add(unit.name)
+    # Disabled, the mission neither re-tasks it in a sweep round nor docks it a second time.
+    unit.enabled = False
+    t = asyncio.ensure_future(_home(fleet, unit))
+    _HOMING.add(t)
+    t.add_done_callback(_HOMING.discard)
+
+
+async def _home(fleet: Fleet, unit: RobotUnit) -> None:
+    """Take a withdrawn robot home by the map, as the mission's own dock phase does.
+
+    DOCK (sent already) ends the mission's drive of it (a robot docking is a DOCKED outcome,
+    as after a low battery); once that drive has seen it, the robot stops and drives to the
+    staging pose in front of its dock, then Seeks Dock -- Seek Dock alone from across the
+    floor does not find the dock's beams (measured on the small hall: still DOCKING when
+    the mission ended)."""
+    m = fleet.mission
+    if m is None or fleet.grid.grid is None:
+        return
+    await fleet.clock.sleep(3 * POLL_S)  # the mission's drive polls every POLL_S
+    if unit.enabled or unit.agent.state is not State.DOCKING:
+        return  # given back, or already home, faulted or stopped: not ours to move
+    unit.agent.command(Event.STOP)
+    for cell in dock_zone(m, unit):
+        fleet.reservations.try_reserve(unit.name, cell)
+    try:
+        await dock_one(m, unit)
+    except Exception:  # a failed homing leaves the robot stopped; the operator sees its state
+        log.exception("withdrawn_robot_homing_failed", robot=unit.name)
+
+
 async def _cmd_dock(fleet: Fleet, params: dict[str, Any]) -> Any:
     if "robot" in params:
+        # During a mission too: the robot finishes nothing more for it and goes home (Seek
+        # Dock from where it is, as a low battery sends it); the others carry on.
+        units = _units_for(fleet, params)
+        if fleet.mission_running():
+            for u in units:
+                _withdraw(fleet, u)
         return _broadcast(fleet, Event.DOCK, params)
+    interrupted = None
+    if fleet.mission_running():
+        # The whole fleet home: the running mission ends (cancelled) and a dock mission
+        # takes every robot to its dock by the map, as a mission's own dock phase does.
+        task = fleet.mission_task
+        interrupted = getattr(fleet.mission, "name", None)
+        fleet.cancel_mission()
+        if task is not None:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(asyncio.shield(task), MISSION_END_WAIT_S)
+        if fleet.mission_running():
+            raise ControlError(INVALID_PARAMS, "the running mission did not end; try again")
     m = start_mission(fleet, ("dock",))
-    return {"mission": m.name}
+    return {"mission": m.name, "interrupted": interrupted}
 
 
 async def _cmd_pause(fleet: Fleet, params: dict[str, Any]) -> Any:
@@ -149,6 +229,8 @@ def _set_enabled(fleet: Fleet, params: dict[str, Any], enabled: bool) -> Any:
             INVALID_PARAMS, f"robot must be one of {sorted(fleet.units)}, got {name!r}"
         )
     unit = fleet.units[name]
+    # The operator's word on it now outranks a withdrawal from the mission by `dock`.
+    _WITHDRAWN.get(fleet, set()).discard(name)
     unit.enabled = enabled
     if not enabled:
         unit.agent.command(Event.STOP)

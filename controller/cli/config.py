@@ -30,6 +30,10 @@ def run(args: argparse.Namespace) -> int:
         "state_dir": str(cfg.state_dir),
         "control_socket": str(cfg.control_socket),
         "map": str(cfg.map) if cfg.map else None,
+        "keepout": [
+            {"name": k.name, "bounds": list(k.bounds()), "kind": type(k).__name__}
+            for k in cfg.keepout
+        ],
     }
     print(json.dumps(summary, indent=2))
     return 0

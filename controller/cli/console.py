@@ -25,7 +25,7 @@ from controller.cli.client_args import add_socket_args, socket_path
 from controller.runtime.config import ConfigError
 
 METHODS = [
-    "status", "survey", "clean", "dock", "pause", "resume", "stop", "estop", "plan",
+    "status", "survey", "clean", "dock", "pause", "resume", "stop", "estop", "reset", "plan",
     "map_save", "robot_enable", "robot_disable", "log_level",
 ]  # fmt: skip
 
