@@ -38,8 +38,21 @@ Command = Callable[[Fleet, dict[str, Any]], Awaitable[Any]]
 _WITHDRAWN: weakref.WeakKeyDictionary[Fleet, set[str]] = weakref.WeakKeyDictionary()
 #: How long ``dock`` (the whole fleet) waits for a running mission to wind down.
 MISSION_END_WAIT_S = 10.0
-#: Background tasks taking withdrawn robots home (kept so they are not garbage-collected).
-_HOMING: set[asyncio.Task[Any]] = set()
+#: Background tasks taking withdrawn robots home, by robot name (kept so they are not
+#: garbage-collected, and so that stop, estop and a whole-fleet dock can end them).
+_HOMING: weakref.WeakKeyDictionary[Fleet, dict[str, asyncio.Task[Any]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _cancel_homing(fleet: Fleet, params: dict[str, Any]) -> None:
+    """End the homing drives of the robots a command names (all without ``robot``)."""
+    tasks = _HOMING.get(fleet, {})
+    names = list(tasks) if "robot" not in params else [params["robot"]]
+    for name in names:
+        t = tasks.pop(name, None)
+        if t is not None:
+            t.cancel()
 
 
 def start_mission(
@@ -134,9 +147,12 @@ def _withdraw(fleet: Fleet, unit: RobotUnit) -> None:
     names.add(unit.name)
     # Disabled, the mission neither re-tasks it in a sweep round nor docks it a second time.
     unit.enabled = False
+    tasks = _HOMING.setdefault(fleet, {})
     t = asyncio.ensure_future(_home(fleet, unit))
-    _HOMING.add(t)
-    t.add_done_callback(_HOMING.discard)
+    tasks[unit.name] = t
+    t.add_done_callback(
+        lambda done: tasks.pop(unit.name, None) if tasks.get(unit.name) is done else None
+    )
 
 
 async def _home(fleet: Fleet, unit: RobotUnit) -> None:
@@ -172,6 +188,8 @@ async def _cmd_dock(fleet: Fleet, params: dict[str, Any]) -> Any:
                 _withdraw(fleet, u)
         return _broadcast(fleet, Event.DOCK, params)
     interrupted = None
+    # The dock mission drives every robot home itself: no second driver for any of them.
+    _cancel_homing(fleet, params)
     if fleet.mission_running():
         # The whole fleet home: the running mission ends (cancelled) and a dock mission
         # takes every robot to its dock by the map, as a mission's own dock phase does.
@@ -196,6 +214,7 @@ async def _cmd_resume(fleet: Fleet, params: dict[str, Any]) -> Any:
 
 
 async def _cmd_stop(fleet: Fleet, params: dict[str, Any]) -> Any:
+    _cancel_homing(fleet, params)
     if "robot" not in params:
         fleet.cancel_mission()
     return _broadcast(fleet, Event.STOP, params)
@@ -204,6 +223,7 @@ async def _cmd_stop(fleet: Fleet, params: dict[str, Any]) -> Any:
 async def _cmd_estop(fleet: Fleet, params: dict[str, Any]) -> Any:
     # E-stop first, mission bookkeeping after: nothing may delay Drive 0.
     out = _broadcast(fleet, Event.ESTOP, params)
+    _cancel_homing(fleet, params)
     if "robot" not in params:
         fleet.cancel_mission()
     return out
