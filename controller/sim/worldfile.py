@@ -18,14 +18,18 @@ The JSON says what a map cannot::
     }
 
 Dirt figures are dirt units per 0.4 m cell per cycle (see :mod:`controller.sim.dirt`).
-Relative paths resolve against the JSON file's directory.
+Relative paths resolve against the JSON file's directory.  The factory floor ships as package
+data (``controller/sim/worlds/``), so a regular ``pip install .`` runs ``cleanfleet sim`` too.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import json
 import math
 from dataclasses import dataclass
+from importlib.resources import as_file, files
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +42,24 @@ from controller.sim.world import ROBOT_RADIUS_M, DockSpec, World
 
 BoolGrid = npt.NDArray[np.bool_]
 
-DEFAULT_WORLD = Path(__file__).resolve().parents[2] / "config" / "worlds" / "factory.json"
+# Copies of the worlds folder made for a zipped install, removed at exit.
+_EXTRACTED = contextlib.ExitStack()
+atexit.register(_EXTRACTED.close)
+
+
+def shipped_worlds() -> Path:
+    """The folder of the worlds shipped as package data, as a real directory.
+
+    A world file names its map relative to itself, so the whole folder must be on disk: in a
+    source tree or a wheel install it already is (``files()`` is a plain path); from a zip,
+    ``as_file`` copies the folder out (Python 3.12+) for the life of the process."""
+    res = files("controller.sim") / "worlds"
+    if isinstance(res, Path):
+        return res
+    return _EXTRACTED.enter_context(as_file(res))
+
+
+DEFAULT_WORLD = shipped_worlds() / "factory.json"
 
 
 @dataclass(frozen=True)

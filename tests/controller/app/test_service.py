@@ -27,9 +27,9 @@ import pytest
 
 from controller.app.control import ControlClient
 from controller.runtime.store import DB_NAME
+from controller.sim.worldfile import DEFAULT_WORLD
 
-REPO = Path(__file__).resolve().parents[3]
-MAP = REPO / "config" / "worlds" / "factory.yaml"
+MAP = DEFAULT_WORLD.parent / "factory.yaml"
 
 
 def _start_world(tmp: Path) -> tuple[subprocess.Popen[bytes], dict[str, Any]]:

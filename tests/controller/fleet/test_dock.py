@@ -20,11 +20,11 @@ from controller.mission.dock import dock_one
 from controller.mission.mission import Mission
 from controller.motion.cells import steps_from
 from controller.robot.state import Event, State
-from controller.sim.worldfile import keepout_of
+from controller.sim.worldfile import DEFAULT_WORLD, keepout_of
 from tests.support.harness import run_fleet, write_small_world
 
 _BOUND_S = 120.0  # per robot, from the dock command to the contacts
-_FACTORY = Path(__file__).resolve().parents[3] / "config" / "worlds" / "factory.json"
+_FACTORY = DEFAULT_WORLD
 
 
 def _dock_from(world_json: Path, state_dir: Path, out: dict[str, tuple[float, float]]) -> Any:

@@ -25,11 +25,11 @@ from controller.motion.cells import CellCenters, PathStep, steps_from
 from controller.motion.follower import CellPathFollower, Phase
 from controller.motion.pursuit import MotionLimits
 from controller.robot.state import Event
-from controller.sim.worldfile import keepout_of
+from controller.sim.worldfile import DEFAULT_WORLD, keepout_of
 from oi.odometry import Pose2D
 from tests.support.harness import run_fleet
 
-_FACTORY = Path(__file__).resolve().parents[3] / "config" / "worlds" / "factory.json"
+_FACTORY = DEFAULT_WORLD
 
 
 def _centre(r: int, c: int) -> tuple[float, float]:
