@@ -15,7 +15,7 @@ from controller.mission.context import DriveOutcome, MissionContext, Phase, cell
 from controller.mission.dock import home_early
 from controller.mission.plan import expected_dirt, make_plan, plan_cells
 from controller.motion.cells import steps_from
-from controller.robot.state import Event, State
+from controller.robot.state import Event
 from planner.grid import Grid
 from planner.plan import Plan, RobotPlan
 
@@ -94,7 +94,8 @@ async def clean(m: MissionContext) -> None:
         )
         if not left or rounds >= max_rounds:
             break
-        survivors = [u for u in f.active_units() if u.state in (State.IDLE, State.CHARGING)]
+        # Not a robot recharging after a low battery (it sits the round out on its dock).
+        survivors = await m.available_units()
         if not survivors:
             break
         if any(

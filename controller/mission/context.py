@@ -23,10 +23,12 @@ from controller.fleet.events import FleetEvent
 from controller.fleet.fleet import Fleet
 from controller.fleet.unit import RobotUnit
 from controller.mapping.explore import SurveyMapper
+from controller.mission.resume import Resume
 from controller.motion.cells import Cell, PathStep
 from controller.robot.agent import RobotAgent
 from controller.robot.state import Event, State
 from controller.robot.turncost import TurnCost, store_key
+from controller.runtime.store import INTERRUPTED, StoreHealth
 from planner.dirt import DirtModel
 from planner.grid import Grid
 from planner.plan import Plan
@@ -37,6 +39,9 @@ log = structlog.get_logger("cleanfleet.mission")
 F64 = npt.NDArray[np.float64]
 
 POLL_S = 0.2
+# The longest a mission waits for a recharging robot when no other can take a task: a
+# Create 2 charges from low in about three hours.
+RECHARGE_WAIT_S = 4 * 3600.0
 
 
 class Phase(StrEnum):
@@ -62,6 +67,8 @@ class MissionStatus(StrEnum):
     DONE = "done"
     CANCELLED = "cancelled"
     FAILED = "failed"
+    # Never a live mission's: the store gives this to a row its dead process left running.
+    INTERRUPTED = INTERRUPTED
 
 
 class DriveOutcome(StrEnum):
@@ -75,6 +82,23 @@ class DriveOutcome(StrEnum):
     DOCKED = "docked"  # a low battery sent it home
     REPLAN = "replan"  # another robot failed: the clean round is re-planned
     TIMEOUT = "timeout"
+
+
+@dataclass(frozen=True)
+class StoreLimits:
+    """When the store counts as failed for a mission: this many write batches in a row lost
+    rows, or this many rows lost since the mission began.  Past either, the mission stops its
+    robots and ends FAILED, saying why: cleaning on records nothing (no dirt history, no
+    cleaned cells to resume from after a crash)."""
+
+    failed_batches: int = 3
+    rows_dropped: int = 1000
+
+    def exceeded(self, now: StoreHealth, at_start: StoreHealth) -> bool:
+        return (
+            now.consecutive_failed_batches >= self.failed_batches
+            or now.rows_dropped - at_start.rows_dropped >= self.rows_dropped
+        )
 
 
 @dataclass
@@ -118,6 +142,8 @@ class MissionContext:
     ``dock``) are functions of it; :class:`~controller.mission.mission.Mission` runs them."""
 
     _count = 0
+    #: The store failure threshold (an instance may set its own).
+    store_limits = StoreLimits()
 
     def __init__(self, fleet: Fleet, phases: Sequence[str]) -> None:
         bad = [p for p in phases if p not in ("survey", "plan", "clean", "dock")]
@@ -156,6 +182,11 @@ class MissionContext:
         self.turn_cost = TurnCost(prior_s=fleet.options.plan_turn_s)
         self._turn_key: str | None = None  # the store's key, once read
         self.round_end: float | None = None  # when the clean round's plan says it ends
+        # A crash's mission this one resumes (controller.mission.resume), and the cells the
+        # store recorded cleaned since it began, left out of this mission's plan.
+        self.resume: Resume | None = None
+        self.already_done: set[Cell] = set()
+        self.reason: str | None = None  # why the mission ended as it did, where not plain
 
     # -- the live view ------------------------------------------------------------------------
     def _live_done(self) -> set[Cell]:
@@ -183,6 +214,10 @@ class MissionContext:
             ),
             "failures": dict(self.stats.failures),
             "replans": self.stats.replans,
+            "resumes": None if self.resume is None else self.resume.mission_id,
+            "cells_already_done": len(self.already_done),
+            "reason": self.reason,
+            "store": self.fleet.store.health().as_dict(),
         }
 
     def enter(self, phase: Phase) -> None:
@@ -217,7 +252,32 @@ class MissionContext:
             "blocked_cells": sorted(self.blocked),
             "unreachable_cells": sorted(self.unreachable),
             "obstructed_cells": sorted(self.obstructed),
+            "resumes": None if self.resume is None else self.resume.mission_id,
+            "cells_already_done": len(self.already_done),
+            "reason": self.reason,
+            "store": self.fleet.store.health().as_dict(),
         }
+
+    async def available_units(self) -> list[RobotUnit]:
+        """The robots that can take a task now (:attr:`RobotUnit.available`: not failed, idle
+        or on the dock, and not recharging after a low battery).  When none can but some are
+        recharging (or on their way home to), wait for the first to charge past
+        ``resume_above_pct``: a recharging robot is never re-tasked, and its cells are not
+        given up for want of a robot."""
+        f = self.fleet
+        give_up = f.clock.now() + RECHARGE_WAIT_S
+        logged = False
+        while True:
+            ready = [u for u in f.active_units() if u.available]
+            charging = [
+                u.name for u in f.active_units() if u.agent.recharging and u.agent.crashed is None
+            ]
+            if ready or not charging or f.clock.now() >= give_up:
+                return ready
+            if not logged:
+                log.info("waiting_for_recharge", mission=self.name, robots=charging)
+                logged = True
+            await f.clock.sleep(POLL_S)
 
     def fail(self, unit: RobotUnit, why: str) -> None:
         if unit.failed is None:

@@ -28,9 +28,12 @@ from controller.mission.clean import clean
 from controller.mission.context import MissionContext, MissionStatus, Phase, log
 from controller.mission.dock import dock
 from controller.mission.plan import make_plan
+from controller.mission.resume import find_resume
 from controller.mission.survey import survey
+from controller.robot.state import Event, State
 from controller.runtime.clock import on_virtual_time
 from controller.runtime.planwork import warm_up
+from controller.runtime.store import StoreHealth
 
 
 class Mission(MissionContext):
@@ -42,11 +45,17 @@ class Mission(MissionContext):
     async def run(self) -> dict[str, Any]:
         f = self.fleet
         self.started_t = f.clock.now()
-        self.mission_id = await f.store.start_mission(
-            f.clock.wall(), {"phases": list(self.phases), "robots": sorted(f.units)}
-        )
+        # A clean a crash interrupted is resumed: only the cells not recorded cleaned since.
+        self.resume = await find_resume(f.store, self.phases, f.clock.wall())
+        config: dict[str, Any] = {"phases": list(self.phases), "robots": sorted(f.units)}
+        if self.resume is not None:
+            config.update(self.resume.to_json())
+        self.mission_id = await f.store.start_mission(f.clock.wall(), config)
         for u in f.units.values():
             u.agent.mission_id = self.mission_id
+        me = asyncio.current_task()
+        watch = _StoreWatch(self, me)
+        f.store.add_error_listener(watch.on_error)
         # The planner's worker process starts now, on a thread, not inside the first plan
         # (on virtual time plans run on a thread: no worker to start).
         warming = asyncio.create_task(
@@ -71,16 +80,27 @@ class Mission(MissionContext):
                 await dock(self)
             self.status = MissionStatus.DONE
         except asyncio.CancelledError:
-            self.status = MissionStatus.CANCELLED
-            raise
+            if watch.tripped is None or me is None or me.uncancel() > 0:
+                self.status = MissionStatus.CANCELLED
+                raise
+            # Our own cancel, because the store failed: stop the robots, end FAILED.
+            self.status = MissionStatus.FAILED
+            self.reason = watch.tripped
+            stop_moving_robots(self)
+            log.error("mission_store_failed", mission=self.name, reason=self.reason)
+            f.publish(
+                {"event": FleetEvent.MISSION_FAILED, "mission": self.name, "error": self.reason}
+            )
         except Exception as exc:
             self.status = MissionStatus.FAILED
+            self.reason = repr(exc)
             log.exception("mission_failed", mission=self.name)
             f.publish(
                 {"event": FleetEvent.MISSION_FAILED, "mission": self.name, "error": repr(exc)}
             )
             raise
         finally:
+            f.store.remove_error_listener(watch.on_error)
             self.ended_t = f.clock.now()
             self.enter(Phase.FINISHED)
             assert self.mission_id is not None
@@ -90,3 +110,40 @@ class Mission(MissionContext):
                 {"event": FleetEvent.MISSION_END, "mission": self.name, "status": self.status}
             )
         return self.summary()
+
+
+def stop_moving_robots(m: MissionContext) -> None:
+    """Stop every robot that drives a task (Drive 0, brushes off: the state table's STOP);
+    one already docking goes on home, one charging stays."""
+    for u in m.fleet.units.values():
+        if u.state in (State.SURVEY, State.CLEAN, State.PAUSED):
+            u.agent.command(Event.STOP)
+
+
+class _StoreWatch:
+    """Trips the mission when the store keeps failing (:class:`StoreLimits`): the store's
+    listener runs on its writer thread, the check and the cancel on the mission's loop."""
+
+    def __init__(self, m: MissionContext, task: asyncio.Task[Any] | None) -> None:
+        self.m = m
+        self.task = task
+        self.loop = asyncio.get_running_loop()
+        self.at_start: StoreHealth = m.fleet.store.health()
+        self.tripped: str | None = None
+
+    def on_error(self, health: StoreHealth) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop closed: nothing left to stop
+            self.loop.call_soon_threadsafe(self._check, health)
+
+    def _check(self, health: StoreHealth) -> None:
+        if self.tripped is not None or not self.m.store_limits.exceeded(health, self.at_start):
+            return
+        self.tripped = (
+            f"store failed: {health.consecutive_failed_batches} write batches in a row lost "
+            f"rows, {health.rows_dropped - self.at_start.rows_dropped} rows dropped "
+            f"(last error: {health.last_error})"
+        )
+        # Stop at once (the cancel lands at the mission's next await), then end the mission.
+        stop_moving_robots(self.m)
+        if self.task is not None and not self.task.done():
+            self.task.cancel()

@@ -15,7 +15,7 @@ from controller.fleet.unit import RobotUnit
 from controller.mission.context import F64, MissionContext, Phase, cell_mask, log
 from controller.mission.history import model_of_history
 from controller.mission.night import wait_for_dirt
-from controller.robot.state import State
+from controller.mission.resume import cleaned_since
 from controller.runtime.lagprobe import LagProbe
 from controller.runtime.planwork import off_loop
 from planner.dirt import DirtModel
@@ -109,15 +109,33 @@ async def make_plan(m: MissionContext) -> Plan:
     f = m.fleet
     m.enter(Phase.PLAN)
     grid = f.grid.require()
-    if f.options.wait_before_clean_s > 0:
+    if f.options.wait_before_clean_s > 0 and m.resume is None:
         # The fleet charges while dirt builds up; the plan is for the dirt at clean time.
+        # (A resumed clean was due when its process died: it does not wait again.)
         await wait_for_dirt(m, f.options.wait_before_clean_s)
     # The store keeps calendar time: the expectation is for the calendar time of the clean.
     m.expected = await expected_dirt(m, f.clock.wall())
-    units = [u for u in f.active_units() if u.state in (State.IDLE, State.CHARGING)]
+    units = await m.available_units()
     if not units:
         raise RuntimeError("no robot available to plan for")
     usable = grid.free & ~cell_mask(grid, f.grid.nogo)
+    if m.resume is not None:
+        m.already_done = await cleaned_since(f.store, grid, m.resume.since_t)
+        m.already_done &= {(int(r), int(c)) for r, c in np.argwhere(usable)}
+        usable &= ~cell_mask(grid, m.already_done)
+        log.info(
+            "mission_resumed",
+            mission=m.name,
+            resumes=m.resume.mission_id,
+            since_t=m.resume.since_t,
+            cells_already_done=len(m.already_done),
+            cells_to_plan=int(usable.sum()),
+        )
+        if not usable.any():
+            # Everything was cleaned before the crash: nothing to plan, nothing to drive.
+            m.plan = Plan(grid, f.options.clean_speed_m_s, (), 0.0)
+            m.target = set()
+            return m.plan
     m.plan = await plan_cells(m, grid, m.expected, usable, units, tag="clean")
     reach = np.zeros_like(usable)
     for r in m.plan.robots:

@@ -18,7 +18,7 @@ from controller.mission.explore import explore
 from controller.mission.night import wait_for_dirt
 from controller.mission.plan import plan_cells
 from controller.motion.cells import steps_from
-from controller.robot.state import Event, State
+from controller.robot.state import Event
 
 
 async def survey(m: MissionContext) -> None:
@@ -35,7 +35,7 @@ async def dirt_survey(m: MissionContext) -> None:
     f = m.fleet
     m.enter(Phase.SURVEY_DIRT)
     grid = f.grid.require()
-    units = [u for u in f.active_units() if u.state in (State.IDLE, State.CHARGING)]
+    units = await m.available_units()
     if not units:
         return
     flat = np.zeros((grid.rows, grid.cols))

@@ -11,16 +11,25 @@ checkpoint.
 
 Reads go through the same thread (one connection, one order of operations), awaited via the
 loop's executor so that a virtual-time loop knows work is in flight.
+
+A process that dies mid-mission (``SIGKILL``, a power cut) leaves its ``missions`` row
+``running``: opening the store closes every such row as ``interrupted`` (:attr:`Store.interrupted`),
+so the next mission can tell a crash from a mission still under way and resume it.  A write that
+fails (disk full, I/O error) is logged at error level with the rows it dropped, counted in
+:meth:`Store.health`, and reported to every :meth:`Store.add_error_listener` listener: the mission
+stops the robots once the store keeps failing, instead of cleaning on with nothing recorded.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import queue
 import sqlite3
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -29,8 +38,31 @@ from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
+import structlog
+
+from controller.runtime.storehealth import (
+    INTERRUPTED,
+    RUNNING,
+    InterruptedMission,
+    StoreHealth,
+    close_interrupted,
+)
 
 T = TypeVar("T")
+
+log = structlog.get_logger("cleanfleet.store")
+
+__all__ = [
+    "DB_NAME",
+    "INTERRUPTED",
+    "RUNNING",
+    "CellSeries",
+    "InterruptedMission",
+    "Store",
+    "StoreClosedError",
+    "StoreHealth",
+    "StoredMap",
+]
 
 DB_NAME = "cleanfleet.sqlite3"
 SCHEMA_VERSION = 3
@@ -126,7 +158,15 @@ _Op = tuple[str, Sequence[Any]]  # (sql, params) queued for the writer
 class Store:
     """The fleet's database.  Writes never block; reads are awaited off the loop."""
 
-    def __init__(self, state_dir: str | Path, *, max_batch: int = 5000) -> None:
+    def __init__(
+        self,
+        state_dir: str | Path,
+        *,
+        max_batch: int = 5000,
+        wrap_connection: Callable[[sqlite3.Connection], sqlite3.Connection] | None = None,
+    ) -> None:
+        """``wrap_connection`` wraps the writer's connection once it is set up: a test's
+        fault hook (a disk that fills up), never needed otherwise."""
         if not 1 <= max_batch <= 1_000_000:
             raise ValueError(f"max_batch must be in 1..1000000, got {max_batch!r}")
         self.state_dir = Path(state_dir)
@@ -140,6 +180,15 @@ class Store:
         self.committed_batches = 0
         self.committed_rows = 0
         self.errors = 0
+        self.failed_batches = 0
+        self.consecutive_failed_batches = 0
+        self.rows_dropped = 0
+        self.last_error: str | None = None
+        self.last_error_wall_t: float | None = None
+        self._wrap = wrap_connection
+        self._listeners: list[Callable[[StoreHealth], None]] = []
+        #: Missions found ``running`` at open (their process died) and closed as interrupted.
+        self.interrupted: tuple[InterruptedMission, ...] = ()
         ready: Future[None] = Future()
         self._thread = threading.Thread(
             target=self._run, args=(ready,), name=f"store:{self.path.name}", daemon=True
@@ -162,7 +211,12 @@ class Store:
             "WHERE CAST(value AS INTEGER) < CAST(excluded.value AS INTEGER)",
             (str(SCHEMA_VERSION),),
         )
-        return con
+        self.interrupted = close_interrupted(con)
+        for m in self.interrupted:
+            log.warning(
+                "mission_interrupted", mission_id=m.id, started_t=m.started_t, last_t=m.ended_t
+            )
+        return con if self._wrap is None else self._wrap(con)
 
     def _run(self, ready: Future[None]) -> None:
         try:
@@ -198,23 +252,80 @@ class Store:
                 con.execute("COMMIT")
                 self.committed_batches += 1
                 self.committed_rows += len(writes)
-            except sqlite3.Error:
+                self.consecutive_failed_batches = 0
+            except sqlite3.Error as exc:
                 self.errors += 1
                 if con.in_transaction:
-                    con.execute("ROLLBACK")
-                # One bad row must not lose the batch: retry row by row, dropping the bad.
-                for sql, params in writes:
-                    try:
-                        con.execute(sql, params)
-                        self.committed_rows += 1
-                    except sqlite3.Error:
-                        self.errors += 1
+                    with contextlib.suppress(sqlite3.Error):  # a full disk may refuse it too
+                        con.execute("ROLLBACK")
+                self._retry_rows(con, writes, exc)
         for op in batch:
             if op is None:
                 keep_going = False
             elif callable(op):
                 op(con)
         return keep_going
+
+    def _retry_rows(self, con: sqlite3.Connection, writes: list[_Op], first: sqlite3.Error) -> None:
+        """One bad row must not lose the batch: retry row by row, dropping the bad ones."""
+        dropped = 0
+        last: sqlite3.Error = first
+        for sql, params in writes:
+            try:
+                con.execute(sql, params)
+                self.committed_rows += 1
+            except sqlite3.Error as exc:
+                self.errors += 1
+                dropped += 1
+                last = exc
+        if not dropped:
+            self.consecutive_failed_batches = 0
+            return
+        self.failed_batches += 1
+        self.consecutive_failed_batches += 1
+        self.rows_dropped += dropped
+        self.last_error = f"{type(last).__name__}: {last}"
+        self.last_error_wall_t = time.time()
+        # Every failed batch, at error level: rows lost are the fleet's memory lost.
+        log.error(
+            "store_write_failed",
+            rows=len(writes),
+            dropped=dropped,
+            rows_dropped_total=self.rows_dropped,
+            consecutive=self.consecutive_failed_batches,
+            error=self.last_error,
+            path=str(self.path),
+        )
+        health = self.health()
+        for listener in list(self._listeners):
+            try:
+                listener(health)
+            except Exception:
+                log.exception("store_error_listener_failed")
+
+    # --- health -------------------------------------------------------------------------
+
+    def health(self) -> StoreHealth:
+        """The write counters now (read from any thread: each is one int or str)."""
+        return StoreHealth(
+            committed_batches=self.committed_batches,
+            committed_rows=self.committed_rows,
+            failed_batches=self.failed_batches,
+            consecutive_failed_batches=self.consecutive_failed_batches,
+            rows_dropped=self.rows_dropped,
+            errors=self.errors,
+            last_error=self.last_error,
+            last_error_wall_t=self.last_error_wall_t,
+        )
+
+    def add_error_listener(self, fn: Callable[[StoreHealth], None]) -> None:
+        """Call ``fn(health)`` after every failed batch -- on the writer thread: a listener on
+        an event loop must hop to it (``loop.call_soon_threadsafe``)."""
+        self._listeners.append(fn)
+
+    def remove_error_listener(self, fn: Callable[[StoreHealth], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(fn)
 
     # --- calling side -------------------------------------------------------------------
 
@@ -313,6 +424,20 @@ class Store:
             (str(key), json.dumps(value)),
         )
 
+    async def backup(self, path: str | Path) -> None:
+        """A consistent copy of the database at ``path``, as of everything queued before
+        (SQLite's online backup, on the writer thread: what a crash at this moment leaves)."""
+        dest = Path(path)
+
+        def copy(con: sqlite3.Connection) -> None:
+            out = sqlite3.connect(dest)
+            try:
+                con.backup(out)
+            finally:
+                out.close()
+
+        await self._call(copy)
+
     def end_mission(self, mission_id: int, t: float, status: str = "done") -> None:
         self._put(
             "UPDATE missions SET ended_t = ?, status = ? WHERE id = ?",
@@ -326,8 +451,8 @@ class Store:
 
         def insert(con: sqlite3.Connection) -> int:
             cur = con.execute(
-                "INSERT INTO missions (started_t, status, config) VALUES (?, 'running', ?)",
-                (float(t), text),
+                "INSERT INTO missions (started_t, status, config) VALUES (?, ?, ?)",
+                (float(t), RUNNING, text),
             )
             return int(cur.lastrowid or 0)
 

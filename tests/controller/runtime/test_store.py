@@ -10,12 +10,21 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pytest
+import structlog
+import structlog.testing
 
 from controller.runtime.clock import run_virtual
-from controller.runtime.store import DB_NAME, Store, StoreClosedError
+from controller.runtime.store import (
+    DB_NAME,
+    INTERRUPTED,
+    Store,
+    StoreClosedError,
+    StoreHealth,
+)
 
 
 def test_round_trip_in_virtual_time(tmp_path: Path) -> None:
@@ -246,3 +255,82 @@ def test_a_centre_must_be_finite(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="xy must be two finite metres"):
             s.add_cleaning("r1", (0, 0), 0.0, 1.0, xy=(0.0, float("inf")))
         assert len(s.dirt_history_blocking()) == 0
+
+
+# -- crash recovery: missions left running ---------------------------------------------------
+def test_a_mission_left_running_is_closed_as_interrupted_on_the_next_open(tmp_path: Path) -> None:
+    async def first() -> tuple[int, int]:
+        store = Store(tmp_path)
+        done = await store.start_mission(1.0, {"phases": ["clean"]})
+        store.end_mission(done, 5.0)
+        dead = await store.start_mission(10.0, {"phases": ["clean"]})
+        store.add_cleaning("r1", (1, 1), 12.0, 2.0, mission_id=dead)
+        store.add_dirt("r1", (1, 2), 14.5, 3.0, mission_id=dead)
+        # The process dies here: its mission never ends (closing the store does not end it).
+        await store.aclose()
+        return done, dead
+
+    done, dead = run_virtual(first)
+    with Store(tmp_path) as s:
+        (m,) = s.interrupted
+        assert (m.id, m.started_t, m.ended_t, m.config) == (dead, 10.0, 14.5, {"phases": ["clean"]})
+        rows = run_virtual(s.missions)
+    by_id = {r["id"]: r for r in rows}
+    assert by_id[done]["status"] == "done" and by_id[done]["ended_t"] == 5.0
+    assert by_id[dead]["status"] == INTERRUPTED and by_id[dead]["ended_t"] == 14.5
+    with Store(tmp_path) as s:
+        assert s.interrupted == ()  # closed once
+
+
+# -- store errors: a full disk ---------------------------------------------------------------
+class _FullDisk:
+    """The writer's connection with a disk that fills up: writes fail while ``full``."""
+
+    def __init__(self, con: sqlite3.Connection) -> None:
+        self.con = con
+        self.full = False
+
+    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
+        if self.full and sql.lstrip().upper().startswith(("INSERT", "UPDATE")):
+            raise sqlite3.OperationalError("database or disk is full")
+        return self.con.execute(sql, params)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.con, name)
+
+
+def test_failed_writes_are_logged_counted_and_reported(tmp_path: Path) -> None:
+    disks: list[_FullDisk] = []
+
+    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
+        disks.append(_FullDisk(con))
+        return cast(sqlite3.Connection, disks[-1])
+
+    heard: list[StoreHealth] = []
+    with structlog.testing.capture_logs() as logs, Store(tmp_path, wrap_connection=wrap) as s:
+        s.add_error_listener(heard.append)
+        s.add_dirt("r1", (0, 0), 0.0, 1.0)
+        s.flush_blocking()
+        assert s.health().ok and s.health().committed_rows == 1
+        disks[0].full = True
+        for i in range(200):
+            s.add_dirt("r1", (i % 7, 0), float(i), 1.0)
+        s.flush_blocking()
+        h = s.health()
+        assert h.rows_dropped == 200 and h.committed_rows == 1
+        assert h.failed_batches >= 1 and h.consecutive_failed_batches == h.failed_batches
+        assert not h.ok and h.last_error is not None and "disk is full" in h.last_error
+        assert heard and heard[-1] == h
+        failed = [e for e in logs if e["event"] == "store_write_failed"]
+        assert len(failed) == h.failed_batches
+        assert all(e["log_level"] == "error" for e in failed)
+        assert sum(e["dropped"] for e in failed) == 200
+        assert "disk is full" in failed[-1]["error"]
+        # Room again: the next batch commits and the run of failures is over.
+        disks[0].full = False
+        s.add_dirt("r1", (0, 0), 1.0, 1.0)
+        s.flush_blocking()
+        h = s.health()
+        assert h.ok and h.committed_rows == 2 and h.rows_dropped == 200
+        assert h.as_dict()["ok"] is True
+        assert len(s.dirt_history_blocking()) == 2

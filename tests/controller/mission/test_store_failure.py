@@ -1,0 +1,87 @@
+"""A store that keeps failing (a full disk) stops the mission: its robots stop where they are
+and the mission ends FAILED saying the store failed, instead of cleaning on recording nothing."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import Any, cast
+
+import pytest
+
+from controller.app.commands import start_mission
+from controller.eval.fleet_on_sim import Harness
+from controller.fleet.fleet_map import set_map
+from controller.fleet.options import FleetOptions
+from controller.robot.state import State
+from controller.runtime import store as store_module
+from tests.support.harness import map_from_world, run_fleet, write_small_world
+
+
+class _FullDisk:
+    """The store writer's connection on a disk that fills up: writes fail while ``full``."""
+
+    def __init__(self, con: sqlite3.Connection) -> None:
+        self.con = con
+        self.full = False
+
+    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
+        if self.full and sql.lstrip().upper().startswith(("INSERT", "UPDATE")):
+            raise sqlite3.OperationalError("database or disk is full")
+        return self.con.execute(sql, params)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.con, name)
+
+
+def test_a_full_disk_stops_the_robots_and_fails_the_mission_saying_why(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    world = write_small_world(tmp_path)
+    disks: list[_FullDisk] = []
+
+    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
+        disks.append(_FullDisk(con))
+        return cast(sqlite3.Connection, disks[-1])
+
+    real = store_module.Store
+
+    class FaultyStore(real):  # type: ignore[misc, valid-type]
+        def __init__(self, state_dir: Path) -> None:
+            super().__init__(state_dir, wrap_connection=wrap)
+
+    # The harness opens its store by this name.
+    monkeypatch.setattr(store_module, "Store", FaultyStore)
+
+    async def scenario(h: Harness) -> dict[str, Any]:
+        f, clock = h.fleet, h.clock
+        set_map(f, *map_from_world(world))
+        m = start_mission(f, ("plan", "clean", "dock"))
+        while m.phase != "clean" or sum(len(u.agent.cells_done) for u in f.units.values()) < 6:
+            await clock.sleep(0.1)
+        disks[0].full = True
+        full_at = clock.now()
+        summary = await f.wait_mission()
+        ended = clock.now()
+        states = {u.name: u.state for u in f.units.values()}
+        # Stopped, and staying stopped: nobody is sent back to work.
+        await clock.sleep(5.0)
+        return {
+            "summary": summary,
+            "after_s": ended - full_at,
+            "states": states,
+            "later": {u.name: u.state for u in f.units.values()},
+            "health": f.store.health(),
+        }
+
+    seen = run_fleet(world, tmp_path / "state", scenario, options=FleetOptions(seed=1))
+    summary = seen["summary"]
+    assert summary["status"] == "failed", summary
+    assert summary["reason"].startswith("store failed:"), summary
+    assert "disk is full" in summary["reason"]
+    assert summary["coverage"] < 1.0
+    assert summary["store"]["rows_dropped"] > 0 and summary["store"]["ok"] is False
+    # Three failed batches come within seconds of cleaning (a row per cell and per visit).
+    assert seen["after_s"] < 60.0, seen
+    for states in (seen["states"], seen["later"]):
+        assert not {State.CLEAN, State.SURVEY} & set(states.values()), states
