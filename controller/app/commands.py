@@ -71,7 +71,12 @@ async def dry_run_plan(fleet: Fleet) -> dict[str, Any]:
     m = Mission(fleet, ("plan",))
     grid = fleet.grid.require()
     m.expected = await expected_dirt(m, fleet.clock.wall())
-    units = [u for u in fleet.active_units() if u.state in (State.IDLE, State.CHARGING)]
+    # A robot recharging after a low battery takes no task until resume_above_pct.
+    units = [
+        u
+        for u in fleet.active_units()
+        if u.state in (State.IDLE, State.CHARGING) and u.available
+    ]
     if not units:
         raise ValueError("no robot available to plan for")
     p = await plan_cells(
