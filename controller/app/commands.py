@@ -73,9 +73,7 @@ async def dry_run_plan(fleet: Fleet) -> dict[str, Any]:
     m.expected = await expected_dirt(m, fleet.clock.wall())
     # A robot recharging after a low battery takes no task until resume_above_pct.
     units = [
-        u
-        for u in fleet.active_units()
-        if u.state in (State.IDLE, State.CHARGING) and u.available
+        u for u in fleet.active_units() if u.state in (State.IDLE, State.CHARGING) and u.available
     ]
     if not units:
         raise ValueError("no robot available to plan for")

@@ -38,7 +38,11 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("stop", "oneshot", "stop every robot"),
     ("estop", "oneshot", "emergency stop: Drive 0 and stay"),
     ("reset", "oneshot", "clear a FAULT or ESTOP: the robot goes back to IDLE"),
-    ("halt", "halt", "stop every configured robot: Drive 0, then Start (Passive); for ExecStopPost="),
+    (
+        "halt",
+        "halt",
+        "stop every configured robot: Drive 0, then Start (Passive); for ExecStopPost=",
+    ),
     ("robot-enable", "oneshot", "take robots back into the fleet's work"),
     ("robot-disable", "oneshot", "stop robots and leave them out of the fleet's work"),
     ("log-level", "oneshot", "set the service's log level (debug, info, warning, error)"),
