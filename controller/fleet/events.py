@@ -30,6 +30,9 @@ class FleetEvent(StrEnum):
     PHASE = "phase"
     #: A plan was made (its tag, times, loop stall and balance).
     PLAN = "plan"
+    #: A robot was found on the map by a global search (``pose``, ``confidence``, ``found``:
+    #: around its seed or elsewhere, ``seed``, ``tries``).
+    RELOCALIZED = "relocalized"
     #: The mapping survey built the map (``rows``, ``cols``).
     MAP = "map"
     #: The clean phase ended (``coverage``).

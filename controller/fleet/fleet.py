@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 from collections.abc import Awaitable, Callable, Coroutine, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
@@ -31,9 +30,9 @@ from controller.fleet.events import FleetEvent, jsonable
 from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener, default_laser_opener
 from controller.fleet.options import BODY_GAP_M, FleetOptions, RobotSpec
-from controller.fleet.pose import PoseTracker, pose_array
-from controller.fleet.unit import RobotUnit
-from controller.lidar.scan import Scan
+from controller.fleet.pose import pose_array
+from controller.fleet.relocalize import LocalizerAdapter as _LocalizerAdapter
+from controller.fleet.unit import POSE_KEY, RobotUnit
 from controller.localization.localizer import Localizer
 from controller.motion.reservations import CellReservations, clearance_offsets
 from controller.robot.agent import RobotAgent
@@ -48,6 +47,10 @@ log = structlog.get_logger("cleanfleet.fleet")
 
 F64 = npt.NDArray[np.float64]
 Publish = Callable[[dict[str, Any]], None]
+
+#: Clock seconds between two saves of the robots' poses in the store: a crash loses at most
+#: this much of where they were (their relocalization on restart searches from there).
+POSE_PERSIST_EVERY_S = 5.0
 
 
 class MissionRun(Protocol):
@@ -166,8 +169,12 @@ class Fleet:
     async def _watch_states(self) -> None:
         """One event per robot state change (the timelines and the console feed on it)."""
         last: dict[str, str] = {}
+        persisted = self.clock.now()
         while True:
             now = self.clock.now()
+            if now - persisted >= POSE_PERSIST_EVERY_S:
+                persisted = now
+                self.persist_poses()
             for unit in self.units.values():
                 unit.sample_battery(now)
                 s = unit.state.value
@@ -204,6 +211,7 @@ class Fleet:
         for task in list(self._tasks):
             task.cancel()
         with contextlib.suppress(Exception):
+            self.persist_poses()  # where each robot stopped: the next start's seed
             await self.store.flush()
         self.executor.shutdown(wait=False, cancel_futures=True)
 
@@ -257,46 +265,63 @@ class Fleet:
         }
 
     def set_localizers(self, units: Iterable[RobotUnit]) -> None:
-        """Track ``units`` against the current map, each from its present pose."""
+        """Track ``units`` against the current map, each from its present pose: the caller
+        vouches for it (the survey's robots on their docks), so no relocalization is run."""
         if self.occupancy is None:
             raise ValueError("no map yet: survey first")
         occ, res, origin = self.occupancy
         for u in units:
+            u.cancel_relocalization()
             od = u.odom() or Pose2D()
             p = u.pose() or Pose2D(*u.spec.dock)
             u.tracker.reset(p, od)
             loc = Localizer(occ, pose_array(p), resolution=res, origin=origin)
             u.tracker.matcher = _LocalizerAdapter(loc, u.tracker)
 
+    def map_adopted(self) -> None:
+        """A map was just set (a config, the store, a survey): every robot gets a localizer
+        on it.  A robot the old matcher vouches for (the mapping robot's SLAM) keeps its
+        pose; every other one is relocalized on its next scan, seeded by its stored pose or
+        its present one, before any tracking match -- the pose is only assumed till then."""
+        vouched = [u for u in self.units.values() if u.tracker.vouched]
+        if vouched:
+            self.set_localizers(vouched)
+        for u in self.units.values():
+            if not u.tracker.vouched:
+                u.request_relocalization()
 
-class _LocalizerAdapter:
-    """A Localizer that relocalizes globally when it reports itself lost — at most once
-    per ``relocalize_every_s`` of scan time.
+    def request_relocalization(self, name: str, seed: Pose2D | None = None) -> None:
+        """Search the map for robot ``name`` on its next scan (after a reboot reset its
+        encoders, say); ``seed`` defaults to its present pose."""
+        unit = self.units.get(name)
+        if unit is None:
+            raise ValueError(f"robot must be one of {sorted(self.units)}, got {name!r}")
+        unit.request_relocalization(seed)
 
-    A global search costs 100-200 ms against ~5 ms for a tracking match.  Run on every scan
-    of a lost robot it starved the loop (measured: a 2-core laptop at --speed 10 spent a third
-    of the controller's CPU in it, links went stale, the other robots lost track too and the
-    mission ended with metres of error).  Between two searches the robot rides on odometry,
-    which drifts centimetres in a few seconds.
-    """
+    async def wait_localized(self, timeout_s: float = 30.0) -> list[str]:
+        """Wait until no active robot with a laser has a relocalization pending (a robot is
+        tasked from a pose the localizer found, not from one assumed); returns the names
+        still pending at the timeout."""
 
-    def __init__(
-        self, loc: Localizer, tracker: PoseTracker, relocalize_every_s: float = 3.0
-    ) -> None:
-        self.loc = loc
-        self.tracker = tracker
-        self.relocalize_every_s = relocalize_every_s
-        self._last_global = -math.inf
+        def pending() -> list[str]:
+            return [
+                u.name
+                for u in self.active_units()
+                if u.relocalize_pending and u.spec.laser is not None and self.occupancy is not None
+            ]
 
-    def update(self, scan: Scan, odom: F64) -> tuple[F64, float]:
-        pose, conf = self.loc.update(scan, odom)
-        if self.loc.lost and scan.t - self._last_global >= self.relocalize_every_s:
-            self._last_global = scan.t
-            self.tracker.stats.relocalized += 1
-            pose, conf = self.loc.relocalize(scan)
-        if conf < self.loc.config.lost_threshold:
-            self.tracker.stats.low_confidence += 1
-        return pose, conf
+        end = self.clock.now() + timeout_s
+        while (waiting := pending()) and self.clock.now() < end:
+            await self.clock.sleep(0.1)
+        return waiting
+
+    def persist_poses(self) -> None:
+        """Keep each robot's last matched pose and confidence in the store (the seed of its
+        relocalization when the controller starts again)."""
+        for u in self.units.values():
+            rec = u.stored_pose_record()
+            if rec is not None:
+                self.store.set_meta(POSE_KEY.format(name=u.name), rec)
 
 
 class _Stopped(Exception):

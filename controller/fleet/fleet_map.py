@@ -69,11 +69,14 @@ def adopt_map(
     grid: Grid,
     points: F64 | None,
 ) -> None:
-    """Make ``map_cells``' result the fleet's map and cleaning grid (on the event loop)."""
+    """Make ``map_cells``' result the fleet's map and cleaning grid (on the event loop), and
+    give every robot a localizer on it (:meth:`Fleet.map_adopted`): whatever set the map,
+    every task that moves a robot on it runs localized."""
     fleet.occupancy = (np.asarray(occupancy, dtype=np.int8), float(resolution), origin)
     fleet.grid.grid = grid
     if points is not None:
         fleet.grid.set_points(points)
+    fleet.map_adopted()
 
 
 async def save_map(fleet: Fleet, path: str | None) -> dict[str, Any]:

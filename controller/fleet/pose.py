@@ -7,6 +7,7 @@ import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -17,6 +18,22 @@ from controller.localization.se2 import between
 from oi.odometry import Pose2D
 
 F64 = npt.NDArray[np.float64]
+
+#: A match at least this good vouches for the pose (the localizer's confidence is the mean
+#: likelihood-field value of the returns: above ~0.5 about half of them sit on a mapped wall).
+VOUCH_CONFIDENCE = 0.5
+
+
+class PoseQuality(StrEnum):
+    """How far the tracker's map pose can be trusted (``status`` shows it per robot)."""
+
+    #: No scan has been matched since the pose was set: it is the dock, a stored pose or the
+    #: caller's word, carried forward by odometry.
+    ASSUMED = "assumed"
+    #: The last match scored at least :data:`VOUCH_CONFIDENCE`: the localizer vouches for it.
+    TRACKING = "tracking"
+    #: Matches are being made but the last one scored below :data:`VOUCH_CONFIDENCE`.
+    LOW = "low"
 
 
 def pose_array(p: Pose2D) -> F64:
@@ -36,7 +53,8 @@ class TrackerStats:
     skipped_still: int = 0  # the robot had not moved enough since the last match
     match_seconds: float = 0.0  # wall time spent matching (thread time)
     low_confidence: int = 0
-    relocalized: int = 0
+    relocalized: int = 0  # global searches of a localizer that reported itself lost
+    start_relocalized: int = 0  # global searches on start (a map set, or one requested)
 
     def as_dict(self) -> dict[str, float]:
         return dict(self.__dict__)
@@ -64,6 +82,19 @@ class PoseTracker:
         self.trace: list[tuple[float, float, float, float, float]] = []
         self._busy = False
         self._last_odom: F64 | None = None
+        self._matched = False  # a match was adopted since the last reset
+
+    @property
+    def quality(self) -> PoseQuality:
+        """Whether the localizer vouches for the pose now (see :class:`PoseQuality`)."""
+        if self.matcher is None or not self._matched:
+            return PoseQuality.ASSUMED
+        return PoseQuality.TRACKING if self.confidence >= VOUCH_CONFIDENCE else PoseQuality.LOW
+
+    @property
+    def vouched(self) -> bool:
+        """The pose comes from a match the localizer is confident in (a cell may count)."""
+        return self.quality is PoseQuality.TRACKING
 
     def pose(self, odom: Pose2D) -> Pose2D:
         # Scalar math: this runs on every frame and motion step, numpy would cost 10x.
@@ -80,6 +111,14 @@ class PoseTracker:
         self.anchor_map = pose_array(map_pose)
         self.anchor_odom = pose_array(odom)
         self._last_odom = None
+        self._matched = False
+
+    def adopt(self, map_pose: Pose2D, odom: Pose2D, confidence: float) -> None:
+        """Take a pose found by a search at ``odom`` (a relocalization) as a match."""
+        self.reset(map_pose, odom)
+        self._last_odom = pose_array(odom)
+        self.confidence = float(confidence)
+        self._matched = True
 
     def wants(self, odom: Pose2D) -> bool:
         if self.matcher is None:
@@ -120,6 +159,7 @@ class PoseTracker:
         self.anchor_odom = od
         self._last_odom = od
         self.confidence = conf
+        self._matched = True
         dev = math.nan if scan.device_t is None else float(scan.device_t)
         self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
         if len(self.trace) > 200_000:

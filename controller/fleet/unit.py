@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
+import numpy as np
+import numpy.typing as npt
 import structlog
 
 from controller.fleet.events import FleetEvent
 from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener
 from controller.fleet.options import FleetOptions, RobotSpec
-from controller.fleet.pose import PoseTracker
+from controller.fleet.pose import VOUCH_CONFIDENCE, PoseQuality, PoseTracker, pose_array
+from controller.fleet.relocalize import LocalizerAdapter, Relocalized, relocalize_near
 from controller.lidar.link import LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.motion.cells import CellCenters
@@ -31,6 +35,17 @@ from oi.odometry import Pose2D
 from oi.packets import PacketId
 
 log = structlog.get_logger("cleanfleet.fleet")
+
+#: The store's key/value key of a robot's last pose (``{"x", "y", "theta", "confidence",
+#: "quality", "t"}``): the seed of its relocalization when the controller starts again.
+POSE_KEY = "pose:{name}"
+#: Scan seconds between two tries of a relocalization that found nothing good enough.
+RELOCALIZE_RETRY_S = 3.0
+#: Tries before a robot's best answer is taken anyway (quality LOW, tracked from there; a
+#: lost localizer searches again by itself): a cluttered floor must not leave it unlocalized.
+RELOCALIZE_TRIES = 3
+
+Occupancy = tuple[npt.NDArray[np.int8], float, tuple[float, float, float]]
 
 
 class UnitHost(Protocol):
@@ -52,6 +67,8 @@ class UnitHost(Protocol):
     def oi_opener(self) -> Opener: ...
     @property
     def laser_opener(self) -> LaserOpener: ...
+    @property
+    def occupancy(self) -> Occupancy | None: ...
 
     def publish(self, event: dict[str, Any]) -> None: ...
 
@@ -103,6 +120,16 @@ class RobotUnit:
         self.battery_capacity_mah = 0
         self._last_charge: int | None = None
         self.log = log.bind(robot=spec.name)
+        #: A global relocalization is due on the next scan (a map was set, or one was
+        #: requested): until it is done no tracking match runs, the pose is only assumed.
+        self.relocalize_pending = False
+        self.relocalization: dict[str, Any] | None = None  # the last one's result, for status
+        self._reloc_seed: Pose2D | None = None  # a requested seed (else stored, else present)
+        self._reloc_gen = 0  # bumped whenever the tracker is re-set: a stale result is dropped
+        self._reloc_busy = False
+        self._reloc_tries = 0
+        self._reloc_last_t = -math.inf
+        self._stored_pose_read = False  # the store's pose seeds the first relocalization only
 
     # -- pose -----------------------------------------------------------------------------
     def odom(self) -> Pose2D | None:
@@ -155,9 +182,100 @@ class RobotUnit:
             pose=None if p is None else [round(p.x, 3), round(p.y, 3), round(p.theta, 4)],
             localization=self.tracker.stats.as_dict(),
             confidence=round(self.tracker.confidence, 3),
+            pose_quality=self.tracker.quality.value,
+            relocalize_pending=self.relocalize_pending,
+            relocalization=self.relocalization,
             laser_restarts=self.laser_restarts,
         )
         return snap
+
+    # -- relocalization -------------------------------------------------------------------
+    def request_relocalization(self, seed: Pose2D | None = None) -> None:
+        """Search the map for this robot on its next scan (seeded by ``seed``, else its
+        present pose): after a reboot reset its encoders, or whenever its pose is in doubt.
+        Tracking matches wait until the search is done."""
+        self._reloc_seed = seed
+        self._reloc_gen += 1
+        self._reloc_tries = 0
+        self._reloc_last_t = -math.inf
+        self.relocalize_pending = True
+
+    def cancel_relocalization(self) -> None:
+        """The caller vouches for the present pose (``Fleet.set_localizers``)."""
+        self._reloc_gen += 1
+        self._reloc_seed = None
+        self.relocalize_pending = False
+
+    def stored_pose_record(self) -> dict[str, Any] | None:
+        """What to keep in the store for this robot: only a pose a match has set (an assumed
+        one would overwrite the pose a crashed run left behind before it is read)."""
+        q = self.tracker.quality
+        p = self.pose()
+        if p is None or q is PoseQuality.ASSUMED:
+            return None
+        return {
+            "x": round(p.x, 4),
+            "y": round(p.y, 4),
+            "theta": round(p.theta, 5),
+            "confidence": round(self.tracker.confidence, 4),
+            "quality": q.value,
+            "t": round(self.fleet.clock.wall(), 3),
+        }
+
+    async def _seed(self) -> Pose2D:
+        if self._reloc_seed is not None:
+            return self._reloc_seed
+        if not self._stored_pose_read:
+            self._stored_pose_read = True
+            try:
+                rec = await self.fleet.store.meta(POSE_KEY.format(name=self.name))
+                if isinstance(rec, dict):
+                    return Pose2D(float(rec["x"]), float(rec["y"]), float(rec["theta"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                self.log.warning("stored_pose_unreadable", error=str(exc))
+        return self.pose() or Pose2D(*self.spec.dock)
+
+    async def _relocalize(self, scan: Scan, od: Pose2D) -> None:
+        gen = self._reloc_gen
+        self._reloc_busy = True
+        try:
+            seed = await self._seed()
+            occ = self.fleet.occupancy
+            if occ is None or gen != self._reloc_gen:
+                return
+            grid, res, origin = occ
+            odom = pose_array(od)
+
+            def work() -> Relocalized:
+                return relocalize_near(grid, res, origin, seed, scan, odom)
+
+            loop = asyncio.get_running_loop()
+            found = await loop.run_in_executor(self.fleet.executor, work)
+        finally:
+            self._reloc_busy = False
+        if gen != self._reloc_gen or not self.relocalize_pending:
+            return  # the tracker was re-set while this ran: its answer is for another pose
+        self._reloc_tries += 1
+        good = found.confidence >= found.localizer.config.lost_threshold
+        vouched = found.confidence >= VOUCH_CONFIDENCE
+        record = {
+            "pose": [round(found.pose.x, 3), round(found.pose.y, 3), round(found.pose.theta, 4)],
+            "confidence": round(found.confidence, 3),
+            "found": found.found.value,
+            "seed": [round(found.seed.x, 3), round(found.seed.y, 3), round(found.seed.theta, 4)],
+            "tries": self._reloc_tries,
+        }
+        if not vouched and self._reloc_tries < RELOCALIZE_TRIES:
+            self.log.warning("relocalize_weak", **record)
+            return  # the next scan RELOCALIZE_RETRY_S on tries again
+        self.tracker.adopt(found.pose, od, found.confidence if good else 0.0)
+        self.tracker.matcher = LocalizerAdapter(found.localizer, self.tracker)
+        self.tracker.stats.start_relocalized += 1
+        self.relocalize_pending = False
+        self._reloc_seed = None
+        self.relocalization = record
+        self.log.info("relocalized", **record)
+        self.fleet.publish({"event": FleetEvent.RELOCALIZED, "robot": self.name, **record})
 
     # -- tasks ----------------------------------------------------------------------------
     async def run(self) -> None:
@@ -222,6 +340,17 @@ class RobotUnit:
                 listener(self, scan, od)
             except Exception:
                 self.log.exception("scan_listener_failed")
+        if self.relocalize_pending:
+            # The link and the laser are up (a scan with its odometry): search for the robot
+            # before anything is matched against a pose that may be metres off.
+            if (
+                not self._reloc_busy
+                and self.fleet.occupancy is not None
+                and scan.t - self._reloc_last_t >= RELOCALIZE_RETRY_S
+            ):
+                self._reloc_last_t = scan.t
+                self.fleet.spawn(self._relocalize(scan, od), f"{self.name}:relocalize")
+            return
         if self.tracker.wants(od):
             self.fleet.spawn(
                 self.tracker.match(scan, od, scan.t, self.fleet.executor),

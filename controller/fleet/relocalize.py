@@ -1,0 +1,130 @@
+"""A robot's start-up relocalization: a global search on the map, seeded by where it should be.
+
+A robot the fleet has just met is where its last stored pose says, or on its dock -- or
+anywhere else: carried while the controller was down, pushed off its dock, or rebooted
+mid-floor.  :func:`relocalize_near` matches the first scan both around that seed (the
+localizer's tracking window) and over the whole map (its global search), and keeps the seed's
+answer unless the whole map explains the scan clearly better: a hall is often alike in two
+places, and the seed is the best tie-breaker there is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.fleet.pose import PoseTracker
+from controller.lidar.scan import Scan
+from controller.localization.localizer import Localizer
+from oi.odometry import Pose2D
+
+F64 = npt.NDArray[np.float64]
+I8 = npt.NDArray[np.int8]
+
+#: A global answer must beat the seed's by this much confidence to be taken instead of it.
+SEED_SLACK = 0.05
+#: A robot's centre is at least this far from anything the map calls occupied (its body is
+#: 0.17 m round; the margin allows for a map a few centimetres off).  The global search only
+#: knows coarse free cells, and a pose half inside a wall can explain a scan of a dock's
+#: tower better than the truth does (measured: 0.96 against 0.76, 30 cm into the wall).
+CLEARANCE_M = 0.10
+
+
+class Found(StrEnum):
+    """Which search gave the pose a relocalization adopted."""
+
+    SEED = "seed"  # the match around the seed was as good as any on the map
+    GLOBAL = "global"  # the whole map's search found a clearly better place
+
+
+@dataclass(frozen=True)
+class Relocalized:
+    """A relocalization's result: the localizer, left at ``pose``, ready to track from it."""
+
+    localizer: Localizer
+    pose: Pose2D
+    confidence: float
+    found: Found
+    seed: Pose2D
+
+
+def relocalize_near(
+    occupancy: I8,
+    resolution: float,
+    origin: tuple[float, float, float],
+    seed: Pose2D,
+    scan: Scan,
+    odom: F64,
+) -> Relocalized:
+    """Where ``scan`` (taken at odometry ``odom``) puts the robot on the map.  Synchronous and
+    ~100-200 ms on a factory map: run it on a worker thread."""
+    loc = Localizer(occupancy, np.array([seed.x, seed.y, seed.theta]), resolution=resolution,
+                    origin=origin)  # fmt: skip
+    near, c_near = loc.update(scan, odom)  # the first update: the seed, matched in its window
+    far, c_far = loc.relocalize(scan)  # adopts ``far``; undone below if the seed wins
+    clear = has_clearance(occupancy, resolution, origin, float(far[0]), float(far[1]))
+    if not clear or c_near >= c_far - SEED_SLACK:
+        loc.pose = near.copy()
+        loc.confidence = c_near
+        pose, conf, found = near, c_near, Found.SEED
+    else:
+        pose, conf, found = far, c_far, Found.GLOBAL
+    return Relocalized(
+        loc, Pose2D(float(pose[0]), float(pose[1]), float(pose[2])), float(conf), found, seed
+    )
+
+
+def has_clearance(
+    occupancy: I8,
+    resolution: float,
+    origin: tuple[float, float, float],
+    x: float,
+    y: float,
+    clearance: float = CLEARANCE_M,
+) -> bool:
+    """A robot centred at (x, y) is on the map, on known free floor, ``clearance`` from
+    anything occupied (ROS grid: row 0 at the bottom)."""
+    rows, cols = occupancy.shape
+    c, r = int((x - origin[0]) // resolution), int((y - origin[1]) // resolution)
+    if not (0 <= r < rows and 0 <= c < cols) or not 0 <= int(occupancy[r, c]) <= 25:
+        return False
+    k = math.ceil(clearance / resolution)
+    r0, r1, c0, c1 = max(r - k, 0), min(r + k + 1, rows), max(c - k, 0), min(c + k + 1, cols)
+    ys = origin[1] + (np.arange(r0, r1) + 0.5) * resolution
+    xs = origin[0] + (np.arange(c0, c1) + 0.5) * resolution
+    near = np.hypot(xs[None, :] - x, ys[:, None] - y) <= clearance
+    return not bool((occupancy[r0:r1, c0:c1][near] >= 65).any())
+
+
+class LocalizerAdapter:
+    """A Localizer that relocalizes globally when it reports itself lost — at most once
+    per ``relocalize_every_s`` of scan time.
+
+    A global search costs 100-200 ms against ~5 ms for a tracking match.  Run on every scan
+    of a lost robot it starved the loop (measured: a 2-core laptop at --speed 10 spent a third
+    of the controller's CPU in it, links went stale, the other robots lost track too and the
+    mission ended with metres of error).  Between two searches the robot rides on odometry,
+    which drifts centimetres in a few seconds.
+    """
+
+    def __init__(
+        self, loc: Localizer, tracker: PoseTracker, relocalize_every_s: float = 3.0
+    ) -> None:
+        self.loc = loc
+        self.tracker = tracker
+        self.relocalize_every_s = relocalize_every_s
+        self._last_global = -math.inf
+
+    def update(self, scan: Scan, odom: F64) -> tuple[F64, float]:
+        pose, conf = self.loc.update(scan, odom)
+        if self.loc.lost and scan.t - self._last_global >= self.relocalize_every_s:
+            self._last_global = scan.t
+            self.tracker.stats.relocalized += 1
+            pose, conf = self.loc.relocalize(scan)
+        if conf < self.loc.config.lost_threshold:
+            self.tracker.stats.low_confidence += 1
+        return pose, conf
