@@ -131,6 +131,10 @@ class Fleet:
         unit = self.units.get(agent.name)
         if unit is not None:
             unit.timeline.append((self.clock.now(), agent.state.value))
+            if what == "pose_lost" and self.occupancy is not None:
+                # The encoders could not bridge a link gap (a reboot): search the map, seeded
+                # by the last pose the fleet had, before the robot's cells count again.
+                unit.request_relocalization(seed=unit.pose())
         self.publish(
             {"event": FleetEvent.ROBOT, "robot": agent.name, "what": what, **jsonable(detail)}
         )
@@ -262,6 +266,9 @@ class Fleet:
                 "cell_size_m": self.grid.grid.cell_size,
             },
             "loop_lag": self.lag.stats(),
+            # Failed writes show here even between missions (the mission acts on them too).
+            "store": self.store.health().as_dict(),
+            "interrupted_missions": [m.id for m in self.store.interrupted],
         }
 
     def set_localizers(self, units: Iterable[RobotUnit]) -> None:

@@ -274,6 +274,8 @@ class RobotUnit:
         self.relocalize_pending = False
         self._reloc_seed = None
         self.relocalization = record
+        if self.agent.needs_relocalization is not None:
+            self.agent.relocalized()  # the pose lost at a reboot is found again
         self.log.info("relocalized", **record)
         self.fleet.publish({"event": FleetEvent.RELOCALIZED, "robot": self.name, **record})
 
