@@ -22,7 +22,7 @@ from controller.app.commands import command
 from controller.app.control import ControlServer
 from controller.fleet.fleet import Fleet
 from controller.fleet.options import FleetOptions
-from controller.robot.supervisor import STREAM_PERIOD_S
+from controller.robot.linkconfig import STREAM_PERIOD_S
 from controller.runtime.clock import Clock, LoopClock, ScaledClock
 from controller.runtime.config import ConfigError, FleetConfig
 from controller.runtime.sdnotify import Notifier

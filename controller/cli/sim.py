@@ -29,7 +29,7 @@ from typing import IO, Any
 from controller.app.commands import start_mission
 from controller.fleet.fleet import Fleet
 from controller.fleet.options import FleetOptions, RobotSpec
-from controller.robot.supervisor import STREAM_PERIOD_S
+from controller.robot.linkconfig import STREAM_PERIOD_S
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store
 from controller.sim.launch import start_world, stop_world

@@ -25,9 +25,11 @@ from controller.motion.cells import CellCenters
 from controller.motion.pursuit import MotionLimits
 from controller.motion.reservations import CellReservations
 from controller.robot.agent import AgentConfig, RobotAgent
+from controller.robot.linkconfig import SupervisorConfig
+from controller.robot.linkfaults import Backoff
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import State
-from controller.robot.supervisor import Backoff, Opener, SupervisorConfig
+from controller.robot.supervisor import Opener
 from controller.runtime.clock import Clock
 from controller.runtime.store import Store
 from oi.link import Link, LinkError

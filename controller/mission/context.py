@@ -28,7 +28,7 @@ from controller.motion.cells import Cell, PathStep
 from controller.robot.agent import RobotAgent
 from controller.robot.state import Event, State
 from controller.robot.turncost import TurnCost, store_key
-from controller.runtime.store import INTERRUPTED, StoreHealth
+from controller.runtime.storehealth import INTERRUPTED, StoreHealth
 from planner.dirt import DirtModel
 from planner.grid import Grid
 from planner.plan import Plan

@@ -33,7 +33,7 @@ from controller.mission.survey import survey
 from controller.robot.state import Event, State
 from controller.runtime.clock import on_virtual_time
 from controller.runtime.planwork import warm_up
-from controller.runtime.store import StoreHealth
+from controller.runtime.storehealth import StoreHealth
 
 
 class Mission(MissionContext):

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from controller.motion.cells import Cell
-from controller.runtime.store import INTERRUPTED, Store
+from controller.runtime.store import Store
+from controller.runtime.storehealth import INTERRUPTED
 from planner.grid import Grid
 
 #: An interrupted mission older than this is not resumed: the floor it cleaned is dirty

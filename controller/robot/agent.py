@@ -27,6 +27,8 @@ from controller.motion.cells import Cell, CellGeometry, PathStep
 from controller.motion.follower import CellPathFollower, Phase
 from controller.motion.pursuit import MotionLimits
 from controller.motion.reservations import CellReservations
+from controller.robot.linkconfig import SensorFrame, SupervisorConfig
+from controller.robot.linkfaults import LinkLoss, PoseLost
 from controller.robot.safety import Hazard, SafetyConfig, assess
 from controller.robot.state import (
     DRIVING_STATES,
@@ -37,16 +39,7 @@ from controller.robot.state import (
     State,
     Transition,
 )
-from controller.robot.supervisor import (
-    LinkEvent,
-    LinkLoss,
-    LinkSupervisor,
-    Opener,
-    PoseLost,
-    SensorFrame,
-    SupervisorConfig,
-    _default_opener,
-)
+from controller.robot.supervisor import LinkEvent, LinkSupervisor, Opener, _default_opener
 from controller.runtime.clock import Clock, LoopClock
 from controller.runtime.store import Store
 from oi import commands

@@ -44,7 +44,6 @@ from typing import Any
 import structlog
 
 from controller.robot.linkconfig import (
-    DEFAULT_STREAM,
     STREAM_PERIOD_S,
     WATCH_MAX_WAIT_S,
     SensorFrame,
@@ -56,7 +55,6 @@ from controller.robot.linkfaults import (
     STOP_SEQUENCE,
     Backoff,
     LinkLoss,
-    PoseLossReason,
     PoseLost,
     judge_gap,
 )
@@ -90,24 +88,6 @@ class LinkEvent(enum.Enum):
     FIRMWARE = "firmware"
     TEXT = "text"
     POSE_LOST = "pose_lost"  # odometry could not bridge a gap (detail: PoseLost)
-
-
-__all__ = [
-    "DEFAULT_STREAM",
-    "STOP_SEQUENCE",
-    "STREAM_PERIOD_S",
-    "WATCH_MAX_WAIT_S",
-    "Backoff",
-    "LinkEvent",
-    "LinkLoss",
-    "LinkState",
-    "LinkSupervisor",
-    "PoseLossReason",
-    "PoseLost",
-    "SensorFrame",
-    "SupervisorConfig",
-    "SupervisorStats",
-]
 
 
 Opener = Callable[[str, int], Awaitable[Link]]

@@ -41,7 +41,6 @@ import numpy.typing as npt
 import structlog
 
 from controller.runtime.storehealth import (
-    INTERRUPTED,
     RUNNING,
     InterruptedMission,
     StoreHealth,
@@ -52,17 +51,6 @@ T = TypeVar("T")
 
 log = structlog.get_logger("cleanfleet.store")
 
-__all__ = [
-    "DB_NAME",
-    "INTERRUPTED",
-    "RUNNING",
-    "CellSeries",
-    "InterruptedMission",
-    "Store",
-    "StoreClosedError",
-    "StoreHealth",
-    "StoredMap",
-]
 
 DB_NAME = "cleanfleet.sqlite3"
 SCHEMA_VERSION = 3

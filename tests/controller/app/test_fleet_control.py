@@ -12,8 +12,8 @@ from controller.app.control import ControlError
 from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet_map import set_map
 from controller.motion.cells import steps_from
+from controller.robot.linkconfig import STREAM_PERIOD_S, SensorFrame
 from controller.robot.state import Event, State
-from controller.robot.supervisor import STREAM_PERIOD_S, SensorFrame
 from oi import commands
 from oi.packets import OIMode, PacketId
 from tests.controller.mission.test_sim_mission import until

@@ -21,7 +21,8 @@ from controller.fleet.fleet_map import set_map
 from controller.fleet.options import FleetOptions
 from controller.mission.context import MissionStatus
 from controller.mission.mission import Mission
-from controller.runtime.store import DB_NAME, INTERRUPTED
+from controller.runtime.store import DB_NAME
+from controller.runtime.storehealth import INTERRUPTED
 from tests.support.harness import map_from_world, run_fleet, write_small_world
 
 PHASES = ("plan", "clean", "dock")

@@ -12,8 +12,8 @@ import numpy as np
 from controller.motion.cells import CellCenters, steps_from
 from controller.motion.reservations import CellReservations
 from controller.robot.agent import AgentConfig, RobotAgent
+from controller.robot.linkconfig import SupervisorConfig
 from controller.robot.state import Event, State
-from controller.robot.supervisor import SupervisorConfig
 from controller.runtime.clock import LoopClock, run_virtual
 from controller.runtime.store import Store
 from oi import commands

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from controller.motion.cells import steps_from
 from controller.robot.agent import AgentConfig, RobotAgent
+from controller.robot.linkfaults import STOP_SEQUENCE, LinkLoss
 from controller.robot.state import (
     DRIVING_ACTIONS,
     DropRecovery,
@@ -18,7 +19,6 @@ from controller.robot.state import (
     RobotStateMachine,
     State,
 )
-from controller.robot.supervisor import STOP_SEQUENCE, LinkLoss
 from oi import commands
 from oi.body import OpenFloorBody
 from oi.packets import OIMode

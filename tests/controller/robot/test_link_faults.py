@@ -14,14 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.robot.supervisor import (
-    STOP_SEQUENCE,
-    LinkEvent,
-    LinkLoss,
-    LinkSupervisor,
-    PoseLossReason,
-    SupervisorConfig,
-)
+from controller.robot.linkconfig import SupervisorConfig
+from controller.robot.linkfaults import STOP_SEQUENCE, LinkLoss, PoseLossReason
+from controller.robot.supervisor import LinkEvent, LinkSupervisor
 from controller.runtime.clock import LoopClock, run_virtual
 from oi import commands
 from oi.body import OpenFloorBody

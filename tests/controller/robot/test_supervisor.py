@@ -10,12 +10,8 @@ from collections.abc import Awaitable, Callable
 
 import pytest
 
-from controller.robot.supervisor import (
-    LinkEvent,
-    LinkState,
-    LinkSupervisor,
-    SupervisorConfig,
-)
+from controller.robot.linkconfig import SupervisorConfig
+from controller.robot.supervisor import LinkEvent, LinkState, LinkSupervisor
 from controller.runtime.clock import Clock, LoopClock, run_virtual
 from oi import commands
 from oi.body import OpenFloorBody

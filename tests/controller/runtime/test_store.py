@@ -18,13 +18,8 @@ import structlog
 import structlog.testing
 
 from controller.runtime.clock import run_virtual
-from controller.runtime.store import (
-    DB_NAME,
-    INTERRUPTED,
-    Store,
-    StoreClosedError,
-    StoreHealth,
-)
+from controller.runtime.store import DB_NAME, Store, StoreClosedError
+from controller.runtime.storehealth import INTERRUPTED, StoreHealth
 
 
 def test_round_trip_in_virtual_time(tmp_path: Path) -> None:
