@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from controller.app.control import MAX_CLIENTS, ControlClient
+from controller.sim.worldfile import DEFAULT_WORLD
 
-REPO = Path(__file__).resolve().parents[3]
-MAP = REPO / "config" / "worlds" / "factory.yaml"
+MAP = DEFAULT_WORLD.parent / "factory.yaml"
 SPEED = 3.0
 
 
