@@ -1,1 +1,2 @@
-"""The Create 2 Open Interface without I/O: commands, packets, stream parser, odometry, virtual robot."""
+"""Implements the Create 2 Open Interface's commands, packets, stream parser, odometry and
+virtual robot without I/O."""

@@ -1,4 +1,5 @@
-"""The physical side of a virtual Create 2: what the device asks of the world and what it senses.
+"""Defines the physical side of a virtual Create 2, what the device asks of the world and what
+it senses.
 
 :class:`oi.virtual_create2.VirtualCreate2` speaks the protocol; a :class:`Body` is the robot's physics.
 The device hands the body its actuator commands every step; the body moves, collides and

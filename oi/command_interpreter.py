@@ -1,4 +1,5 @@
-"""How the virtual Create 2 carries out host commands: modes, behaviours, one handler per opcode.
+"""Carries out host commands on the virtual Create 2 with modes, behaviours and one handler per
+opcode.
 
 :class:`CommandInterpreter` is the part of :class:`~oi.virtual_create2.VirtualCreate2` that
 executes complete commands (framed by their data-byte counts in

@@ -1,4 +1,5 @@
-"""Create 2 Open Interface transports: a thin async byte link (the only asyncio file in ``oi``).
+"""Provides Create 2 Open Interface transports as a thin async byte link (the only asyncio
+file in ``oi``).
 
 :func:`open_link` opens any pyserial URL: a device path (``/dev/serial/by-id/…``), a pty, or
 ``socket://host:port`` (a ser2net raw TCP bridge), always raw 8N1 without flow control

@@ -1,4 +1,5 @@
-"""What the virtual Create 2 reports: sensor packet values and the bytes of replies and frames.
+"""Builds the sensor packet values the virtual Create 2 reports and the bytes of its replies
+and frames.
 
 :class:`SensorReport` is the part of :class:`~oi.virtual_create2.VirtualCreate2` that turns
 the body's senses and the device's state into packet values (one snapshot list, indexed by

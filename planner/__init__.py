@@ -1,1 +1,1 @@
-"""Synchronous, pure numpy planner: grid, dirt model, partition, tours, dwell, plan."""
+"""Plans synchronously in pure numpy, with grid, dirt model, partition, tours, dwell and plan."""

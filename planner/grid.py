@@ -1,6 +1,6 @@
-"""The cleaning grid: free cells, 4-connectivity, geodesic distances, world coordinates and
-a text form. Grids are built from occupancy images by :mod:`planner.raster`; map files are
-parsed by :mod:`planner.mapformats`.
+"""Models the cleaning grid with free cells, 4-connectivity, geodesic distances, world
+coordinates and a text form. Grids are built from occupancy images by :mod:`planner.raster`;
+map files are parsed by :mod:`planner.mapformats`.
 
 Conventions: row 0 is the TOP row of the map (image order); ``origin`` is the world (x, y) of
 the lower-left corner of the map, as in ROS. Cells are ``cell_size`` metres square.

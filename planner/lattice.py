@@ -1,4 +1,4 @@
-"""The lattice coverage walks and TSP orders run on: a region's cells and start checked
+"""Builds the lattice coverage walks and TSP orders run on, with a region's cells and start checked
 against the grid, the free cells as a flat padded list with A* routes, and joining an order of
 cells into a 4-connected path along shortest routes.
 """

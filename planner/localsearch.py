@@ -1,6 +1,6 @@
-"""Shorten a coverage walk by local search on its visit order: 2-opt with neighbour lists at
-jumps, then Or-opt (runs of up to three visits moved to where they fit, either way round), both
-on geodesic costs over the padded lattice of :mod:`planner.lattice`.
+"""Shortens a coverage walk by local search on its visit order, using 2-opt with neighbour
+lists at jumps, then Or-opt (runs of up to three visits moved to where they fit, either way
+round), both on geodesic costs over the padded lattice of :mod:`planner.lattice`.
 """
 
 from __future__ import annotations

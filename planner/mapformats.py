@@ -1,5 +1,5 @@
-"""Pure parsers that turn map files' bytes or text into arrays or a cleaning grid: PGM
-images, ROS map_server YAML (and its pixel → occupancy rule), MovingAI ``.map`` files.
+"""Parses map files' bytes or text into arrays or a cleaning grid with pure functions, for PGM
+images, ROS map_server YAML (and its pixel → occupancy rule) and MovingAI ``.map`` files.
 
 The file I/O around them is :mod:`controller.mapping.mapfiles`; row 0 is the top row, as in
 :mod:`planner.grid`.

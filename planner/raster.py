@@ -1,4 +1,4 @@
-"""Rasterise an occupancy image (a free-pixel mask) into a cleaning :class:`~planner.grid.Grid`,
+"""Rasterises an occupancy image (a free-pixel mask) into a cleaning :class:`~planner.grid.Grid`,
 at one whole-pixel placement of the cell lattice or at all of them.
 
 Conventions as in :mod:`planner.grid`: row 0 is the top row, ``origin`` the world (x, y) of the

@@ -1,7 +1,7 @@
-"""TSP orders for sparse subsets of cells: an open path from the robot's start through the
-cells that minimises the sum of geodesic step distances, by fast-tsp (the default), the paper's
-nearest neighbour, or LKH-3 (a benchmark peer); open paths are pinned at the start by a dummy
-city on a closed-tour matrix.
+"""Finds TSP orders for sparse subsets of cells, each an open path from the robot's start
+through the cells that minimises the sum of geodesic step distances, by fast-tsp (the default),
+the paper's nearest neighbour, or LKH-3 (a benchmark peer); open paths are pinned at the start
+by a dummy city on a closed-tour matrix.
 """
 
 from __future__ import annotations

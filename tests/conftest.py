@@ -1,4 +1,4 @@
-"""Shared test settings: deterministic hypothesis profiles; CI=true selects the fast one."""
+"""Shared test settings define deterministic hypothesis profiles; CI=true selects the fast one."""
 
 from __future__ import annotations
 

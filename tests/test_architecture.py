@@ -266,9 +266,11 @@ def test_docs_cited_by_the_code_exist() -> None:
             assert re.search(rf"^#+ {section}\. ", text, re.MULTILINE), f"docs/{doc} §{section}"
 
 
-def test_nothing_cites_the_shared_folder() -> None:
-    for path in _sources():
-        if path.name == "conftest.py" or path == Path(__file__).resolve():
-            continue  # conftest locates the team's shared data to skip without it; this file names it
-        text = path.read_text()
-        assert "shared/reference" not in text and "DESIGN §" not in text, path
+# Documents outside the repository: the team's reference folder and its design file.  Written as
+# patterns so that this file, which must name them, does not cite them itself.
+OUTSIDE = re.compile(r"shared[/]reference|DESIGN[ ]§|DESIGN[.]md")
+
+
+def test_every_cited_document_is_in_the_repo() -> None:
+    cites = [f"{p}: {m.group(0)}" for p in _sources() for m in OUTSIDE.finditer(p.read_text())]
+    assert cites == []

@@ -1,1 +1,1 @@
-"""The service and its control socket: what systemd runs and operators steer."""
+"""Holds the service that systemd runs and the control socket operators steer it through."""

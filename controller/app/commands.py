@@ -1,4 +1,4 @@
-"""The control socket's commands: what each request does to the fleet and its mission.
+"""Defines what each control socket request does to the fleet and its mission.
 
 :func:`command` serves one request from :data:`COMMANDS` (``status``, ``survey``, ``clean``,
 ``dock``, ``pause``, ``resume``, ``stop``, ``estop``, ``reset``, ``plan``, ``map_save``,

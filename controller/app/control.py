@@ -1,4 +1,4 @@
-"""The control socket: line-delimited JSON requests, replies and event subscriptions.
+"""Serves line-delimited JSON requests, replies and event subscriptions on the control socket.
 
 Request ``{"id": 1, "method": "status", "params": {}}`` → reply ``{"id": 1, "result": ...}``
 or ``{"id": 1, "error": {"code": ..., "message": ...}}``.  ``{"method": "subscribe"}`` turns

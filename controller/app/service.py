@@ -1,4 +1,5 @@
-"""The service: `cleanfleet run --config FILE` — a fleet under systemd, steered over its socket.
+"""Runs the service behind `cleanfleet run --config FILE`, a fleet under systemd steered over
+its socket.
 
 Order of life: validate the config (exit 2 before touching a robot) → logs → store → control
 socket → fleet links → READY=1 once every enabled robot's link is up (or the wait times out,

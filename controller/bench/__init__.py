@@ -1,1 +1,2 @@
-"""Benchmarks: `cleanfleet bench NAME` prints JSON with the figure and its same-run baseline."""
+"""Provides the benchmarks `cleanfleet bench NAME` runs, printing JSON with the figure and its
+same-run baseline."""

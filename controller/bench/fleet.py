@@ -1,4 +1,5 @@
-"""Fleet controller load: loop lag, CPU per robot, localization throughput, lag while planning.
+"""Measures fleet controller load as loop lag, CPU per robot, localization throughput and lag
+while planning.
 
 One controller process (this one) runs a :class:`~controller.fleet.fleet.Fleet` of 3, 16 and 32
 robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.  Per size:

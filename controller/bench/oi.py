@@ -1,4 +1,5 @@
-"""OI stream decoding speed: group-100 frames with corrupted bytes, against a per-byte parser.
+"""Measures OI stream decoding speed on group-100 frames with corrupted bytes, against a
+per-byte parser.
 
 Builds a long Stream (148) of ID-100 frames (84 bytes each, every value drawn uniformly from
 its documented range), corrupts a fraction of the bytes, then times ``oi.stream.StreamParser``

@@ -1,4 +1,5 @@
-"""Planner: plan time, makespan vs lower bound, balance, tours vs the paper's NN and LKH-3.
+"""Measures plan time, makespan against its lower bound, balance, and tour length against the
+paper's NN and LKH-3.
 
 Instances: the MovingAI maps of ``--maps``/movingai_format with the robot starts of their
 LS-MCPP instance files (roots are [x = column, y = row from the top]; AR0205SR uses

@@ -1,4 +1,5 @@
-"""SLAM on the Freiburg logs: relation error and speed, against raw odometry in the same run.
+"""Measures SLAM relation error and speed on the Freiburg logs, against raw odometry in the
+same run.
 
 Full sensor range is used (no 5.6 m URG-04LX emulation unless ``--max-range`` is given).
 Speed is wall time of ``Slam.add`` over every scan plus the final optimisation, on one core,

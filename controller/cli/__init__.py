@@ -1,4 +1,4 @@
-"""The `cleanfleet` command line: a table of subcommands, each in its own module.
+"""Dispatches the `cleanfleet` command line through a table of subcommands, each in its own module.
 
 Each subcommand lives in ``controller.cli.<module>`` and exposes
 ``configure(parser: argparse.ArgumentParser) -> None`` and ``run(args) -> int``.

@@ -1,4 +1,4 @@
-"""`cleanfleet bench NAME`: run one benchmark and print its JSON.
+"""Implements `cleanfleet bench NAME`, which runs one benchmark and prints its JSON.
 
 Each benchmark is ``controller.bench.<name>`` with ``configure(parser)`` and
 ``run(args) -> dict``; the dict carries the figure and the baseline measured in the same run.

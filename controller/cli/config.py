@@ -1,4 +1,5 @@
-"""`cleanfleet config check FILE`: validate a fleet config and print what it means."""
+"""Implements `cleanfleet config check FILE`, which validates a fleet config and prints what
+it means."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`cleanfleet console`: the interactive client of the control socket (prompt_toolkit).
+"""Implements `cleanfleet console`, the interactive client of the control socket (prompt_toolkit).
 
 History, completion of commands and robot names, live fleet events printed above the prompt.
 Type `help` for the commands; anything else is sent as `METHOD [robot ...]`, or as raw JSON

@@ -1,4 +1,5 @@
-"""`cleanfleet halt --config FILE`: stop every configured robot -- Drive 0, then Start (Passive).
+"""Implements `cleanfleet halt --config FILE`, which stops every configured robot -- Drive 0,
+then Start (Passive).
 
 The Create 2 has no command watchdog: a robot keeps driving on its last command until a new
 process talks to it, so a controller that died (``SIGKILL``, an out-of-memory kill, a crash)

@@ -1,5 +1,5 @@
-"""`cleanfleet status | survey | clean | dock | pause | resume | stop | estop | reset | ...`: one
-request on the control socket.
+"""Implements `cleanfleet status | survey | clean | dock | pause | resume | stop | estop |
+reset | ...`, each one request on the control socket.
 
 Every console command has its one-shot twin here (``robot enable r1`` in the console is
 ``cleanfleet robot-enable r1``), but the console's ``plan`` (a dry run of the fleet's plan): the

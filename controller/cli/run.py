@@ -1,4 +1,4 @@
-"""`cleanfleet run --config FILE`: the service entry (systemd runs this; so can you)."""
+"""Implements `cleanfleet run --config FILE`, the service entry (systemd runs this; so can you)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""`cleanfleet sim`: the whole mission on a simulated fleet — world and controller, two processes.
+"""Implements `cleanfleet sim`, which runs the whole mission on a simulated fleet — world and
+controller, two processes.
 
 ``cleanfleet sim-world`` runs as a subprocess and serves every robot's Create 2 and laser on
 ``socket://`` ports, as ser2net bridges on real robots would; its one JSON line names them.

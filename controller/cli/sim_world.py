@@ -1,4 +1,4 @@
-"""`cleanfleet sim-world`: serve a simulated world's robots and lasers.
+"""Implements `cleanfleet sim-world`, which serves a simulated world's robots and lasers.
 
 Starts :class:`controller.sim.inprocess.SimWorld` on a (scaled) real-time clock and serves
 each robot's Create 2 OI and URG-04LX laser as its own ``socket://`` endpoint (like ser2net

@@ -1,1 +1,2 @@
-"""Measuring the fleet: the paper's experiment, run reports, plots, dirt bounds, SLAM metrics."""
+"""Measures the fleet with the paper's experiment, run reports, plots, dirt bounds and SLAM
+metrics."""

@@ -1,4 +1,5 @@
-"""Arm (a) of the experiment: one robot's built-in Clean, timed from the host until it is home.
+"""Runs arm (a) of the experiment, one robot's built-in Clean, timed from the host until it
+is home.
 
 The baseline: one robot, OI Clean (135) over its link, timed from the Clean command until it
 sits on its dock again.  The sim's Clean seeks the dock when its cleaning time is up; if the

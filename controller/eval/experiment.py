@@ -1,4 +1,4 @@
-"""Runs the paper's experiment: every arm of every run as its own process, into results.json.
+"""Runs every arm of every run of the paper's experiment as its own process, into results.json.
 
 Le, Pham and La compare one Create 2 running its built-in Clean with three Create 2s that use
 the learned dirt map (Fig. 6: duration and total battery).  Here every run ``i`` has its own

@@ -1,4 +1,5 @@
-"""Arms (b) and (c) of the experiment: the fleet surveys, then plans, cleans and docks on the run's deposit.
+"""Runs arms (b) and (c) of the experiment, in which the fleet surveys, then plans, cleans and
+docks on the run's deposit.
 
 * ``b`` -- the paper's system (``method="paper"``: Algorithm 1 partition, nearest-neighbour
   tours, the paper's dwell table), N robots.

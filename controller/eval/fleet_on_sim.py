@@ -1,4 +1,5 @@
-"""Runs a Fleet on an in-process SimWorld's memory links, in virtual time: the experiment's and the tests' harness."""
+"""Runs a Fleet on an in-process SimWorld's memory links in virtual time, as the harness of
+the experiment and the tests."""
 
 from __future__ import annotations
 

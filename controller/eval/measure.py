@@ -1,4 +1,5 @@
-"""Ground-truth measurements of one arm's timed phase: coverage, dirt, the dirt bound, battery.
+"""Measures coverage, dirt, the dirt bound and battery from ground truth over one arm's
+timed phase.
 
 Everything here reads the simulated world (or the OI battery packets the robots stream);
 the controller under test never sees it.  Dirt during the timed phase: by default no new

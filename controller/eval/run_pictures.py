@@ -1,4 +1,5 @@
-"""Draws a run's pictures: dirt map, partition, tours and dwell map, robot timelines, localization error.
+"""Draws a run's pictures of the dirt map, partition, tours and dwell map, robot timelines and
+localization error.
 
 PNGs for a person to look at, written into the run directory by
 :func:`controller.eval.runreport.write_run_dir`.

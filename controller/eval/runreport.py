@@ -1,4 +1,4 @@
-"""Writes a finished mission's run directory: map, plan, pictures and report.json.
+"""Writes a finished mission's run directory with its map, plan, pictures and report.json.
 
 What a finished mission leaves behind for a person to look at: the map (map_server YAML +
 PGM), the plan (JSON, and the planner's four-panel picture), the dirt map, the partition,

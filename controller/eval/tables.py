@@ -1,4 +1,5 @@
-"""The experiment's summary over runs: metrics, mean and spread per arm, targets, the markdown table."""
+"""Summarises the experiment over runs as metrics, mean and spread per arm, targets and the
+markdown table."""
 
 from __future__ import annotations
 

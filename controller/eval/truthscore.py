@@ -1,4 +1,5 @@
-"""Scores a finished sim run against the world's ground truth: localization error and map error.
+"""Scores a finished sim run's localization error and map error against the world's ground
+truth.
 
 Ground truth from the simulator (poses, laser stamp origins) is read here, after the fact;
 the controller never sees it.

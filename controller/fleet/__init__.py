@@ -1,1 +1,2 @@
-"""The fleet: robot units, their links and pose tracking, the shared map, in one asyncio process."""
+"""Runs the fleet's robot units, their links and pose tracking, and the shared map in one
+asyncio process."""

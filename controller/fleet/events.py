@@ -1,4 +1,4 @@
-"""The kinds of event the fleet publishes (the control socket's ``{"event": ...}`` lines).
+"""Defines the kinds of event the fleet publishes (the control socket's ``{"event": ...}`` lines).
 
 Each event is a flat JSON object: ``t`` (clock seconds, added by
 :meth:`~controller.fleet.fleet.Fleet.publish`), ``event`` (one of :class:`FleetEvent`) and that

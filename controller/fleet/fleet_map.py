@@ -1,5 +1,5 @@
-"""The fleet's map: adopting one (the localizers' map and the cleaning grid laid on it),
-saving it as map_server files in the store, and loading the latest stored one."""
+"""Adopts the fleet's map (the localizers' map and the cleaning grid laid on it), saves it as
+map_server files in the store, and loads the latest stored one."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The fleet's shared cleaning grid: the cells every robot plans, reserves and drives through."""
+"""Holds the fleet's shared cleaning grid, the cells every robot plans, reserves and drives
+through."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Opening a robot's OI and laser links: by URL, or handed out in memory by the simulator."""
+"""Opens a robot's OI and laser links by URL, or takes them as handed out in memory by the
+simulator."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""How the fleet runs a mission: its options, and the record of one robot it runs."""
+"""Defines the options the fleet runs a mission with, and the record of one robot it runs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A robot's map pose: the last scan-matched pose carried forward by odometry."""
+"""Tracks a robot's map pose as the last scan-matched pose carried forward by odometry."""
 
 from __future__ import annotations
 

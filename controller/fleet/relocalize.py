@@ -1,4 +1,4 @@
-"""A robot's start-up relocalization: a global search on the map, seeded by where it should be.
+"""Relocalizes a robot at start-up by a global search on the map, seeded by where it should be.
 
 A robot the fleet has just met is where its last stored pose says, or on its dock -- or
 anywhere else: carried while the controller was down, pushed off its dock, or rebooted

@@ -1,4 +1,5 @@
-"""One robot of the fleet: its agent, its laser (restarted when it stalls) and its pose tracker."""
+"""Runs one robot of the fleet with its agent, its laser (restarted when it stalls) and its
+pose tracker."""
 
 from __future__ import annotations
 

@@ -1,1 +1,1 @@
-"""Hokuyo laser over SCIP 2.0: protocol, virtual URG-04LX, async link."""
+"""Drives a Hokuyo laser over SCIP 2.0 with the protocol, a virtual URG-04LX and an async link."""

@@ -1,4 +1,5 @@
-"""One laser scan in the robot frame: the value the laser link, log readers and localization share."""
+"""Defines one laser scan in the robot frame, the value the laser link, log readers and
+localization share."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hokuyo SCIP 2.0, device side — :class:`ScipServer`.
+"""Implements the device side of Hokuyo SCIP 2.0 as :class:`ScipServer`.
 
 Sans-I/O: it parses host command lines incrementally and queues replies; the virtual sensor
 that owns it (:mod:`controller.lidar.urg`) keeps its clock and hands it every revolution.

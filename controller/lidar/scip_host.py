@@ -1,4 +1,4 @@
-"""Hokuyo SCIP 2.0, host side — :class:`ScipClient` and its events.
+"""Implements the host side of Hokuyo SCIP 2.0 as :class:`ScipClient` and its events.
 
 Sans-I/O: request builders return bytes, :meth:`ScipClient.feed` turns reply bytes into
 typed events; nothing here reads a port or a clock.  The wire format is

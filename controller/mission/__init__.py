@@ -1,1 +1,1 @@
-"""One mission over a fleet: survey, plan, clean and dock."""
+"""Runs one mission over a fleet through survey, plan, clean and dock."""

@@ -1,4 +1,4 @@
-"""The clean phase: every robot drives its tour with dwell, in rounds.
+"""Runs the clean phase, in which every robot drives its tour with dwell, in rounds.
 
 When a robot fails (fault, e-stop, crash, a link that stays dead), the others stop and what is
 left is re-planned among the survivors with ``planner.plan_remaining``; cells skipped because

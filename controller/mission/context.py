@@ -1,5 +1,5 @@
-"""A mission's state and what every phase does with it: enter a phase, give up on a robot,
-drive one robot through one task, learn what a turn costs, report progress.
+"""Holds a mission's state and what every phase does with it (enter a phase, give up on a
+robot, drive one robot through one task, learn what a turn costs, report progress).
 
 The phases themselves are functions of a :class:`MissionContext`, one module each
 (:mod:`~controller.mission.survey` with :mod:`~controller.mission.explore`,

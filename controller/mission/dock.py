@@ -1,5 +1,5 @@
-"""The dock phase: each robot drives to the cell in front of its dock, then Seek Dock; on
-the dock it goes Passive and charges.  A robot done with its tour may dock early."""
+"""Runs the dock phase, in which each robot drives to the cell in front of its dock, then
+Seek Dock; on the dock it goes Passive and charges.  A robot done with its tour may dock early."""
 
 from __future__ import annotations
 

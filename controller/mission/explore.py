@@ -1,4 +1,5 @@
-"""The mapping survey: the first robot with a laser maps the world, exploring frontiers."""
+"""Runs the mapping survey, in which the first robot with a laser maps the world, exploring
+frontiers."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One mission over a fleet: its phases — survey, plan, clean, dock — run in order.
+"""Runs one mission over a fleet, its phases — survey, plan, clean, dock — in order.
 
 * **survey** (:mod:`~controller.mission.survey`, :mod:`~controller.mission.explore`) — without a stored map the first robot maps the world (SLAM while exploring
   frontiers) and the map is saved to the store; every robot then tracks its pose on it from

@@ -1,4 +1,4 @@
-"""Letting dirt build up between passes: a simulation skips the hours, real robots wait
+"""Lets dirt build up between passes; a simulation skips the hours, real robots wait
 them out charging on their docks."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""Planning: the dirt model from the store, its expectation at the cleaning time, and the
-plans made from it in a worker process (the event loop keeps its rhythm; the stall is measured
+"""Builds the dirt model from the store and its expectation at the cleaning time, and makes the
+plans from it in a worker process (the event loop keeps its rhythm; the stall is measured
 and reported)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Resuming a mission a crash interrupted: which cells the store already records cleaned.
+"""Resumes a mission a crash interrupted from the cells the store already records cleaned.
 
 A process killed mid-clean leaves its ``missions`` row ``running``; the store closes it as
 ``interrupted`` when it is next opened (:attr:`controller.runtime.store.Store.interrupted`).

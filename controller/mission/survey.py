@@ -1,4 +1,5 @@
-"""The survey phase: a map (stored, or mapped by the first robot), then the dirt passes.
+"""Runs the survey phase, which takes a map (stored, or mapped by the first robot), then the
+dirt passes.
 
 Every robot tracks its pose on the map from its dock.  The fleet splits the floor (the
 planner on a flat dirt map) and each robot drives its share ``survey_passes`` times, back and

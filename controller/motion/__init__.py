@@ -1,1 +1,1 @@
-"""Driving a robot through cells: pure pursuit, cell reservations and the cell-path follower."""
+"""Drives a robot through cells with pure pursuit, cell reservations and the cell-path follower."""

@@ -1,4 +1,5 @@
-"""Cell paths: the planner's tour as ``(row, col)`` cells with dwell times, and where cells lie.
+"""Turns the planner's tour into a cell path of ``(row, col)`` cells with dwell times, and says
+where cells lie.
 
 A :class:`PathStep` is one cell of the tour and the seconds to dwell in it;
 :class:`CellGeometry` is anything that gives a cell's centre in world metres (the motion code

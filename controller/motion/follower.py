@@ -1,4 +1,4 @@
-"""The cell-path follower: drives one robot through the planner's tour, with dwell, in wheel speeds.
+"""Follows a cell path, driving one robot through the planner's tour, with dwell, in wheel speeds.
 
 The follower is a synchronous object fed the latest pose and the clock's time; it returns the
 wheel speeds for Drive Direct and whether the cleaning motors should run.  The agent calls it

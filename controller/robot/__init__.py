@@ -1,1 +1,2 @@
-"""One robot: its link supervisor, device time sync, behaviour state table, safety and agent."""
+"""Runs one robot with its link supervisor, device time sync, behaviour state table, safety and
+agent."""

@@ -1,5 +1,5 @@
-"""Link faults as types and pure rules: why an outage began, the back-off between tries, the
-stop every handshake begins with, and whether the encoders can bridge a gap.
+"""Models link faults as types and pure rules for why an outage began, the back-off between
+tries, the stop every handshake begins with, and whether the encoders can bridge a gap.
 
 The :class:`~controller.robot.supervisor.LinkSupervisor` applies them; they live apart so
 that each can be read (and tested) without the supervisor's tasks around it.

@@ -1,1 +1,2 @@
-"""What every part of the fleet process stands on: clocks, logs, the store, the config, the plan worker, systemd."""
+"""Provides what every part of the fleet process stands on, namely clocks, logs, the store,
+the config, the plan worker and systemd."""

@@ -1,4 +1,5 @@
-"""Time for the controller: one injectable clock for real, scaled and virtual time (docs/design.md §3).
+"""Gives the controller one injectable clock for real, scaled and virtual time
+(docs/design.md §3).
 
 Nothing in cleanfleet calls ``time.time()`` or ``asyncio.sleep()`` directly; it asks a
 :class:`Clock`.  Real time is the running loop's monotonic clock.  Scaled time (``cleanfleet

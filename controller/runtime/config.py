@@ -1,4 +1,5 @@
-"""Fleet configuration: a TOML file (stdlib tomllib), validated before any robot is touched.
+"""Reads the fleet configuration from a TOML file (stdlib tomllib) and validates it before any
+robot is touched.
 
 Every error names the file and the key (``fleet.toml: robots[1].oi: ...``) so a user can fix
 it without reading code. ``config/fleet.example.toml`` documents every key; this module is

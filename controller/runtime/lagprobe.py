@@ -1,4 +1,4 @@
-"""Event-loop health: a probe task that measures how late the loop wakes it.
+"""Checks event-loop health with a probe task that measures how late the loop wakes it.
 
 The fleet's safety depends on the loop keeping its 15 ms rhythm, so the service only tells
 systemd's watchdog "alive" while the probe's recent lag is under a bound: a stalled loop

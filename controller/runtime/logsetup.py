@@ -1,4 +1,5 @@
-"""Log configuration: structlog, JSON lines for journald, pretty on a terminal, one chain for all.
+"""Configures structlog logging as JSON lines for journald or pretty on a terminal, one chain
+for all.
 
 Under systemd (``JOURNAL_STREAM`` set and stdout is that stream) every line is JSON prefixed
 with a syslog priority ``<N>`` so journald files it at the right level.  On a TTY lines are

@@ -1,4 +1,4 @@
-"""systemd's notify protocol in a few lines of stdlib: READY, STATUS, WATCHDOG, STOPPING.
+"""Speaks systemd's notify protocol (READY, STATUS, WATCHDOG, STOPPING) in a few lines of stdlib.
 
 ``NOTIFY_SOCKET`` is a datagram socket path, or an abstract socket when it starts with ``@``.
 Outside systemd (no ``NOTIFY_SOCKET``) every call is a cheap no-op, so the same code runs in

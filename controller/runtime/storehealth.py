@@ -1,4 +1,5 @@
-"""What the store knows of its own state: missions a crash left running, and how its writes stand.
+"""Reports what the store knows of its own state, namely missions a crash left running and how
+its writes stand.
 
 Split from :mod:`controller.runtime.store` (the store's one writer thread and its tables): the
 types ``status`` and the mission read, and the crash-recovery step run when the store opens.

@@ -1,1 +1,1 @@
-"""The simulated world: bodies, docks, cliffs, dirt, and served virtual devices."""
+"""Simulates a world of bodies, docks, cliffs and dirt, and serves its virtual devices."""

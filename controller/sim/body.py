@@ -1,4 +1,4 @@
-"""A Create 2 body in the simulated world: drive, collide, sense, clean.
+"""Simulates a Create 2 body in the world as it drives, collides, senses and cleans.
 
 Implements :class:`oi.body.Body` for :class:`oi.virtual_create2.VirtualCreate2`.  Wheel travel is what
 the encoders count; the ground moves by that travel with a per-wheel slip bias plus slip noise

@@ -1,4 +1,4 @@
-"""The Create 2's built-in behaviours in the simulated world: Clean, Spot, Seek Dock.
+"""Simulates the Create 2's built-in behaviours Clean, Spot and Seek Dock in the world.
 
 They drive the wheels from what the robot itself senses (bumps, cliffs, light bumpers, the wall
 sensor, the dock's IR), as a Roomba 600 does, so the paper's single-robot baseline can run.

@@ -1,4 +1,5 @@
-"""The floor a Create 2's vacuum inlet can pass over in a world: what coverage and dirt left are scored on."""
+"""Finds the floor a Create 2's vacuum inlet can pass over in a world, which coverage and dirt
+left are scored on."""
 
 from __future__ import annotations
 

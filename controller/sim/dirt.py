@@ -1,4 +1,4 @@
-"""The simulated world's dirt: a true rate per cell, Poisson deposits, pick-up.
+"""Simulates the world's dirt with a true rate per cell, Poisson deposits and pick-up.
 
 Units.  One *dirt unit* is the amount of dirt whose pick-up makes the Create 2's dirt-detect
 sensor (packet 15) count once on average.  World files give rates in units per 0.4 m x 0.4 m

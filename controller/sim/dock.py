@@ -1,4 +1,4 @@
-"""Docks of the simulated world: IR beams and charging contacts.
+"""Simulates the world's docks with their IR beams and charging contacts.
 
 Beam geometry after the spec's figure "Dock beam configuration" (oi_reference.json
 ``ir_characters.beam_geometry``): a force field all round the dock, and two buoy beams leaving

@@ -1,4 +1,5 @@
-"""Byte endpoints for virtual devices: a device pump, a raw TCP bridge and a pty, in clock time.
+"""Provides virtual devices' byte endpoints (a device pump, a raw TCP bridge and a pty) in
+clock time.
 
 A :class:`~oi.virtual_create2.VirtualCreate2` is sans-I/O; :func:`serve_device` gives it a life
 in clock time over any :class:`~oi.link.Link` (the device end of an in-memory pair, say).

@@ -1,4 +1,4 @@
-"""The simulated world in one process: bodies, devices and byte links on a clock.
+"""Runs the simulated world in one process, with bodies, devices and byte links on a clock.
 
 :class:`SimWorld` owns the floor, one :class:`~controller.sim.body.SimBody`, one
 :class:`~oi.virtual_create2.VirtualCreate2` and one :class:`~controller.lidar.urg.VirtualURG04LX` per

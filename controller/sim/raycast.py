@@ -1,4 +1,4 @@
-"""Vectorised ray casting in the simulated world: grid walls plus round robots.
+"""Casts rays, vectorised, in the simulated world against grid walls plus round robots.
 
 Two exact methods, cross-checked by the tests:
 

@@ -1,4 +1,4 @@
-"""The simulated world: floor geometry, cliffs, docks and the true dirt field.
+"""Models the simulated world's floor geometry, cliffs, docks and true dirt field.
 
 The floor is an occupancy grid (``True`` = solid) in the world frame: x right, y up, metres;
 cell ``(row k, col i)`` covers ``origin + [i, i+1) x [k, k+1)`` times ``resolution`` exactly as

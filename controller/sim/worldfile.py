@@ -1,4 +1,4 @@
-"""World files for the simulator: a map (ROS YAML+PGM or MovingAI) plus JSON.
+"""Handles the simulator's world files, each a map (ROS YAML+PGM or MovingAI) plus JSON.
 
 The JSON says what a map cannot::
 

@@ -1,4 +1,4 @@
-"""Tests of oi.commands: spec examples, byte layouts over the full ranges, range refusals."""
+"""Tests oi.commands on spec examples, byte layouts over the full ranges, and range refusals."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The async link: in-memory pairs, bounded writes, and a loop that never stalls on a full port."""
+"""Tests the async link's in-memory pairs, bounded writes, a loop never stalling on a full port."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Odometry: 16-bit encoder wrap, arc geometry, firmware banners."""
+"""Tests odometry's 16-bit encoder wrap, arc geometry, and firmware banners."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of oi.packets: the table against the reference, typed decoding, encode/decode round trips."""
+"""Tests oi.packets: the table against the reference, typed decoding, encode/decode round trips."""
 
 from __future__ import annotations
 

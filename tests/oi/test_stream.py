@@ -1,4 +1,4 @@
-"""Tests of oi.stream: framing, resynchronisation, text, chunking invariance, bounded memory."""
+"""Tests oi.stream for framing, resynchronisation, text, chunking invariance, and bounded memory."""
 
 from __future__ import annotations
 

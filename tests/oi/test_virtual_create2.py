@@ -1,4 +1,4 @@
-"""The virtual Create 2 against the spec: modes, replies, streams, sleep, encoders, battery."""
+"""The virtual Create 2 meets the spec for modes, replies, streams, sleep, encoders, battery."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The Poisson dirt model on simulated data: unbiased, sharper with exposure, calibrated."""
+"""On simulated data, the Poisson dirt model is unbiased, sharper with exposure, and calibrated."""
 
 from __future__ import annotations
 

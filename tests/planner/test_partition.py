@@ -1,4 +1,4 @@
-"""Partition: exact cover, connected regions, bounds, determinism, and the paper's Fig. 3."""
+"""Tests partitions for exact cover, connected regions, bounds, determinism, the paper's Fig. 3."""
 
 from __future__ import annotations
 

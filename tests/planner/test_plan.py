@@ -1,4 +1,4 @@
-"""The plan pipeline: covers, paths, times, bounds, JSON round trip, re-planning."""
+"""Tests the plan pipeline's covers, paths, times, bounds, JSON round trip, and re-planning."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
-"""docs/plan-schema.md against the code: real plans serialised as the code writes them must have
-exactly the documented keys at every level, values of the documented types, the documented
-schema id, read back as the *on read* column says, obey the documented formulas, and the
-page's example must be what the code writes for the inputs it names."""
+"""Checks docs/plan-schema.md against the code; real plans serialised as the code writes them must
+have exactly the documented keys at every level, values of the documented types, the documented
+schema id, read back as the *on read* column says, obey the documented formulas, and the page's
+example must be what the code writes for the inputs it names."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tours: valid open 4-connected covers from the start, deterministic, and better than the
+"""Tours are valid open 4-connected covers from the start, deterministic, and better than the
 paper's nearest neighbour."""
 
 from __future__ import annotations

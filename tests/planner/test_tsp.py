@@ -1,5 +1,5 @@
-"""TSP orders for sparse subsets: every cell visited once, and fast-tsp no worse than the
-paper's nearest neighbour."""
+"""TSP orders for sparse subsets visit every cell once, and fast-tsp is no worse than the paper's
+nearest neighbour."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The control socket: permissions, replies, subscriptions, and a fuzz that cannot hurt it."""
+"""Tests the control socket's permissions, replies, subscriptions, a fuzz that cannot hurt it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`dock` during a mission, in virtual time on the small simulated hall: one robot named goes
+"""With `dock` during a mission, in virtual time on the small simulated hall, one robot named goes
 home and the mission finishes without it; the whole fleet named ends the mission and docks all."""
 
 from __future__ import annotations

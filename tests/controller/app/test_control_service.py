@@ -5,8 +5,6 @@ robots; the service lives and exits 0 on SIGTERM."""
 from __future__ import annotations
 
 import asyncio
-import json
-import select
 import shutil
 import signal
 import subprocess
@@ -17,43 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from controller.app.control import MAX_CLIENTS, ControlClient
-from controller.sim.worldfile import DEFAULT_WORLD
+from tests.support.service import start_world, write_config
 
-MAP = DEFAULT_WORLD.parent / "factory.yaml"
 SPEED = 3.0
-
-
-def _start_world(tmp: Path) -> tuple[subprocess.Popen[bytes], dict[str, Any]]:
-    cmd = [sys.executable, "-m", "controller", "sim-world", "--robots", "2",
-           "--speed", str(SPEED), "--seed", "5"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], 60)
-    assert ready, "sim-world printed nothing within 60 s"
-    return proc, json.loads(proc.stdout.readline())
-
-
-def _config(tmp: Path, world: dict[str, Any]) -> Path:
-    lines = [
-        "[fleet]",
-        'name = "svc"',
-        f'state_dir = "{tmp / "state"}"',
-        f'control_socket = "{tmp / "run" / "control.sock"}"',
-        f'map = "{MAP}"',
-        "[[keepout]]",
-        "x0 = 20.0\ny0 = 20.0\nx1 = 21.0\ny1 = 21.0",
-    ]
-    for r in world["robots"]:
-        lines += [
-            "[[robots]]",
-            f'name = "{r["name"]}"',
-            f'oi = "{r["oi"]}"',
-            f'laser = "{r["laser"]}"',
-            f"dock = {json.dumps(r['dock'])}",
-        ]
-    path = tmp / "fleet.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 async def _crowd_then_estop(sock: Path) -> dict[str, Any]:
@@ -89,9 +53,9 @@ async def _crowd_then_estop(sock: Path) -> dict[str, Any]:
 
 def test_estop_answers_a_crowded_service_within_100ms() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="cf-cs-", dir="/tmp"))
-    world_proc, world = _start_world(tmp)
+    world_proc, world = start_world("--robots", "2", "--speed", str(SPEED), "--seed", "5")
     service = subprocess.Popen(
-        [sys.executable, "-m", "controller", "run", "--config", str(_config(tmp, world)),
+        [sys.executable, "-m", "controller", "run", "--config", str(write_config(tmp, world, "[[keepout]]", "x0 = 20.0\ny0 = 20.0\nx1 = 21.0\ny1 = 21.0")),
          "--speed", str(SPEED)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip

@@ -1,5 +1,5 @@
-"""The service end to end: `cleanfleet run` against a simulated fleet on sockets, under a fake
-systemd: READY → WATCHDOG → a survey → SIGTERM → every robot stopped, nothing lost.
+"""Runs the service end to end, `cleanfleet run` against a simulated fleet on sockets under a fake
+systemd, through READY → WATCHDOG → a survey → SIGTERM → every robot stopped, nothing lost.
 
 Two real processes, as in production: `cleanfleet sim-world` serves the robots on
 ``socket://`` ports (as ser2net bridges would), `cleanfleet run --config` is the service.
@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import select
 import shutil
 import signal
 import socket
@@ -27,41 +26,7 @@ import pytest
 
 from controller.app.control import ControlClient
 from controller.runtime.store import DB_NAME
-from controller.sim.worldfile import DEFAULT_WORLD
-
-MAP = DEFAULT_WORLD.parent / "factory.yaml"
-
-
-def _start_world(tmp: Path) -> tuple[subprocess.Popen[bytes], dict[str, Any]]:
-    cmd = [sys.executable, "-m", "controller", "sim-world", "--robots", "2", "--speed", "1",
-           "--seed", "3", "--truth", str(tmp / "truth.jsonl"), "--truth-period", "0.2"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], 60)
-    assert ready, "sim-world printed nothing within 60 s"
-    return proc, json.loads(proc.stdout.readline())
-
-
-def _config(tmp: Path, world: dict[str, Any]) -> Path:
-    lines = [
-        "[fleet]",
-        'name = "svc"',
-        f'state_dir = "{tmp / "state"}"',
-        f'control_socket = "{tmp / "run" / "control.sock"}"',
-        f'map = "{MAP}"',
-        'log_level = "info"',
-    ]
-    for r in world["robots"]:
-        lines += [
-            "[[robots]]",
-            f'name = "{r["name"]}"',
-            f'oi = "{r["oi"]}"',
-            f'laser = "{r["laser"]}"',
-            f"dock = {json.dumps(r['dock'])}",
-        ]
-    path = tmp / "fleet.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+from tests.support.service import start_world, write_config
 
 
 def _notifications(sock: socket.socket) -> list[str]:
@@ -126,11 +91,14 @@ def _last_truth(path: Path) -> list[dict[str, Any]]:
 @pytest.mark.timeout(240)
 def test_sigterm_mid_mission_stops_robots_and_loses_nothing() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="cf-svc-", dir="/tmp"))
-    world_proc, world = _start_world(tmp)
+    world_proc, world = start_world(
+        "--robots", "2", "--speed", "1", "--seed", "3",
+        "--truth", str(tmp / "truth.jsonl"), "--truth-period", "0.2",
+    )  # fmt: skip
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp / "notify.sock"))
     notify.setblocking(False)
-    cfg = _config(tmp, world)
+    cfg = write_config(tmp, world, 'log_level = "info"')
     env = dict(os.environ, NOTIFY_SOCKET=str(tmp / "notify.sock"), WATCHDOG_USEC="1000000")
     env.pop("WATCHDOG_PID", None)
     service = subprocess.Popen(

@@ -1,4 +1,4 @@
-"""The command table: --help lists what is installed; unknown commands fail with exit 2."""
+"""In the command table, --help lists what is installed and unknown commands fail with exit 2."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The console driven through a real pty: it issues a command and shows the reply and events."""
+"""The console, driven through a real pty, issues a command and shows the reply and events."""
 
 from __future__ import annotations
 

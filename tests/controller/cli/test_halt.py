@@ -1,4 +1,4 @@
-"""`cleanfleet halt`: every configured robot gets Drive 0 then Start and ends in Passive;
+"""`cleanfleet halt` gives every configured robot Drive 0 then Start, and each ends in Passive;
 unreachable ones are named, and the exit code says whether all were reached.
 
 The robots are virtual Create 2s served on TCP ports (as ser2net serves a real one), each

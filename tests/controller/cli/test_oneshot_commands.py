@@ -1,5 +1,5 @@
-"""The one-shot clients: each console command has one, and each sends what the console would;
-`cleanfleet run` refuses a control socket another instance serves, with exit 2."""
+"""Each console command has a one-shot client, and each sends what the console would; `cleanfleet
+run` refuses a control socket another instance serves, with exit 2."""
 
 from __future__ import annotations
 

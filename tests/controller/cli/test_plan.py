@@ -1,4 +1,4 @@
-"""`cleanfleet plan`: MovingAI and ROS maps in, plan JSON and picture out; bad input → exit 2."""
+"""`cleanfleet plan` turns MovingAI and ROS maps into plan JSON and picture; bad input → exit 2."""
 
 from __future__ import annotations
 

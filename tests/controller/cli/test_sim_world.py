@@ -1,4 +1,4 @@
-"""`cleanfleet sim-world` as a process: one JSON line, then robots and lasers on TCP ports."""
+"""`cleanfleet sim-world` as a process writes one JSON line, then robots and lasers on TCP ports."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The dirt bound: water-filling head time over cells is optimal, monotone, and inverts."""
+"""For the dirt bound, water-filling head time over cells is optimal, monotone, and inverts."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The paper's experiment in miniature: two runs on a small room in virtual time."""
+"""Runs the paper's experiment in miniature, as two runs on a small room in virtual time."""
 
 from __future__ import annotations
 

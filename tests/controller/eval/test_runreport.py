@@ -1,4 +1,4 @@
-"""Scoring localization against the simulator's truth: on the laser's clock, and the files."""
+"""Scores localization against the simulator's truth on the laser's clock, and checks the files."""
 
 from __future__ import annotations
 

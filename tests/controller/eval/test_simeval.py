@@ -1,5 +1,5 @@
-"""Localization in the simulated world: robots driven over their own OI and SCIP bytes, every
-scan's estimate against ground truth and against odometry alone."""
+"""Evaluates localization in the simulated world with robots driven over their own OI and SCIP
+bytes, comparing every scan's estimate with ground truth and with odometry alone."""
 
 from __future__ import annotations
 

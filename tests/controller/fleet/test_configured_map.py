@@ -1,6 +1,6 @@
-"""A configured map, then ``clean``, in virtual time on the small world: every robot is
-relocalized on start and tracked by its localizer through the clean, and a robot that is not
-where the fleet believes (1 m off its dock) is found before it is tasked."""
+"""With a configured map, then ``clean``, in virtual time on the small world, every robot is
+relocalized on start and tracked by its localizer through the clean, and a robot that is not where
+the fleet believes (1 m off its dock) is found before it is tasked."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""The dock phase in virtual time on the in-process SimWorld: robots out on the floor, sent
-home across each other's way, all reach their docks (CHARGING) within a bound."""
+"""In the dock phase, in virtual time on the in-process SimWorld, robots out on the floor and sent
+home across each other's way all reach their docks (CHARGING) within a bound."""
 
 from __future__ import annotations
 

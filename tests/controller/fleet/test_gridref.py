@@ -1,4 +1,4 @@
-"""GridRef.reading_cell_of: a dirt reading past a held cell's edge is filed under that cell."""
+"""GridRef.reading_cell_of files a dirt reading past a held cell's edge under that cell."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A short mission over real sockets: `cleanfleet sim-world` in a subprocess, the fleet here.
+"""Runs a short mission over real sockets, `cleanfleet sim-world` in a subprocess, the fleet here.
 
 The real I/O path: TCP bridges (as ser2net on a robot), pyserial's ``socket://`` URLs, a
 scaled real-time clock on both sides, and the safe shutdown seen from the world's truth.

@@ -1,4 +1,5 @@
-"""The async laser link end to end: LaserClient ⇄ in-memory link ⇄ serve_urg(VirtualURG04LX), virtual time."""
+"""Tests the async laser link end to end, LaserClient ⇄ in-memory link ⇄ serve_urg(VirtualURG04LX),
+in virtual time."""
 
 from __future__ import annotations
 

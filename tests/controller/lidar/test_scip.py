@@ -1,4 +1,5 @@
-"""SCIP 2.0 sans-I/O: codecs, checksums, the byte examples of docs/scip-notes.md §9, parser robustness."""
+"""Tests the sans-I/O SCIP 2.0 layer's codecs, checksums, the byte examples of docs/scip-notes.md
+§9, and parser robustness."""
 
 from __future__ import annotations
 

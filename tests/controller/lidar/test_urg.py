@@ -1,4 +1,5 @@
-"""The virtual URG-04LX: geometry in an analytic room, noise, error codes, laser and stream rules."""
+"""Tests the virtual URG-04LX's geometry in an analytic room, noise, error codes, and laser and
+stream rules."""
 
 from __future__ import annotations
 

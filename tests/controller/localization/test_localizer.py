@@ -1,4 +1,4 @@
-"""Localization in a known map: tracking from a known start, global relocalization, confidence."""
+"""Tests known-map localization: tracking from a known start, global relocalization, confidence."""
 
 from __future__ import annotations
 

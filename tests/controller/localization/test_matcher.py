@@ -1,4 +1,4 @@
-"""Scan matching in a synthetic room: correlative search + Gauss–Newton recover known offsets."""
+"""Scan matching in a synthetic room recovers known offsets by correlative search + Gauss–Newton."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""SLAM on a simulated loop with noisy odometry: scan matching beats odometry, loop closure
-removes drift, every scan gets a pose."""
+"""In SLAM on a simulated loop with noisy odometry, scan matching beats odometry, loop closure
+removes drift, and every scan gets a pose."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""The cleaning grid of a map: where its lattice of cells is laid, no-go zones, the fleet's
-adoption of it (controller.mapping.explore.cleaning_grid, controller.fleet.fleet_map.map_cells), and stored
-readings finding their floor on a grid laid elsewhere (controller.mission.history.history_cells)."""
+"""Tests where a map's cleaning grid lays its lattice of cells, its no-go zones, the fleet's
+adoption of it (controller.mapping.explore.cleaning_grid, controller.fleet.fleet_map.map_cells), and
+stored readings finding their floor on a grid laid elsewhere
+(controller.mission.history.history_cells)."""
 
 from __future__ import annotations
 

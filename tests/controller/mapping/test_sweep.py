@@ -1,4 +1,4 @@
-"""Sweep points: cells by walls and machines are driven close to them, never into them."""
+"""With sweep points, cells by walls and machines are driven close to them, never into them."""
 
 from __future__ import annotations
 

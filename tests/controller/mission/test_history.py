@@ -1,5 +1,5 @@
-"""Stored readings re-filed on today's grid (controller.mission.history.history_events): a reading
-that knows its cell's centre and size is shared among the cells its square overlaps, so the
+"""When stored readings are re-filed on today's grid (controller.mission.history.history_events), a
+reading that knows its cell's centre and size is shared among the cells its square overlaps, so the
 dirt per square metre survives a new map, a lattice laid elsewhere, or another cell size."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A robot recharging after a low battery is never re-tasked before ``resume_above_pct``:
+"""A robot recharging after a low battery is never re-tasked before ``resume_above_pct``, because
 the mission's plans, sweep rounds and re-plans pick robots by ``RobotUnit.available``."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Crash recovery: a clean killed part-way is closed as interrupted and the next clean resumes
+"""In crash recovery, a clean killed part-way is closed as interrupted and the next clean resumes
 it, planning only the cells the store does not record cleaned since it began.
 
 The crash is the store as a SIGKILL leaves it: a consistent copy of the database taken while

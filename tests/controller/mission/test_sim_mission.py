@@ -1,4 +1,4 @@
-"""Whole missions in virtual time: a fleet of three on the in-process simulated world.
+"""Runs whole missions in virtual time with a fleet of three on the in-process simulated world.
 
 The robots, lasers and floor are the simulator's, reached only through in-memory byte links;
 the fleet maps the floor, surveys the dirt, plans, cleans with dwell and docks.  Ground truth

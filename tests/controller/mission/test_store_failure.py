@@ -1,5 +1,5 @@
-"""A store that keeps failing (a full disk) stops the mission: its robots stop where they are
-and the mission ends FAILED saying the store failed, instead of cleaning on recording nothing."""
+"""A store that keeps failing (a full disk) stops the mission; its robots stop where they are and
+the mission ends FAILED saying the store failed, instead of cleaning on recording nothing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Motion: the path follower on a simulated unicycle, dwell, limits, and cell reservations."""
+"""Tests motion's path follower on a simulated unicycle, dwell, limits, and cell reservations."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Motion: dwell as a slow pass, corners round obstacles, bump recovery, limits, reservations."""
+"""Tests motion's dwell as a slow pass, corners round obstacles, bump recovery, limits, and
+reservations."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Pure pursuit's path geometry: the closest point searched forward, and the point s along."""
+"""Pure pursuit's path geometry searches the closest point forward and finds the point s along."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One robot agent end to end: supervisor + safety + state table + motion on a VirtualCreate2."""
+"""Tests one robot agent end to end: supervisor, safety, state table, motion on a VirtualCreate2."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One robot agent under faults: a link that ends, a drop to Passive -- and the state table's
+"""Tests one robot agent under faults (a link that ends, a drop to Passive) and the state table's
 drop recovery as a property over random event sequences."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""The link supervisor under link faults: outages, reopen storms, the stop on reconnect, and
-the encoders across a gap -- a VirtualCreate2 over in-memory links, in virtual time."""
+"""Tests the link supervisor under link faults (outages, reopen storms, the stop on reconnect, and
+the encoders across a gap) with a VirtualCreate2 over in-memory links, in virtual time."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Sensor time: the minimum-delay clock sync and the odometry history scans look poses up in."""
+"""Tests sensor time: minimum-delay clock sync and the odometry history scans look poses up in."""
 
 from __future__ import annotations
 

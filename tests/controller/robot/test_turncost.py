@@ -1,4 +1,4 @@
-"""What a turn costs: learned from tours driven to their end (controller.robot.turncost)."""
+"""What a turn costs is learned from tours driven to their end (controller.robot.turncost)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The virtual-time loop: sleeping is free, ordering is deterministic, threads freeze time."""
+"""In the virtual-time loop sleeping is free, ordering is deterministic, and threads freeze time."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fleet config validation: every error names the file and the key; the example is valid."""
+"""Fleet config validation names the file and the key in every error, and the example is valid."""
 
 from __future__ import annotations
 

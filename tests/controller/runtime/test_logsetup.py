@@ -1,4 +1,4 @@
-"""Logs: JSON lines with journald priorities under systemd, one chain for stdlib loggers,
+"""Logs are JSON lines with journald priorities under systemd, with one chain for stdlib loggers and
 repeated events rate-limited."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The planner in its worker process: same plan as in-process, in real and in virtual time."""
+"""The planner in its worker process gives the same plan as in-process, in real and virtual time."""
 
 from __future__ import annotations
 

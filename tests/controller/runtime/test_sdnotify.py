@@ -1,4 +1,4 @@
-"""sd_notify against a fake NOTIFY_SOCKET: path and abstract addresses, message order."""
+"""Tests sd_notify against a fake NOTIFY_SOCKET: path and abstract addresses, message order."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The SQLite store: round trips, never blocking the loop, and surviving SIGKILL."""
+"""The SQLite store round-trips, never blocks the loop, and survives SIGKILL."""
 
 from __future__ import annotations
 

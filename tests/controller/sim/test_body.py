@@ -1,4 +1,4 @@
-"""The simulated Create 2 body: odometry, collisions, cliffs, docking and charging."""
+"""Tests the simulated Create 2 body's odometry, collisions, cliffs, docking and charging."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Dirt in the simulated world: Poisson deposits, pick-up, conservation, the dirt sensor."""
+"""Tests the simulated world's dirt: Poisson deposits, pick-up, conservation, the dirt sensor."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""End to end over a real pty: host pyserial link <-> kernel pty <-> virtual Create 2."""
+"""Runs end to end over a real pty, host pyserial link <-> kernel pty <-> virtual Create 2."""
 
 from __future__ import annotations
 

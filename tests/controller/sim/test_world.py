@@ -1,4 +1,4 @@
-"""The simulated world: world files and maps, the in-process world, built-in Clean coverage."""
+"""Tests the simulated world's files and maps, the in-process world, and built-in Clean coverage."""
 
 from __future__ import annotations
 
