@@ -2,7 +2,7 @@
 
 :func:`command` serves one request from :data:`COMMANDS` (``status``, ``survey``, ``clean``,
 ``dock``, ``pause``, ``resume``, ``stop``, ``estop``, ``reset``, ``plan``, ``map_save``,
-``robot_enable`` / ``robot_disable``, ``log_level``); errors are :class:`ControlError` with a
+``robot_enable`` / ``robot_disable``, ``log_level``, ``keepout``); errors are :class:`ControlError` with a
 clear message.  :func:`start_mission` is how anything (a command, ``cleanfleet sim``, the
 experiment) starts a mission on a fleet, which runs it without knowing what a mission is.
 """
@@ -20,7 +20,14 @@ import structlog
 from controller.app.control import INVALID_PARAMS, METHOD_NOT_FOUND, ControlError
 from controller.fleet.events import FleetEvent
 from controller.fleet.fleet import Fleet
-from controller.fleet.fleet_map import save_map
+from controller.fleet.fleet_map import save_map, set_map
+from controller.fleet.keepout import (
+    KEEPOUT_KEY,
+    as_json,
+    in_effect,
+    parse_zones,
+    set_operator_zones,
+)
 from controller.fleet.unit import RobotUnit
 from controller.mission.context import POLL_S, cell_mask
 from controller.mission.dock import dock_one, dock_zone
@@ -287,6 +294,33 @@ async def _cmd_log_level(fleet: Fleet, params: dict[str, Any]) -> Any:
     return {"level": str(level).lower()}
 
 
+async def _cmd_keepout(fleet: Fleet, params: dict[str, Any]) -> Any:
+    """The no-go zones in effect; with ``set``, make those the operator's own (kept in the
+    store, added to the config's) and rebuild the cleaning grid on the map."""
+    if "set" in params:
+        try:
+            zones = parse_zones(params["set"])
+        except ValueError as e:
+            raise ControlError(INVALID_PARAMS, f"set: {e}") from None
+        if fleet.mission_running():
+            raise ControlError(
+                INVALID_PARAMS, "a mission is running: its plan was made without these zones; "
+                "stop it or wait for its end, then set them"
+            )  # fmt: skip
+        fleet.store.set_meta(KEEPOUT_KEY, as_json(zones))
+        await fleet.store.flush()
+        set_operator_zones(fleet, zones)
+        if fleet.occupancy is not None:
+            set_map(fleet, *fleet.occupancy)
+        log.info("keepout_set", zones=as_json(zones))
+        fleet.publish({"event": FleetEvent.KEEPOUT, "zones": as_json(in_effect(fleet))})
+    return {
+        "config": as_json(fleet.config_keepout),
+        "operator": as_json(fleet.operator_keepout),
+        "in_effect": as_json(in_effect(fleet)),
+    }
+
+
 COMMANDS: dict[str, Command] = {
     "status": _cmd_status,
     "survey": _cmd_survey,
@@ -302,4 +336,5 @@ COMMANDS: dict[str, Command] = {
     "robot_enable": _cmd_robot_enable,
     "robot_disable": _cmd_robot_disable,
     "log_level": _cmd_log_level,
+    "keepout": _cmd_keepout,
 }

@@ -22,6 +22,7 @@ import structlog
 from controller.app.commands import command
 from controller.app.control import ControlServer
 from controller.fleet.fleet import Fleet
+from controller.fleet.keepout import set_operator_zones, stored_zones
 from controller.fleet.options import FleetOptions
 from controller.robot.linkconfig import STREAM_PERIOD_S
 from controller.runtime.clock import Clock, LoopClock, ScaledClock
@@ -149,9 +150,18 @@ async def serve(
     fleet = fleet_from_config(cfg, store, clock, control.publish, speed=speed, **fleet_kw)
     fleet_box.append(fleet)
     try:
+        # The operator's no-go zones from the last run, before any map is adopted.
+        set_operator_zones(fleet, await stored_zones(store))
         if cfg.map is not None:
             adopt_map_file(fleet, cfg)
         await control.start()
+    except ValueError as e:  # the store's zones are unreadable: never run without them
+        with contextlib.suppress(Exception):
+            await control.close()
+        await asyncio.to_thread(store.close)
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+        raise ConfigError(cfg.source, "keepout", str(e)) from None
     except BaseException:
         # Nothing was opened to a robot: close what was, and say why (run.py: exit 2).
         with contextlib.suppress(Exception):

@@ -12,7 +12,7 @@ import importlib.util
 import json
 import sys
 
-BENCHES = ["oi", "planner", "sim", "slam", "fleet"]
+BENCHES = ["oi", "planner", "sim", "slam", "fleet", "chaos"]
 
 
 def _available() -> list[str]:

@@ -12,6 +12,11 @@ controller died does not linger:
 * ``{"cmd": "night", "seconds": S}`` -- ``S`` seconds of dirt fall at once (Poisson, from
   its own seeded stream), the night between two cleanings; answers
   ``{"ok": true, "cmd": "night", "seconds": S, "deposited": units}``.
+* ``{"cmd": "battery", "robot": NAME, "pct": P}`` -- set the robot's charge to ``P`` % of its
+  capacity (a fault run's low battery); answers ``{"ok": true, "cmd": "battery", ...}``.
+
+The first line also gives the world's drop-offs as ``keepout`` rectangles (x0, y0, x1, y1):
+the no-go zones a fleet config needs, since a laser does not see a pit.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from controller.runtime.clock import ScaledClock
 from controller.sim.cleanable import cleanable_floor
 from controller.sim.endpoints import Endpoint, close_endpoint, serve_pty, serve_tcp
 from controller.sim.inprocess import SimWorld
-from controller.sim.worldfile import DEFAULT_WORLD, load_world
+from controller.sim.worldfile import DEFAULT_WORLD, keepout_of, load_world
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -97,6 +102,7 @@ async def _serve(args: argparse.Namespace) -> int:
             "bounds": [round(v, 6) for v in (xmin, ymin, xmax, ymax)],
             "resolution": world.resolution,
         },
+        "keepout": [list(k) for k in keepout_of(args.world)],
         "truth": str(truth_path),
         "speed": args.speed,
         "seed": args.seed,
@@ -157,18 +163,24 @@ async def _commands(
     # Nights draw from their own stream: the world's own randomness is the same with or
     # without them.
     night_rng = np.random.default_rng([seed, 0x4E49474854])
+    reply: dict[str, Any]
     while line := await reader.readline():
         try:
             cmd = json.loads(line)
+            if cmd.get("cmd") == "battery":
+                reply = _set_battery(sim, cmd)
+                sys.stdout.write(json.dumps(reply) + "\n")
+                sys.stdout.flush()
+                continue
             if cmd.get("cmd") != "night":
-                raise ValueError(f"unknown cmd {cmd.get('cmd')!r} (known: night)")
+                raise ValueError(f"unknown cmd {cmd.get('cmd')!r} (known: night, battery)")
             seconds = float(cmd["seconds"])
             if not (math.isfinite(seconds) and 0 <= seconds <= 30 * 86_400):
                 raise ValueError(f"seconds must be in [0, 2592000], got {seconds!r}")
             units = sim.world.dirt.deposit(seconds, night_rng)
             truth.write(truth_line(sim, True))
             truth.flush()
-            reply: dict[str, Any] = {
+            reply = {
                 "ok": True,
                 "cmd": "night",
                 "seconds": seconds,
@@ -178,6 +190,16 @@ async def _commands(
             reply = {"ok": False, "error": str(exc)}
         sys.stdout.write(json.dumps(reply) + "\n")
         sys.stdout.flush()
+
+
+def _set_battery(sim: SimWorld, cmd: dict[str, Any]) -> dict[str, Any]:
+    """The ``battery`` command: one robot's charge set to a share of its capacity."""
+    pct = float(cmd["pct"])
+    if not (math.isfinite(pct) and 0 <= pct <= 100):
+        raise ValueError(f"pct must be in [0, 100], got {pct!r}")
+    device = sim.device(str(cmd["robot"]))
+    device.battery.charge_mah = device.battery.capacity_mah * pct / 100.0
+    return {"ok": True, "cmd": "battery", "robot": cmd["robot"], "pct": pct}
 
 
 def run(args: argparse.Namespace) -> int:

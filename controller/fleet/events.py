@@ -38,6 +38,8 @@ class FleetEvent(StrEnum):
     #: The clean phase ended (``coverage``).
     CLEAN_DONE = "clean_done"
     MISSION_FAILED = "mission_failed"
+    #: The no-go zones in effect changed (``zones``: ``[[x0, y0, x1, y1], ...]``).
+    KEEPOUT = "keepout"
     #: The mission ended (``status``: a :class:`~controller.mission.context.MissionStatus`).
     MISSION_END = "mission_end"
 

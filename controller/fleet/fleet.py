@@ -85,6 +85,10 @@ class Fleet:
             raise ValueError(f"robot names must be unique, got {names}")
         self.clock: Clock = clock if clock is not None else LoopClock()
         self.options = options if options is not None else FleetOptions()
+        # No-go zones: the config's (in the options it came with) and the operator's, added
+        # at run time and kept in the store (controller.fleet.keepout).
+        self.config_keepout = self.options.keepout
+        self.operator_keepout: tuple[tuple[float, float, float, float], ...] = ()
         self.store = store
         self.oi_opener = oi_opener
         self.laser_opener = laser_opener
@@ -247,6 +251,10 @@ class Fleet:
         if self._mission_task is None:
             raise RuntimeError("no mission started")
         return await self._mission_task
+
+    def dock_poses(self) -> list[tuple[float, float, float]]:
+        """Every robot's dock in the map frame, in the config's order."""
+        return [u.spec.dock for u in self.units.values()]
 
     def active_units(self) -> list[RobotUnit]:
         return [u for u in self.units.values() if u.enabled and u.failed is None]

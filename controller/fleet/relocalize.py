@@ -27,6 +27,8 @@ I8 = npt.NDArray[np.int8]
 
 #: A global answer must beat the seed's by this much confidence to be taken instead of it.
 SEED_SLACK = 0.05
+#: Tracking matches that polish a global search's answer, at most.
+POLISH_MATCHES = 4
 #: A robot's centre is at least this far from anything the map calls occupied (its body is
 #: 0.17 m round; the margin allows for a map a few centimetres off).  The global search only
 #: knows coarse free cells, and a pose half inside a wall can explain a scan of a dock's
@@ -39,6 +41,7 @@ class Found(StrEnum):
 
     SEED = "seed"  # the match around the seed was as good as any on the map
     GLOBAL = "global"  # the whole map's search found a clearly better place
+    DOCK = "dock"  # on a home base: the best of the docks' matches (its own dock first)
 
 
 @dataclass(frozen=True)
@@ -73,8 +76,48 @@ def relocalize_near(
         pose, conf, found = near, c_near, Found.SEED
     else:
         pose, conf, found = far, c_far, Found.GLOBAL
+        # The global search ends on a 2-degree grid (centimetres of error at a few metres'
+        # range); tracking matches from its answer, on the same scan, polish it (each one's
+        # prior pulls towards where it starts, so a few are needed to settle).
+        for _ in range(POLISH_MATCHES):
+            polished, c_pol = loc.update(scan, odom)
+            if c_pol < conf:
+                loc.pose, loc.confidence = pose.copy(), conf
+                break
+            settled = float(np.hypot(*(polished[:2] - pose[:2]))) < 0.005
+            pose, conf = polished, c_pol
+            if settled:
+                break
     return Relocalized(
         loc, Pose2D(float(pose[0]), float(pose[1]), float(pose[2])), float(conf), found, seed
+    )
+
+
+def relocalize_on_docks(
+    occupancy: I8,
+    resolution: float,
+    origin: tuple[float, float, float],
+    docks: list[Pose2D],
+    scan: Scan,
+    odom: F64,
+) -> Relocalized:
+    """Where ``scan`` puts a robot that is on one of ``docks`` (its own first): each dock's
+    match in the localizer's tracking window, the own dock's kept unless another's is better
+    by :data:`SEED_SLACK` (robots are put on each other's docks, but rarely)."""
+    if not docks:
+        raise ValueError("relocalize_on_docks needs at least one dock")
+    best: tuple[Localizer, F64, float] | None = None
+    for i, dock in enumerate(docks):
+        loc = Localizer(occupancy, np.array([dock.x, dock.y, dock.theta]),
+                        resolution=resolution, origin=origin)  # fmt: skip
+        pose, conf = loc.update(scan, odom)
+        slack = 0.0 if i == 0 else SEED_SLACK
+        if best is None or conf > best[2] + slack:
+            best = (loc, pose, float(conf))
+    assert best is not None  # docks is not empty
+    loc, pose, conf = best
+    return Relocalized(
+        loc, Pose2D(float(pose[0]), float(pose[1]), float(pose[2])), conf, Found.DOCK, docks[0]
     )
 
 

@@ -19,7 +19,12 @@ from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener
 from controller.fleet.options import FleetOptions, RobotSpec
 from controller.fleet.pose import VOUCH_CONFIDENCE, PoseQuality, PoseTracker, pose_array
-from controller.fleet.relocalize import LocalizerAdapter, Relocalized, relocalize_near
+from controller.fleet.relocalize import (
+    LocalizerAdapter,
+    Relocalized,
+    relocalize_near,
+    relocalize_on_docks,
+)
 from controller.lidar.link import LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.motion.cells import CellCenters
@@ -74,6 +79,8 @@ class UnitHost(Protocol):
     def occupancy(self) -> Occupancy | None: ...
 
     def publish(self, event: dict[str, Any]) -> None: ...
+
+    def dock_poses(self) -> list[tuple[float, float, float]]: ...
 
     def on_agent_report(self, agent: RobotAgent, what: str, detail: dict[str, Any]) -> None: ...
 
@@ -238,6 +245,11 @@ class RobotUnit:
                 self.log.warning("stored_pose_unreadable", error=str(exc))
         return self.pose() or Pose2D(*self.spec.dock)
 
+    def _dock_candidates(self) -> list[Pose2D]:
+        """The fleet's docks, this robot's own first."""
+        own = Pose2D(*self.spec.dock)
+        return [own, *(Pose2D(*d) for d in self.fleet.dock_poses() if Pose2D(*d) != own)]
+
     async def _relocalize(self, scan: Scan, od: Pose2D) -> None:
         gen = self._reloc_gen
         self._reloc_busy = True
@@ -248,8 +260,13 @@ class RobotUnit:
                 return
             grid, res, origin = occ
             odom = pose_array(od)
+            # On a powered home base the robot is on a dock: its contacts say so, and they
+            # are surer than any scan (see controller.fleet.relocalize).
+            docks = self._dock_candidates() if self.agent.on_dock else None
 
             def work() -> Relocalized:
+                if docks:
+                    return relocalize_on_docks(grid, res, origin, docks, scan, odom)
                 return relocalize_near(grid, res, origin, seed, scan, odom)
 
             loop = asyncio.get_running_loop()

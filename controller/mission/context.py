@@ -86,8 +86,8 @@ class DriveOutcome(StrEnum):
 
 @dataclass(frozen=True)
 class StoreLimits:
-    """When the store counts as failed for a mission: this many write batches in a row lost
-    rows, or this many rows lost since the mission began.  Past either, the mission stops its
+    """When the store counts as failed for a mission: this many write batches in a row
+    refused (their rows held or dropped), or this many rows lost since the mission began.  Past either, the mission stops its
     robots and ends FAILED, saying why: cleaning on records nothing (no dirt history, no
     cleaned cells to resume from after a crash)."""
 

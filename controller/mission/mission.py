@@ -139,8 +139,9 @@ class _StoreWatch:
         if self.tripped is not None or not self.m.store_limits.exceeded(health, self.at_start):
             return
         self.tripped = (
-            f"store failed: {health.consecutive_failed_batches} write batches in a row lost "
-            f"rows, {health.rows_dropped - self.at_start.rows_dropped} rows dropped "
+            f"store failed: {health.consecutive_failed_batches} write batches in a row "
+            f"refused, {health.rows_held} rows held in memory, "
+            f"{health.rows_dropped - self.at_start.rows_dropped} dropped "
             f"(last error: {health.last_error})"
         )
         # Stop at once (the cancel lands at the mission's next await), then end the mission.

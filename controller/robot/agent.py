@@ -291,6 +291,11 @@ class RobotAgent:
         else:
             m.now = f.t
 
+    @property
+    def on_dock(self) -> bool:
+        """The last frame's charging sources showed a powered home base."""
+        return self._on_dock
+
     def _safe_restored(self) -> bool:
         """After a drop to Passive: Safe confirmed by packet 35 and the drop's cause gone."""
         sup = self.supervisor

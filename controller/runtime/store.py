@@ -46,6 +46,7 @@ from controller.runtime.storehealth import (
     StoreHealth,
     close_interrupted,
 )
+from controller.runtime.storeschema import SCHEMA, SCHEMA_VERSION, migrate
 
 T = TypeVar("T")
 
@@ -53,59 +54,6 @@ log = structlog.get_logger("cleanfleet.store")
 
 
 DB_NAME = "cleanfleet.sqlite3"
-SCHEMA_VERSION = 3
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS missions (
-    id INTEGER PRIMARY KEY,
-    started_t REAL NOT NULL,
-    ended_t REAL,
-    status TEXT NOT NULL,
-    config TEXT NOT NULL DEFAULT '{}'
-);
-CREATE TABLE IF NOT EXISTS dirt_observations (
-    id INTEGER PRIMARY KEY,
-    mission_id INTEGER REFERENCES missions(id),
-    robot TEXT NOT NULL,
-    r INTEGER NOT NULL,
-    c INTEGER NOT NULL,
-    t REAL NOT NULL,
-    reading REAL NOT NULL,
-    x REAL,
-    y REAL,
-    cell_m REAL
-);
-CREATE INDEX IF NOT EXISTS dirt_by_cell ON dirt_observations (r, c, t);
-CREATE TABLE IF NOT EXISTS cleaning_events (
-    id INTEGER PRIMARY KEY,
-    mission_id INTEGER REFERENCES missions(id),
-    robot TEXT NOT NULL,
-    r INTEGER NOT NULL,
-    c INTEGER NOT NULL,
-    t REAL NOT NULL,
-    duration_s REAL NOT NULL,
-    x REAL,
-    y REAL,
-    cell_m REAL
-);
-CREATE INDEX IF NOT EXISTS cleaning_by_cell ON cleaning_events (r, c, t);
-CREATE TABLE IF NOT EXISTS maps (
-    id INTEGER PRIMARY KEY,
-    name TEXT NOT NULL,
-    t REAL NOT NULL,
-    yaml TEXT,
-    image BLOB,
-    path TEXT
-);
-CREATE TABLE IF NOT EXISTS robot_events (
-    id INTEGER PRIMARY KEY,
-    robot TEXT NOT NULL,
-    t REAL NOT NULL,
-    kind TEXT NOT NULL,
-    detail TEXT NOT NULL DEFAULT '{}'
-);
-"""
 
 
 @dataclass(frozen=True)
@@ -142,6 +90,21 @@ class StoreClosedError(RuntimeError):
 
 _Op = tuple[str, Sequence[Any]]  # (sql, params) queued for the writer
 
+#: Rows a full disk holds back in memory, to be written when there is room again; past it
+#: the oldest are dropped (and counted): ~100 bytes a row, so 20 MB at most.
+MAX_HELD_ROWS = 200_000
+#: Seconds between two tries of held rows while nothing new arrives.
+HELD_RETRY_S = 1.0
+#: SQLite errors that say the disk, not the row, is at fault: the rows are kept and retried.
+_DISK_ERRORS = ("disk is full", "disk i/o error", "readonly", "unable to open", "locked")
+
+
+def _disk_fault(exc: sqlite3.Error) -> bool:
+    """True for an error of the disk (full, I/O, read-only), not of the row."""
+    return isinstance(exc, sqlite3.OperationalError) and any(
+        m in str(exc).lower() for m in _DISK_ERRORS
+    )
+
 
 class Store:
     """The fleet's database.  Writes never block; reads are awaited off the loop."""
@@ -171,6 +134,9 @@ class Store:
         self.failed_batches = 0
         self.consecutive_failed_batches = 0
         self.rows_dropped = 0
+        #: Rows a disk fault held back, retried before every batch (oldest first).
+        self._held: list[_Op] = []
+        self.rows_held = 0
         self.last_error: str | None = None
         self.last_error_wall_t: float | None = None
         self._wrap = wrap_connection
@@ -191,8 +157,8 @@ class Store:
         con.execute("PRAGMA journal_mode=WAL")
         con.execute("PRAGMA synchronous=NORMAL")
         con.execute("PRAGMA foreign_keys=ON")
-        con.executescript(_SCHEMA)
-        _migrate(con)
+        con.executescript(SCHEMA)
+        migrate(con)
         con.execute(
             "INSERT INTO meta (key, value) VALUES ('schema_version', ?) "
             "ON CONFLICT(key) DO UPDATE SET value = excluded.value "
@@ -215,7 +181,13 @@ class Store:
         ready.set_result(None)
         try:
             while True:
-                item = self._queue.get()
+                try:
+                    # Held rows are tried again even when nothing new arrives.
+                    item = self._queue.get(timeout=HELD_RETRY_S if self._held else None)
+                except queue.Empty:
+                    if not self._apply(con, []):
+                        return
+                    continue
                 batch = [item]
                 # Whatever queued up while we slept or committed goes into one transaction.
                 while len(batch) < self._max_batch:
@@ -231,7 +203,9 @@ class Store:
     def _apply(self, con: sqlite3.Connection, batch: list[Any]) -> bool:
         """Run one batch: writes in a transaction, then callables (reads, flush marks)."""
         keep_going = True
-        writes = [op for op in batch if isinstance(op, tuple)]
+        writes = [*self._held, *(op for op in batch if isinstance(op, tuple))]
+        self._held = []
+        self.rows_held = 0
         if writes:
             try:
                 con.execute("BEGIN")
@@ -246,7 +220,10 @@ class Store:
                 if con.in_transaction:
                     with contextlib.suppress(sqlite3.Error):  # a full disk may refuse it too
                         con.execute("ROLLBACK")
-                self._retry_rows(con, writes, exc)
+                if _disk_fault(exc):
+                    self._hold(writes, exc)
+                else:
+                    self._retry_rows(con, writes, exc)
         for op in batch:
             if op is None:
                 keep_going = False
@@ -254,42 +231,71 @@ class Store:
                 op(con)
         return keep_going
 
-    def _retry_rows(self, con: sqlite3.Connection, writes: list[_Op], first: sqlite3.Error) -> None:
-        """One bad row must not lose the batch: retry row by row, dropping the bad ones."""
-        dropped = 0
-        last: sqlite3.Error = first
-        for sql, params in writes:
-            try:
-                con.execute(sql, params)
-                self.committed_rows += 1
-            except sqlite3.Error as exc:
-                self.errors += 1
-                dropped += 1
-                last = exc
-        if not dropped:
-            self.consecutive_failed_batches = 0
-            return
+    def _hold(self, writes: list[_Op], exc: sqlite3.Error) -> None:
+        """The disk refused the batch: keep its rows for the next try (the newest
+        :data:`MAX_HELD_ROWS`; older ones are dropped and counted)."""
+        dropped = max(0, len(writes) - MAX_HELD_ROWS)
+        self._held = writes[dropped:]
+        self.rows_held = len(self._held)
+        self.rows_dropped += dropped
+        self._failed(len(writes), dropped, exc)
+
+    def _failed(self, rows: int, dropped: int, exc: sqlite3.Error) -> None:
         self.failed_batches += 1
         self.consecutive_failed_batches += 1
-        self.rows_dropped += dropped
-        self.last_error = f"{type(last).__name__}: {last}"
+        self.last_error = f"{type(exc).__name__}: {exc}"
         self.last_error_wall_t = time.time()
-        # Every failed batch, at error level: rows lost are the fleet's memory lost.
+        # At error level: rows lost are the fleet's memory lost.  Held rows are retried every
+        # HELD_RETRY_S; a disk that stays full is logged at 1, 2, 4, 8 ... and every 64th try.
+        n = self.consecutive_failed_batches
+        if dropped == 0 and n & (n - 1) and n % 64:
+            self._notify()
+            return
         log.error(
             "store_write_failed",
-            rows=len(writes),
+            rows=rows,
             dropped=dropped,
+            held=self.rows_held,
             rows_dropped_total=self.rows_dropped,
             consecutive=self.consecutive_failed_batches,
             error=self.last_error,
             path=str(self.path),
         )
+        self._notify()
+
+    def _notify(self) -> None:
         health = self.health()
         for listener in list(self._listeners):
             try:
                 listener(health)
             except Exception:
                 log.exception("store_error_listener_failed")
+
+    def _retry_rows(self, con: sqlite3.Connection, writes: list[_Op], first: sqlite3.Error) -> None:
+        """One bad row must not lose the batch: retry row by row, dropping the bad ones."""
+        dropped = 0
+        last: sqlite3.Error = first
+        held: list[_Op] = []
+        for i, (sql, params) in enumerate(writes):
+            try:
+                con.execute(sql, params)
+                self.committed_rows += 1
+            except sqlite3.Error as exc:
+                self.errors += 1
+                last = exc
+                if _disk_fault(exc):  # the disk, not the row: hold this and the rest
+                    held = writes[i:]
+                    break
+                dropped += 1
+        if not dropped and not held:
+            self.consecutive_failed_batches = 0
+            return
+        self.rows_dropped += dropped
+        if held:
+            self._held = held[-MAX_HELD_ROWS:]
+            self.rows_held = len(self._held)
+            self.rows_dropped += len(held) - len(self._held)
+        self._failed(len(writes), dropped, last)
 
     # --- health -------------------------------------------------------------------------
 
@@ -301,6 +307,7 @@ class Store:
             failed_batches=self.failed_batches,
             consecutive_failed_batches=self.consecutive_failed_batches,
             rows_dropped=self.rows_dropped,
+            rows_held=self.rows_held,
             errors=self.errors,
             last_error=self.last_error,
             last_error_wall_t=self.last_error_wall_t,
@@ -601,14 +608,3 @@ def _cell_m(cell_m: float | None) -> float | None:
     if not (math.isfinite(size) and size > 0):
         raise ValueError(f"cell_m must be in (0, inf) m, got {cell_m!r}")
     return size
-
-
-def _migrate(con: sqlite3.Connection) -> None:
-    """Bring a store made by older code up to this schema: schema 1 had no cell centres
-    (x, y), schema 2 no cell size (cell_m). Their rows keep NULL there: read by (row, col)
-    without a centre, and as a cell of today's size without a size."""
-    for table in ("dirt_observations", "cleaning_events"):
-        have = {row[1] for row in con.execute(f"PRAGMA table_info({table})")}
-        for col in ("x", "y", "cell_m"):
-            if col not in have:
-                con.execute(f"ALTER TABLE {table} ADD COLUMN {col} REAL")

@@ -33,16 +33,19 @@ class InterruptedMission:
 class StoreHealth:
     """How the store's writes stand, for ``status`` and the mission's threshold.
 
-    A batch *failed* when at least one of its rows could not be written (its retry row by row
-    dropped them); ``consecutive_failed_batches`` counts failed batches since the last one
-    that committed whole.  ``errors`` is every SQLite error met (each failed batch, each row
-    dropped), as the store counted before."""
+    A batch *failed* when at least one of its rows could not be written; a row SQLite
+    refuses (a constraint) is dropped, rows a disk fault refused (full, I/O error, read-only)
+    are *held* in memory and written with the next batch once there is room, dropped only
+    past :data:`controller.runtime.store.MAX_HELD_ROWS`.  ``consecutive_failed_batches``
+    counts failed batches since the last one that committed whole.  ``errors`` is every
+    SQLite error met."""
 
     committed_batches: int
     committed_rows: int
     failed_batches: int
     consecutive_failed_batches: int
     rows_dropped: int
+    rows_held: int
     errors: int
     last_error: str | None
     last_error_wall_t: float | None  # time.time() of the last error

@@ -125,6 +125,15 @@ class SimWorld:
     def robots(self) -> list[SimRobot]:
         return [u.robot for u in self._units]
 
+    def device(self, name: str) -> VirtualCreate2:
+        """The virtual Create 2 of robot ``name`` (KeyError naming the robots otherwise)."""
+        for u in self._units:
+            if u.robot.name == name:
+                return u.device
+        raise KeyError(
+            f"no robot {name!r} (robots: {', '.join(u.robot.name for u in self._units)})"
+        )
+
     @property
     def bodies(self) -> list[SimBody]:
         return list(self._bodies)

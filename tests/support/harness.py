@@ -25,9 +25,16 @@ NIGHT_S = 3600.0  # the small world's dirt cycle
 
 
 def write_small_world(
-    d: Path, *, box: bool = True, hotspots: bool = True, cliff: list[float] | None = None
+    d: Path,
+    *,
+    box: bool = True,
+    hotspots: bool = True,
+    cliff: list[float] | None = None,
+    cabinet: bool = False,
 ) -> Path:
-    """A ROS map + world file: walls round the edge, one box, three docks on the south wall."""
+    """A ROS map + world file: walls round the edge, one box, three docks on the south wall.
+    With ``cabinet`` a second box stands against the west wall: the hall with one box in the
+    middle looks nearly the same turned half round, which no global search can tell apart."""
     w, h = round(W_M / RES), round(H_M / RES)
     img = np.full((h, w), 254, dtype=np.uint8)  # row 0 = top
     img[:2, :] = img[-2:, :] = 0
@@ -35,6 +42,9 @@ def write_small_world(
     if box:
         # A machine in the middle: x 2.0..2.6, y 1.6..2.2.
         img[h - int(2.2 / RES) : h - int(1.6 / RES), int(2.0 / RES) : int(2.6 / RES)] = 0
+    if cabinet:
+        # x 0.1..0.5, y 1.9..2.7: against the west wall, north of the middle.
+        img[h - int(2.7 / RES) : h - int(1.9 / RES), int(0.1 / RES) : int(0.5 / RES)] = 0
     (d / "small.pgm").write_bytes(f"P5\n{w} {h}\n255\n".encode() + img.tobytes())
     (d / "small.yaml").write_text(
         "image: small.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n"

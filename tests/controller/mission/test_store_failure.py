@@ -80,7 +80,9 @@ def test_a_full_disk_stops_the_robots_and_fails_the_mission_saying_why(
     assert summary["reason"].startswith("store failed:"), summary
     assert "disk is full" in summary["reason"]
     assert summary["coverage"] < 1.0
-    assert summary["store"]["rows_dropped"] > 0 and summary["store"]["ok"] is False
+    # Nothing lost: the refused rows wait in memory for room on the disk.
+    assert summary["store"]["rows_held"] > 0 and summary["store"]["rows_dropped"] == 0
+    assert summary["store"]["ok"] is False
     # Three failed batches come within seconds of cleaning (a row per cell and per visit).
     assert seen["after_s"] < 60.0, seen
     for states in (seen["states"], seen["later"]):

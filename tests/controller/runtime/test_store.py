@@ -294,7 +294,9 @@ class _FullDisk:
         return getattr(self.con, name)
 
 
-def test_failed_writes_are_logged_counted_and_reported(tmp_path: Path) -> None:
+def test_a_full_disk_holds_rows_logs_and_reports_and_writes_them_when_room_returns(
+    tmp_path: Path,
+) -> None:
     disks: list[_FullDisk] = []
 
     def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
@@ -312,20 +314,51 @@ def test_failed_writes_are_logged_counted_and_reported(tmp_path: Path) -> None:
             s.add_dirt("r1", (i % 7, 0), float(i), 1.0)
         s.flush_blocking()
         h = s.health()
-        assert h.rows_dropped == 200 and h.committed_rows == 1
+        # Nothing lost: the rows wait in memory for room.
+        assert h.rows_held == 200 and h.rows_dropped == 0 and h.committed_rows == 1
         assert h.failed_batches >= 1 and h.consecutive_failed_batches == h.failed_batches
         assert not h.ok and h.last_error is not None and "disk is full" in h.last_error
         assert heard and heard[-1] == h
         failed = [e for e in logs if e["event"] == "store_write_failed"]
-        assert len(failed) == h.failed_batches
+        # Logged on the 1st, 2nd, 4th, 8th ... refusal in a row, not on every retry.
+        assert 1 <= len(failed) <= h.failed_batches
         assert all(e["log_level"] == "error" for e in failed)
-        assert sum(e["dropped"] for e in failed) == 200
-        assert "disk is full" in failed[-1]["error"]
-        # Room again: the next batch commits and the run of failures is over.
+        assert failed[-1]["held"] == 200 and "disk is full" in failed[-1]["error"]
+        # Room again: the held rows go first, with no new write needed to trigger them.
         disks[0].full = False
-        s.add_dirt("r1", (0, 0), 1.0, 1.0)
+        deadline = time.monotonic() + 10
+        while s.health().rows_held and time.monotonic() < deadline:
+            time.sleep(0.05)
         s.flush_blocking()
         h = s.health()
-        assert h.ok and h.committed_rows == 2 and h.rows_dropped == 200
+        assert h.ok and h.rows_held == 0 and h.committed_rows == 201 and h.rows_dropped == 0
         assert h.as_dict()["ok"] is True
-        assert len(s.dirt_history_blocking()) == 2
+        assert len(s.dirt_history_blocking()) == 201
+
+
+def test_a_disk_full_for_long_drops_only_the_oldest_past_the_cap(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import controller.runtime.store as store_mod
+
+    monkeypatch.setattr(store_mod, "MAX_HELD_ROWS", 50)
+    disks: list[_FullDisk] = []
+
+    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
+        disks.append(_FullDisk(con))
+        return cast(sqlite3.Connection, disks[-1])
+
+    with Store(tmp_path, wrap_connection=wrap) as s:
+        disks[0].full = True
+        for i in range(120):
+            s.add_dirt("r1", (i, 0), float(i), 1.0)
+            if i % 10 == 9:
+                s.flush_blocking()
+        s.flush_blocking()
+        assert s.health().rows_held == 50 and s.health().rows_dropped == 70
+        disks[0].full = False
+        s.add_dirt("r1", (999, 0), 999.0, 1.0)
+        s.flush_blocking()
+        kept = s.dirt_history_blocking()
+        # The newest 50 held rows and the new one.
+        assert len(kept) == 51
