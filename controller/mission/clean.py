@@ -12,7 +12,7 @@ import asyncio
 from controller.fleet.events import FleetEvent
 from controller.fleet.unit import RobotUnit
 from controller.mission.context import DriveOutcome, MissionContext, Phase, cell_mask, log
-from controller.mission.dock import home_early
+from controller.mission.dock import home_early, home_on_low_battery
 from controller.mission.plan import expected_dirt, make_plan, plan_cells
 from controller.motion.cells import steps_from
 from controller.robot.state import Event
@@ -47,6 +47,8 @@ async def clean(m: MissionContext) -> None:
             outcome = await m.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
             if outcome is DriveOutcome.DONE and f.options.home_when_done:
                 await home_early(m, unit)
+            elif outcome is DriveOutcome.DOCKED:
+                await home_on_low_battery(m, unit)
             return outcome
 
         outcomes = await asyncio.gather(*(one(u, by_name[u.name]) for u in units))

@@ -43,6 +43,26 @@ def _others_need(m: MissionContext, unit: RobotUnit, zone: set[Cell]) -> bool:
     return False
 
 
+async def home_on_low_battery(m: MissionContext, unit: RobotUnit) -> bool:
+    """A low battery sent the robot home mid-floor (Seek Dock from where it finished its
+    cell): take it home by the map instead, as the dock phase does.  Seek Dock finds a dock
+    only by its beams, and from behind a machine it may see none: measured on the small hall,
+    a robot sent home beside the box sat there 280 s, holding the cell it stood in, until the
+    dock timeout.  Its ``recharging`` flag stays: it takes no task until charged."""
+    a = unit.agent
+    if a.state is not State.DOCKING or a.on_dock:
+        return a.state is State.CHARGING
+    a.command(Event.STOP)
+    clock = m.fleet.clock
+    end = clock.now() + 5.0
+    while state_now(a) is State.DOCKING and clock.now() < end:
+        await clock.sleep(POLL_S)
+    if state_now(a) is not State.IDLE:
+        return state_now(a) is State.CHARGING
+    log.info("low_battery_home_by_map", robot=unit.name)
+    return await dock_one(m, unit)
+
+
 async def home_early(m: MissionContext, unit: RobotUnit) -> bool:
     """A robot whose tour is done docks while the others still clean, instead of waiting
     in an aisle for the last one: it charges sooner, and the fleet's docking overlaps the

@@ -244,6 +244,15 @@ class CellPathFollower:
             keep = {self._steps[self._next - 1].cell}  # never updated since: the cell done
         res.release_all(self.robot, keep=keep)
 
+    def leaving(self, pose: Pose2D) -> None:
+        """The robot drives off on its own (Seek Dock to its dock) from ``pose``: keep only
+        the held cells its body still reaches into, as :meth:`stand_down` does where it
+        stands.  Called on every step of the drive, so the cells behind it are given back as
+        it goes; before, a robot sent home mid-floor held its cells until it docked, and the
+        robots finishing the floor skipped them as reserved (two cells of a clean left)."""
+        self._pose = pose
+        self.stand_down()
+
     def update(self, pose: Pose2D, now: float) -> MotionOutput:
         dt = 0.0 if self._last_t is None else max(0.0, now - self._last_t)
         self._last_t = now

@@ -149,6 +149,9 @@ class RobotAgent:
         self._maneuver_until = -1.0  # back off / undock: reverse until then
         self._undocking = False  # reversing off the dock in Full mode
         self._dock_after_cell = False
+        #: The follower of the task a robot left for its dock: its reservations are given
+        #: back cell by cell as the robot drives out of them on its way.
+        self._leaving: CellPathFollower | None = None
         self._cleaning = False
         self._cleaning_epoch = -1
         self._charged_reported = False
@@ -270,6 +273,7 @@ class RobotAgent:
             if self.state is State.CHARGING and self.reservations is not None:
                 # On its contacts the robot holds no cell: its last one may be another's way in.
                 self.reservations.release_all(self.name)
+                self._leaving = None
         self._on_dock = on_dock
         if self.state is State.CHARGING:
             frac = f.battery_frac
@@ -407,8 +411,12 @@ class RobotAgent:
             )
         for action in t.actions:
             self._do(action, t)
-        if t.changed and t.target in _STANDING and self.follower is not None:
-            self.follower.stand_down()
+        if t.changed and t.target in _STANDING:
+            # Where it stands it keeps what its body covers (the task's follower, or the one
+            # it left for its dock), and gives back the rest.
+            for f in (self.follower, self._leaving):
+                if f is not None:
+                    f.stand_down()
         return t
 
     def _do(self, action: Action, t: Transition) -> None:
@@ -453,7 +461,8 @@ class RobotAgent:
         elif action is Action.SEEK_DOCK:
             if self.follower is not None:
                 self._assigned = self.follower.remaining
-                self.follower.release()
+                # Its cells are given back as it drives out of them (see _motion_step).
+                self._leaving = self.follower
                 self.follower = None
             self._set_cleaning(False)  # brushes and vacuum off before the robot takes over
             sup.expect_mode(OIMode.PASSIVE)
@@ -462,6 +471,9 @@ class RobotAgent:
             self._report(t.target.value, {"from": t.source.value, "event": t.event.value})
 
     def _start_follower(self) -> None:
+        if self._leaving is not None:
+            self._leaving.release()
+            self._leaving = None
         if self.follower is not None:
             self.follower.release()
         self.follower = CellPathFollower(
@@ -529,6 +541,10 @@ class RobotAgent:
         if self._undocking:
             self._undocking = False
             sup.set_desired_mode(OIMode.SAFE)
+        if self.state is State.DOCKING and self._leaving is not None:
+            pose = self.pose()
+            if pose is not None:
+                self._leaving.leaving(pose)  # give back the cells it drives out of
         if self.state is State.DOCKING or self.follower is None:
             return  # Seek Dock drives itself
         pose = self.pose()
@@ -565,6 +581,8 @@ class RobotAgent:
             done = Event.SURVEY_DONE if self.state is State.SURVEY else Event.CLEAN_DONE
             dock = self._dock_after_cell
             self._assigned = self.follower.remaining
+            if dock:
+                self._leaving = self.follower  # as for SEEK_DOCK: its cells go as it leaves
             self.follower = None
             self._handle(done)
             if dock:

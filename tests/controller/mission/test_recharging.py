@@ -70,3 +70,36 @@ def test_with_every_robot_recharging_the_plan_waits_for_the_first_charged(
     seen = run_fleet(world_dir, tmp_path / "state", scenario, options=FleetOptions(seed=1))
     assert seen["waiting"] and seen["summary"]["status"] == "done"
     assert seen["planned"] == ["r2"]
+
+
+def test_a_robot_sent_home_mid_clean_goes_by_the_map_and_frees_its_cells(
+    world_dir: Path, tmp_path: Path
+) -> None:
+    """Low battery mid-tour beside the box: it finishes its cell and goes home by the map
+    (Seek Dock from there saw no dock: it sat 280 s, holding its cell, and the others left
+    a cell of the floor uncleaned), and the clean finishes without it."""
+
+    async def scenario(h: Harness) -> dict[str, Any]:
+        f, clock = h.fleet, h.clock
+        set_map(f, *map_from_world(world_dir))
+        m = start_mission(f, ("plan", "clean", "dock"))
+        r2 = f.units["r2"]
+        while not (r2.state is State.CLEAN and len(r2.agent.cells_done) >= 6):
+            await clock.sleep(0.1)
+        dev = h.sim.device("r2")
+        dev.battery.charge_mah = 0.12 * dev.battery.capacity_mah
+        low_at = clock.now()
+        home_after: float | None = None
+        r2_states: set[State] = set()
+        while m.status == "running":
+            await clock.sleep(0.2)
+            if home_after is None and r2.state is State.CHARGING:
+                home_after = clock.now() - low_at
+            if home_after is not None:
+                r2_states.add(r2.state)
+        return {"summary": await f.wait_mission(), "home_after": home_after, "states": r2_states}
+
+    seen = run_fleet(world_dir, tmp_path / "state", scenario, options=FleetOptions(seed=2))
+    assert seen["home_after"] is not None and seen["home_after"] < 60.0, seen
+    assert seen["states"] == {State.CHARGING}, seen  # never re-tasked while recharging
+    assert seen["summary"]["status"] == "done" and seen["summary"]["coverage"] == 1.0, seen
