@@ -10,6 +10,7 @@ minute of wall time.
 
 from __future__ import annotations
 
+import math
 import random
 import signal
 import socket
@@ -185,6 +186,10 @@ def test_sigkill_mid_clean_then_restart_finishes_with_nothing_cleaned_twice(
         )
         errors = run.pose_errors(st1)
         assert max(errors.values()) < 0.05, errors
+        truth = {r["name"]: r["pose"] for r in run.truth()[0]["robots"]}
+        for r in st1["robots"]:
+            turn = (r["pose"][2] - truth[r["name"]][2] + math.pi) % (2 * math.pi) - math.pi
+            assert abs(turn) < math.radians(5), (r["name"], r["pose"], truth[r["name"]])
         run.call("clean")
         st = run.wait_mission_end(300)
         second = _last_mission_id(run)
