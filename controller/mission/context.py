@@ -86,17 +86,18 @@ class DriveOutcome(StrEnum):
 
 @dataclass(frozen=True)
 class StoreLimits:
-    """When the store counts as failed for a mission: this many write batches in a row
-    refused (their rows held or dropped), or this many rows lost since the mission began.  Past either, the mission stops its
-    robots and ends FAILED, saying why: cleaning on records nothing (no dirt history, no
-    cleaned cells to resume from after a crash)."""
+    """When the store counts as failed for a mission: its writes refused for this long
+    without a break (their rows held in memory, not lost: a disk freed in time costs
+    nothing), or this many rows dropped since the mission began.  Past either, the mission
+    stops its robots and ends FAILED, saying why: cleaning on records nothing (no dirt
+    history, no cleaned cells to resume from after a crash)."""
 
-    failed_batches: int = 3
+    refused_for_s: float = 30.0
     rows_dropped: int = 1000
 
     def exceeded(self, now: StoreHealth, at_start: StoreHealth) -> bool:
         return (
-            now.consecutive_failed_batches >= self.failed_batches
+            now.failing_for_s >= self.refused_for_s
             or now.rows_dropped - at_start.rows_dropped >= self.rows_dropped
         )
 

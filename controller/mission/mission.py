@@ -139,8 +139,8 @@ class _StoreWatch:
         if self.tripped is not None or not self.m.store_limits.exceeded(health, self.at_start):
             return
         self.tripped = (
-            f"store failed: {health.consecutive_failed_batches} write batches in a row "
-            f"refused, {health.rows_held} rows held in memory, "
+            f"store failed: writes refused for {health.failing_for_s:.0f} s "
+            f"({health.consecutive_failed_batches} batches), {health.rows_held} rows held in memory, "
             f"{health.rows_dropped - self.at_start.rows_dropped} dropped "
             f"(last error: {health.last_error})"
         )

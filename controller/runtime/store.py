@@ -137,6 +137,7 @@ class Store:
         #: Rows a disk fault held back, retried before every batch (oldest first).
         self._held: list[_Op] = []
         self.rows_held = 0
+        self._failing_since: float | None = None  # monotonic start of the refusals in a row
         self.last_error: str | None = None
         self.last_error_wall_t: float | None = None
         self._wrap = wrap_connection
@@ -215,6 +216,7 @@ class Store:
                 self.committed_batches += 1
                 self.committed_rows += len(writes)
                 self.consecutive_failed_batches = 0
+                self._failing_since = None
             except sqlite3.Error as exc:
                 self.errors += 1
                 if con.in_transaction:
@@ -243,6 +245,8 @@ class Store:
     def _failed(self, rows: int, dropped: int, exc: sqlite3.Error) -> None:
         self.failed_batches += 1
         self.consecutive_failed_batches += 1
+        if self._failing_since is None:
+            self._failing_since = time.monotonic()
         self.last_error = f"{type(exc).__name__}: {exc}"
         self.last_error_wall_t = time.time()
         # At error level: rows lost are the fleet's memory lost.  Held rows are retried every
@@ -289,6 +293,7 @@ class Store:
                 dropped += 1
         if not dropped and not held:
             self.consecutive_failed_batches = 0
+            self._failing_since = None
             return
         self.rows_dropped += dropped
         if held:
@@ -311,6 +316,9 @@ class Store:
             errors=self.errors,
             last_error=self.last_error,
             last_error_wall_t=self.last_error_wall_t,
+            failing_for_s=(
+                0.0 if self._failing_since is None else time.monotonic() - self._failing_since
+            ),
         )
 
     def add_error_listener(self, fn: Callable[[StoreHealth], None]) -> None:

@@ -49,6 +49,8 @@ class StoreHealth:
     errors: int
     last_error: str | None
     last_error_wall_t: float | None  # time.time() of the last error
+    #: Seconds since the first of the refused batches in a row (0 while writes go through).
+    failing_for_s: float = 0.0
 
     @property
     def ok(self) -> bool:

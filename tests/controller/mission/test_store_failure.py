@@ -13,6 +13,7 @@ from controller.app.commands import start_mission
 from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet_map import set_map
 from controller.fleet.options import FleetOptions
+from controller.mission.context import MissionContext, StoreLimits
 from controller.robot.state import State
 from controller.runtime import store as store_module
 from tests.support.harness import map_from_world, run_fleet, write_small_world
@@ -52,6 +53,8 @@ def test_a_full_disk_stops_the_robots_and_fails_the_mission_saying_why(
 
     # The harness opens its store by this name.
     monkeypatch.setattr(store_module, "Store", FaultyStore)
+    # Refused for half a second of wall time (the store's clock) is failed here.
+    monkeypatch.setattr(MissionContext, "store_limits", StoreLimits(refused_for_s=0.5))
 
     async def scenario(h: Harness) -> dict[str, Any]:
         f, clock = h.fleet, h.clock
@@ -83,7 +86,8 @@ def test_a_full_disk_stops_the_robots_and_fails_the_mission_saying_why(
     # Nothing lost: the refused rows wait in memory for room on the disk.
     assert summary["store"]["rows_held"] > 0 and summary["store"]["rows_dropped"] == 0
     assert summary["store"]["ok"] is False
-    # Three failed batches come within seconds of cleaning (a row per cell and per visit).
-    assert seen["after_s"] < 60.0, seen
+    # Bounded: the store retries held rows every second of wall time, and each refusal is
+    # checked against the limit (virtual time runs far faster meanwhile).
+    assert seen["after_s"] < 600.0, seen
     for states in (seen["states"], seen["later"]):
         assert not {State.CLEAN, State.SURVEY} & set(states.values()), states

@@ -318,7 +318,7 @@ def test_a_full_disk_holds_rows_logs_and_reports_and_writes_them_when_room_retur
         assert h.rows_held == 200 and h.rows_dropped == 0 and h.committed_rows == 1
         assert h.failed_batches >= 1 and h.consecutive_failed_batches == h.failed_batches
         assert not h.ok and h.last_error is not None and "disk is full" in h.last_error
-        assert heard and heard[-1] == h
+        assert heard and heard[-1].rows_held == h.rows_held and not heard[-1].ok
         failed = [e for e in logs if e["event"] == "store_write_failed"]
         # Logged on the 1st, 2nd, 4th, 8th ... refusal in a row, not on every retry.
         assert 1 <= len(failed) <= h.failed_batches
