@@ -24,11 +24,14 @@ RANK = {
     **dict.fromkeys(("runtime", "robot", "motion", "mapping", "lidar", "localization", "sim"), 0),
     "fleet": 1,
     "mission": 2,
-    **dict.fromkeys(("app", "eval"), 3),
+    **dict.fromkeys(("app", "eval", "web"), 3),
     **dict.fromkeys(("cli", "bench"), 4),
 }
 # Who may import the simulator (the product never does: it cannot tell the sim from robots).
 SIM_USERS = ("controller.sim", "controller.eval", "controller.bench", "controller.cli")
+# Who may import the dashboard: the commands that start it and the benchmark that measures it
+# (the service is handed it as a hook, so app never imports it).
+WEB_USERS = ("controller.web", "controller.cli", "controller.bench")
 MAX_LINES = 650
 
 
@@ -105,6 +108,8 @@ def violations(g: Mapping[str, set[str]]) -> list[str]:
                 why = "oi and planner import nothing of controller"
             elif _in(b, "controller.sim") and not any(_in(a, p) for p in SIM_USERS):
                 why = "only sim, eval, bench and cli import the simulator"
+            elif _in(b, "controller.web") and not any(_in(a, p) for p in WEB_USERS):
+                why = "only cli and bench import the dashboard"
             elif _in(a, "controller.fleet") and _in(b, "controller.mission"):
                 why = "the fleet never imports the mission"
             elif _in(a, "controller.bench") and _in(b, "controller.cli"):
@@ -164,6 +169,7 @@ def test_the_checker_sees_a_circle_and_forbidden_arrows() -> None:
         "planner.plan": {"controller.runtime.clock"},
         "controller.robot.agent": {"controller.sim.world", "controller.fleet.unit"},
         "controller.bench.fleet": {"controller.cli.sim"},
+        "controller.app.service": {"controller.web.server"},
     }
     assert cycles(g) == [["controller.fleet.fleet", "controller.mission.clean"]]
     assert set(violations(g)) == {
@@ -172,6 +178,7 @@ def test_the_checker_sees_a_circle_and_forbidden_arrows() -> None:
         "controller.robot.agent -> controller.sim.world: only sim, eval, bench and cli import the simulator",
         "controller.robot.agent -> controller.fleet.unit: robot is below fleet",
         "controller.bench.fleet -> controller.cli.sim: benchmarks do not import the command line",
+        "controller.app.service -> controller.web.server: only cli and bench import the dashboard",
     }
 
 

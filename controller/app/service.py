@@ -14,8 +14,8 @@ import contextlib
 import dataclasses
 import math
 import signal
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, Protocol
 
 import structlog
 
@@ -37,6 +37,20 @@ log = structlog.get_logger("service")
 #: (controller.cli.sim.JITTER_S, measured there).  Real robots (no ``--speed``) keep the
 #: fleet's own three stream periods.
 SCALED_JITTER_S = 0.1
+
+
+class Extension(Protocol):
+    """Something the service runs beside the fleet (the dashboard): it sees every fleet
+    event and is closed after the robots are stopped."""
+
+    def publish(self, event: dict[str, Any]) -> None: ...
+
+    async def close(self) -> None: ...
+
+
+#: Starts an extension on the fleet (None: the config turned it off); it is given by the
+#: caller (``cleanfleet run``), so the service needs no import of what it starts.
+ExtensionFactory = Callable[[Fleet, FleetConfig], Awaitable[Extension | None]]
 
 
 def fleet_from_config(
@@ -117,6 +131,7 @@ async def serve(
     connect_timeout_s: float = 30.0,
     stop: asyncio.Event | None = None,
     speed: float | None = None,
+    extensions: Sequence[ExtensionFactory] = (),
     **fleet_kw: Any,
 ) -> int:
     """Run the fleet until SIGTERM/SIGINT (or ``stop`` is set); return the exit code.
@@ -146,14 +161,28 @@ async def serve(
         return await command(fleet_box[0], method, params)
 
     control = ControlServer(handler, cfg.control_socket, tcp=cfg.tcp_control)
-    fleet = fleet_from_config(cfg, store, clock, control.publish, speed=speed, **fleet_kw)
+    running: list[Extension] = []
+
+    def publish(event: dict[str, Any]) -> None:
+        control.publish(event)
+        for ext in running:
+            ext.publish(event)
+
+    fleet = fleet_from_config(cfg, store, clock, publish, speed=speed, **fleet_kw)
     fleet_box.append(fleet)
     try:
         if cfg.map is not None:
             adopt_map_file(fleet, cfg)
         await control.start()
+        for start in extensions:
+            ext = await start(fleet, cfg)
+            if ext is not None:
+                running.append(ext)
     except BaseException:
         # Nothing was opened to a robot: close what was, and say why (run.py: exit 2).
+        for ext in running:
+            with contextlib.suppress(Exception):
+                await ext.close()
         with contextlib.suppress(Exception):
             await control.close()
         await asyncio.to_thread(store.close)
@@ -190,6 +219,9 @@ async def serve(
         run_task.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await run_task
+        for ext in running:
+            with contextlib.suppress(Exception):
+                await ext.close()
         with contextlib.suppress(Exception):
             await control.close()
         await asyncio.to_thread(store.close)

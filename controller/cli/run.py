@@ -42,10 +42,18 @@ def run(args: argparse.Namespace) -> int:
     from controller.app.control import ControlSocketError
     from controller.app.service import serve
     from controller.runtime.logsetup import configure_logging
+    from controller.web.server import DashboardError, start_dashboard
 
     configure_logging(cfg.log_level)
     try:
-        return asyncio.run(serve(cfg, connect_timeout_s=args.connect_timeout, speed=args.speed))
+        return asyncio.run(
+            serve(
+                cfg,
+                connect_timeout_s=args.connect_timeout,
+                speed=args.speed,
+                extensions=(start_dashboard,),
+            )
+        )
     except ConfigError as e:  # e.g. the configured map cannot be read: robots were never moved
         print(f"cleanfleet: {e}", file=sys.stderr)
         return 2
@@ -53,4 +61,7 @@ def run(args: argparse.Namespace) -> int:
         # Another instance serves this socket (or the path cannot be one): restarting would
         # not help, and exit 2 keeps systemd from trying (RestartPreventExitStatus=2).
         print(f"cleanfleet: {cfg.source}: fleet.control_socket: {e}", file=sys.stderr)
+        return 2
+    except DashboardError as e:  # its port is taken, or it may not listen there
+        print(f"cleanfleet: {cfg.source}: dashboard: {e.strerror}", file=sys.stderr)
         return 2

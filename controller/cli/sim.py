@@ -19,15 +19,18 @@ import contextlib
 import datetime as dt
 import json
 import math
+import os
 import resource
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import IO, Any
 
-from controller.app.commands import start_mission
+from controller.app.commands import command, start_mission
+from controller.app.control import SUN_PATH_MAX, ControlServer
 from controller.fleet.fleet import Fleet
 from controller.fleet.options import FleetOptions, RobotSpec
 from controller.robot.linkconfig import STREAM_PERIOD_S
@@ -79,6 +82,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="do not mark the world's drop-offs as no-go zones (robots will find the pit)",
     )
     parser.add_argument("--timeout", type=float, default=1800.0, help="wall-clock limit (s)")
+    parser.add_argument(
+        "--no-dashboard",
+        action="store_true",
+        help="serve no web dashboard (default: one on loopback)",
+    )
+    parser.add_argument(
+        "--dashboard-port",
+        type=int,
+        default=None,
+        help="the dashboard's port (default 8780, or a free one when that is taken)",
+    )
+    parser.add_argument(
+        "--socket",
+        type=Path,
+        default=None,
+        help="the control socket for `cleanfleet console --socket` (default: RUNDIR/control.sock)",
+    )
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -107,6 +127,19 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--night must be in [0, 86400] s, got {args.night}")
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise SystemExit(f"--timeout must be > 0 s, got {args.timeout}")
+    if args.dashboard_port is not None and not 0 <= args.dashboard_port <= 65535:
+        raise SystemExit(f"--dashboard-port must be in 0..65535, got {args.dashboard_port}")
+
+
+def socket_path(args: argparse.Namespace, out: Path) -> Path:
+    """Where the control socket goes: ``--socket``, else the run directory's ``control.sock``,
+    else (a run directory too deep for a Unix socket's 107 bytes) one in the temp directory."""
+    if args.socket is not None:
+        return Path(args.socket).absolute()
+    path = (out / "control.sock").absolute()
+    if len(os.fsencode(str(path))) <= SUN_PATH_MAX:
+        return path
+    return Path(tempfile.gettempdir()) / f"cleanfleet-sim-{os.getpid()}.sock"
 
 
 # --- the world subprocess --------------------------------------------------------------------
@@ -242,7 +275,31 @@ async def _control(
         keepout=() if args.no_keepout else keepout_of(args.world),
     )
     store = Store(out / "state")
-    fleet = Fleet(specs, store, clock=clock, options=options)
+    control: ControlServer | None = None
+    dashboard: Any = None
+
+    def publish(event: dict[str, Any]) -> None:
+        if control is not None:
+            control.publish(event)
+        if dashboard is not None:
+            dashboard.publish(event)
+
+    fleet = Fleet(specs, store, clock=clock, options=options, publish=publish)
+
+    async def handler(method: str, params: dict[str, Any]) -> Any:
+        return await command(fleet, method, params)
+
+    control = ControlServer(handler, socket_path(args, out))
+    await control.start()
+    print(
+        f"control socket: {control.socket_path}  (cleanfleet console --socket {control.socket_path})"
+    )
+    if not args.no_dashboard:
+        from controller.runtime.config import DashboardConfig
+        from controller.web.server import Dashboard
+
+        dashboard = Dashboard(fleet, DashboardConfig(port=args.dashboard_port))
+        print(f"dashboard: {await dashboard.start()}")
 
     async def skip(seconds: float) -> None:
         await night_in_world(proc, clock, seconds)
@@ -263,14 +320,16 @@ async def _control(
         t_sim = await _truth_time(truth_path)
         if t_sim is not None:
             offset = t_sim - clock.now()
-        start_mission(fleet)
+        mission = start_mission(fleet)
         mission_task = fleet.mission_task
         assert mission_task is not None
         deadline = wall0 + args.timeout
-        while not mission_task.done():
+        # Until the last mission ends: an operator's `dock` (console, dashboard) replaces the
+        # mission with a dock mission, and the run goes on until that one has them home.
+        while fleet.mission_running():
             progress.draw(time.perf_counter())
             if time.perf_counter() > deadline:
-                mission_task.cancel()
+                fleet.cancel_mission()
                 break
             await clock.sleep(0.5 * args.speed)  # half a wall second
         progress.draw(time.perf_counter(), force=True)
@@ -282,8 +341,10 @@ async def _control(
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await asyncio.wait_for(fleet_task, 5.0)
         loop.remove_signal_handler(signal.SIGTERM)
+        if dashboard is not None:
+            await dashboard.close()
+        await control.close()
     wall = time.perf_counter() - wall0
-    mission = fleet.mission
     truth = read_truth(truth_path) if truth_path.exists() else []
     report = write_run_dir(
         out,
@@ -340,6 +401,14 @@ def run(args: argparse.Namespace) -> int:
     except asyncio.CancelledError:  # SIGTERM
         print("terminated: robots stopped, world stopped", file=sys.stderr)
         return 143
+    except OSError as e:  # the control socket or the dashboard's port: before any robot moved
+        from controller.app.control import ControlSocketError
+        from controller.web.server import DashboardError
+
+        if not isinstance(e, ControlSocketError | DashboardError):
+            raise
+        print(f"cleanfleet sim: {e.strerror or e}", file=sys.stderr)
+        return 2
     finally:
         stop_world(proc)
         world_log.close()

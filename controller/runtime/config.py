@@ -8,6 +8,7 @@ the single source of the defaults it shows.
 
 from __future__ import annotations
 
+import ipaddress
 import itertools
 import math
 import os
@@ -112,6 +113,41 @@ class DwellConfig:
     seconds: tuple[float, ...] = (0, 1, 1.5, 2, 2.5, 3)
 
 
+#: The dashboard's port when the config names none (``cleanfleet run`` and ``cleanfleet sim``
+#: fall back to a free port when it is taken; a port the config names is used or fails).
+DEFAULT_DASHBOARD_PORT = 8780
+#: A token shorter than this is a password, not a secret: refused.
+DASHBOARD_TOKEN_MIN = 16
+
+
+def is_loopback(host: str) -> bool:
+    """True when ``host`` (a name or an address) can only be reached from this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name other than localhost may resolve to anything
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    """The ``[dashboard]`` section: where the web dashboard listens and its token.
+
+    Beyond loopback a token is required (the config is refused without one), and every
+    request must carry it; on loopback a token, when set, is required as well."""
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    #: None: DEFAULT_DASHBOARD_PORT, or a free port when that one is taken.
+    port: int | None = None
+    token: str | None = field(default=None, repr=False)
+
+    @property
+    def loopback(self) -> bool:
+        return is_loopback(self.host)
+
+
 @dataclass(frozen=True)
 class FleetConfig:
     name: str
@@ -126,10 +162,12 @@ class FleetConfig:
     battery: BatteryConfig = field(default_factory=BatteryConfig)
     dwell: DwellConfig = field(default_factory=DwellConfig)
     keepout: tuple[Keepout, ...] = ()
+    dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     source: str = "<memory>"
 
 
-_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell", "keepout"}
+_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell", "keepout", "dashboard"}
+_DASHBOARD_KEYS = {"enabled", "host", "port", "token", "token_file"}
 _FLEET_KEYS = {
     "name",
     "state_dir",
@@ -336,6 +374,48 @@ def _keepouts(c: _Checker, raw: Any) -> tuple[Keepout, ...]:
     return tuple(out)
 
 
+def _dashboard(c: _Checker, raw: dict[str, Any]) -> DashboardConfig:
+    c.unknown(raw, _DASHBOARD_KEYS, "dashboard")
+    enabled = raw.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise c.fail("dashboard.enabled", f"must be true or false, got {enabled!r}")
+    host = c.string(raw, "host", "dashboard.host", "127.0.0.1").strip()
+    port: int | None = None
+    if "port" in raw:
+        p = raw["port"]
+        if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p <= 65535:
+            raise c.fail(
+                "dashboard.port", f"must be an integer in 0..65535 (0: any free), got {p!r}"
+            )
+        port = p
+    if "token" in raw and "token_file" in raw:
+        raise c.fail(
+            "dashboard.token_file", "give dashboard.token or dashboard.token_file, not both"
+        )
+    token: str | None = None
+    key = "dashboard.token"
+    if "token" in raw:
+        token = c.string(raw, "token", key).strip()
+    elif "token_file" in raw:
+        key = "dashboard.token_file"
+        tpath = Path(c.string(raw, "token_file", key))
+        try:
+            token = tpath.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as e:
+            raise c.fail(key, f"cannot read {tpath}: {e}") from None
+    if token is not None and (
+        len(token) < DASHBOARD_TOKEN_MIN or any(ch.isspace() for ch in token)
+    ):
+        raise c.fail(key, f"the token must be at least {DASHBOARD_TOKEN_MIN} characters, no spaces")
+    if enabled and token is None and not is_loopback(host):
+        raise c.fail(
+            "dashboard.host",
+            f"{host!r} is beyond loopback: set dashboard.token (or token_file) to bind there, "
+            "or keep 127.0.0.1 and reach it by ssh -L",
+        )
+    return DashboardConfig(enabled, host, port, token)
+
+
 def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetConfig:
     """Validate a parsed TOML document; raise :class:`ConfigError` naming file and key."""
     c = _Checker(path)
@@ -462,6 +542,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
 
     keepout = _keepouts(c, data.get("keepout"))
     _path_problems(c, state_dir, control_socket, map_path)
+    dashboard = _dashboard(c, c.table(data, "dashboard"))
 
     return FleetConfig(
         name=name,
@@ -476,6 +557,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         battery=BatteryConfig(dock_below, resume),
         dwell=DwellConfig(edges, seconds),
         keepout=keepout,
+        dashboard=dashboard,
         source=str(path),
     )
 
