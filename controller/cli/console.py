@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import datetime as dt
 import json
 import sys
 from pathlib import Path
@@ -80,10 +81,16 @@ async def call_robots(client: ControlClient, method: str, params: dict[str, Any]
     return {"result": results}
 
 
-def _format_event(ev: dict[str, Any]) -> str:
+def format_event(ev: dict[str, Any], received: dt.datetime | None = None) -> str:
+    """A live event for people: local wall-clock time, then the robot, the kind and the rest.
+
+    Stamped when it arrives (events come live, milliseconds after they happen): the fleet's
+    own ``t`` is its monotonic clock, meaningless to a person (and, in a sim, scaled)."""
+    when = (received or dt.datetime.now()).strftime("%H:%M:%S.%f")[:-3]
     kind = ev.get("event", "?")
-    rest = " ".join(f"{k}={v}" for k, v in ev.items() if k != "event")
-    return f"* {kind} {rest}"
+    robot = ev.get("robot")
+    rest = " ".join(f"{k}={v}" for k, v in ev.items() if k not in ("event", "robot", "t"))
+    return f"{when} * {kind}" + (f" {robot}" if robot else "") + (f" {rest}" if rest else "")
 
 
 async def _console(args: argparse.Namespace) -> int:
@@ -109,7 +116,7 @@ async def _console(args: argparse.Namespace) -> int:
     async def show_events() -> None:
         while True:
             ev = await client.events.get()
-            print(_format_event(ev))
+            print(format_event(ev))
 
     print(
         f"cleanfleet console — robots: {', '.join(robots) or 'none'}; `help` lists commands, Ctrl-D quits"
