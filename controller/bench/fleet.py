@@ -12,6 +12,8 @@ robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.
 * localization throughput: every robot's tracker matching every scan on the thread pool
   (its worst case), scans matched per second in total and per robot, against the rate
   needed to match a robot at top speed (0.5 m/s) every 10 cm;
+* on the first size, the web dashboard's cost: the loop lag with two event-stream clients
+  connected against none just before and after (:mod:`controller.bench.dashboard`);
 * the loop lag while ``planner.plan`` computes a 10,000-cell plan in the worker process
   (:mod:`controller.runtime.planwork`, as the mission does), with two baselines: the same plan on
   the loop (the stall it avoids) and on a thread (which shares the loop's GIL).
@@ -67,7 +69,9 @@ def _dock_pose(dock: Any) -> tuple[float, float, float]:
     return (float(x), float(y), float(th))
 
 
-async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> dict[str, Any]:
+async def _fleet_phase(
+    n: int, seconds: float, world: Path, laser_skip: int, dashboard: bool = False
+) -> dict[str, Any]:
     from controller.fleet.fleet import Fleet
     from controller.fleet.options import FleetOptions, RobotSpec
     from controller.localization.localizer import Localizer
@@ -98,6 +102,11 @@ async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> 
             frames1 = sum(u.agent.supervisor.stats.frames for u in fleet.units.values())
             stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
             cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
+            dash_cost = None
+            if dashboard:
+                from controller.bench.dashboard import dashboard_cost
+
+                dash_cost = await dashboard_cost(fleet, seconds, _probe)
 
             # Localization at its worst: every scan of every robot matched, off the loop.
             spec = json.loads(Path(world).read_text())
@@ -144,6 +153,7 @@ async def _fleet_phase(n: int, seconds: float, world: Path, laser_skip: int) -> 
             "match_ms_mean": 1000.0 * spent / total if total else None,
             "loop_lag_ms": loc_lag,
         },
+        "dashboard": dash_cost,
         "targets_met": {
             "loop_lag_p99": lag["p99_ms"] <= TARGET_LAG_P99_MS,
             "cpu_per_robot": cpu_pct / n <= TARGET_CPU_PCT_PER_ROBOT,
@@ -221,7 +231,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     idle = await _probe(min(args.seconds, 3.0))
     fleets = []
     for n in sizes:
-        fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip))
+        # The dashboard's cost on the first (smallest) fleet: three robots by default.
+        first = n == sizes[0]
+        fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip, first))
         # Each phase on a clean heap: the cyclic GC's pass over a 32-robot fleet's leftovers
         # stalled the next phase's loop by 28-54 ms, which was charged to planning.
         gc.collect()

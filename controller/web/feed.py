@@ -85,8 +85,12 @@ def versions(fleet: Fleet) -> Versions:
     return Versions(map_v, 0 if plan is None else id(plan) & 0x7FFFFFFF)
 
 
-def state(fleet: Fleet) -> dict[str, Any]:
-    """The live view: every robot, the mission's progress, the loop's health, the versions."""
+def state(fleet: Fleet, loop_lag: dict[str, float] | None = None) -> dict[str, Any]:
+    """The live view: every robot, the mission's progress, the loop's health, the versions.
+
+    ``loop_lag``: the lag probe's figures when the caller has them (they cost a percentile over
+    the probe's window, most of a snapshot's time: the dashboard refreshes them now and then);
+    None reads them now."""
     robots = []
     for u in fleet.units.values():
         latest = u.agent.supervisor.latest
@@ -136,7 +140,7 @@ def state(fleet: Fleet) -> dict[str, Any]:
         "robots": robots,
         "mission": mission,
         "running": fleet.mission_running(),
-        "loop_lag": fleet.lag.stats(),
+        "loop_lag": fleet.lag.stats() if loop_lag is None else loop_lag,
         "map_version": v.map,
         "plan_version": v.plan,
     }

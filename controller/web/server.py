@@ -28,6 +28,8 @@ import contextlib
 import errno
 import hmac
 import socket
+import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +71,9 @@ PAGE_FILES = ("index.html", "app.js", "style.css")
 #: Seconds between two state messages: four a second looks live to a person and costs the
 #: loop one snapshot per period however many browsers watch (it is encoded once for all).
 PERIOD_S = 0.25
+#: The loop lag's figures are refreshed every this many state messages (5 s): their percentiles
+#: over the probe's window took most of a snapshot's time (0.9 of 1.05 ms on a loaded machine).
+LAG_EVERY = 20
 #: Browsers at once; one more gets 503.
 MAX_CLIENTS = 16
 #: A write to one browser taking longer than this ends that browser's stream.
@@ -118,6 +123,8 @@ class Dashboard:
         self._runner: web.AppRunner | None = None
         self._ticker: asyncio.Task[None] | None = None
         self._closing = False
+        #: Seconds each state snapshot took to build, encode and queue (``bench fleet``).
+        self.tick_s: deque[float] = deque(maxlen=10_000)
 
     # -- life ---------------------------------------------------------------------------------
     @property
@@ -201,11 +208,18 @@ class Dashboard:
     async def _tick(self) -> None:
         # Paced in the loop's seconds, for a person's eyes (wall time in a deployment and in
         # `cleanfleet sim`, virtual time in tests): the fleet's clock may run faster.
+        lag: dict[str, float] | None = None
+        n = 0
         while True:
             if self.clients:
-                msg = sse("state", dumps(state(self.fleet)))
+                t0 = time.perf_counter()  # the machine's own cost, on the real clock
+                if n % LAG_EVERY == 0:
+                    lag = self.fleet.lag.stats()
+                n += 1
+                msg = sse("state", dumps(state(self.fleet, lag)))
                 for c in self.clients:
                     c.push_state(msg)
+                self.tick_s.append(time.perf_counter() - t0)
             await asyncio.sleep(self.period_s)
 
     # -- security -----------------------------------------------------------------------------
