@@ -92,7 +92,8 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
     )
     errors: list[str] = []
     # A picture for the docs shows a clean well under way; the test needs only a few cells.
-    cells_for_shot = 150 if os.environ.get("CLEANFLEET_SCREENSHOT") else 20
+    for_docs = bool(os.environ.get("CLEANFLEET_SCREENSHOT"))
+    cells_for_shot = 120 if for_docs else 20
     try:
         with sync_playwright() as p:
             ctx = p.chromium.launch_persistent_context(
@@ -145,7 +146,7 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
             _wait(
                 "cells done drawn",
                 lambda: page.evaluate("Object.values(view.done).flat().length") >= cells_for_shot,
-                180,
+                600 if for_docs else 180,
             )
             shot = os.environ.get("CLEANFLEET_SCREENSHOT") or str(tmp / "dashboard.png")
             page.screenshot(path=shot)

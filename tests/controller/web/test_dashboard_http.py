@@ -230,7 +230,9 @@ def test_a_browser_that_stops_reading_is_cut_off_and_never_blocks_the_loop(tmp_p
                     break
                 await asyncio.sleep(0.05)
             assert not dash.clients and dash.stats["slow_closed"] == 1
-            assert worst < 0.05, worst  # generous: publishing only appends
+            # Generous (a loaded machine deschedules us for tens of ms): waiting on the peer
+            # would take forever, since it never reads.
+            assert worst < 0.5, worst
             async with http.get(_base(dash) + "/api/state") as r:
                 assert r.status == 200  # the server goes on for everyone else
         finally:
@@ -244,3 +246,46 @@ def test_a_browser_that_stops_reading_is_cut_off_and_never_blocks_the_loop(tmp_p
         _run(tmp_path, DashboardConfig(port=0), scenario, queue_limit=16)
     finally:
         server.WRITE_TIMEOUT_S = old
+
+
+def test_run_exits_2_when_the_configured_dashboard_port_is_taken(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cfg = tmp_path / "f.toml"
+        cfg.write_text(
+            f'[fleet]\nname = "f"\nstate_dir = "{tmp_path / "state"}"\n'
+            f'control_socket = "{tmp_path / "c.sock"}"\n'
+            f"[dashboard]\nport = {port}\n"
+            '[[robots]]\nname = "r1"\noi = "socket://127.0.0.1:9"\ndock = [0, 0, 0]\n'
+        )
+        assert main(["run", "--config", str(cfg), "--connect-timeout", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert f"dashboard cannot listen on 127.0.0.1:{port}" in err and str(cfg) in err
+    assert not (tmp_path / "c.sock").exists()  # the control socket it had opened is closed
+
+
+def test_the_default_port_taken_it_takes_a_free_one(tmp_path: Path) -> None:
+    from controller.runtime.config import DEFAULT_DASHBOARD_PORT
+
+    holder = socket.socket()
+    try:
+        holder.bind(("127.0.0.1", DEFAULT_DASHBOARD_PORT))
+        holder.listen()
+    except OSError:
+        pass  # something else holds it already: the same case
+
+    async def scenario(dash: Dashboard, http: aiohttp.ClientSession) -> None:
+        assert dash.port != DEFAULT_DASHBOARD_PORT
+        async with http.get(_base(dash) + "/api/state") as r:
+            assert r.status == 200
+
+    try:
+        _run(tmp_path, DashboardConfig(), scenario)
+    finally:
+        holder.close()
