@@ -307,21 +307,33 @@ function occupancyImage(o) {
   return c;
 }
 
-// The world's extent on the map: the occupancy map, else the grid, else the docks.
+// The world's extent on the map: the occupancy map, else the grid, else the docks; grown to
+// hold every robot, so that one whose pose left the map (lost, or a map still growing) shows.
 function extent() {
   const m = view.map;
+  let box = null;
   if (m && m.occupancy) {
     const o = m.occupancy;
-    return [o.origin[0], o.origin[1], o.origin[0] + o.cols * o.resolution, o.origin[1] + o.rows * o.resolution];
-  }
-  if (m && m.grid) {
+    box = [o.origin[0], o.origin[1], o.origin[0] + o.cols * o.resolution, o.origin[1] + o.rows * o.resolution];
+  } else if (m && m.grid) {
     const g = m.grid;
-    return [g.origin[0], g.origin[1], g.origin[0] + g.cols * g.cell_size, g.origin[1] + g.rows * g.cell_size];
+    box = [g.origin[0], g.origin[1], g.origin[0] + g.cols * g.cell_size, g.origin[1] + g.rows * g.cell_size];
   }
-  const pts = (view.state ? view.state.robots : []).flatMap((r) => [r.dock, r.pose]).filter(Boolean);
-  if (!pts.length) return [0, 0, 10, 10];
-  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
-  return [Math.min(...xs) - 5, Math.min(...ys) - 5, Math.max(...xs) + 5, Math.max(...ys) + 5];
+  const robots = view.state ? view.state.robots : [];
+  const pts = robots.flatMap((r) => (box ? [r.pose] : [r.dock, r.pose])).filter(Boolean);
+  const pad = box ? 2 * ROBOT_RADIUS_M : 5;
+  if (!box && !pts.length) return [0, 0, 10, 10];
+  if (!box) box = [Infinity, Infinity, -Infinity, -Infinity];
+  for (const p of pts) {
+    box = [Math.min(box[0], p[0] - pad), Math.min(box[1], p[1] - pad), Math.max(box[2], p[0] + pad), Math.max(box[3], p[1] + pad)];
+  }
+  return box;
+}
+
+// The map picture's own extent (it may be smaller than the view's).
+function mapBox() {
+  const o = view.map && view.map.occupancy;
+  return o ? [o.origin[0], o.origin[1], o.origin[0] + o.cols * o.resolution, o.origin[1] + o.rows * o.resolution] : null;
 }
 
 function transform(W, H) {
@@ -358,9 +370,10 @@ function draw() {
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
   ctx.clearRect(0, 0, W, H);
   const T = transform(W, H);
-  if (view.mapImage) {
+  const mb = mapBox();
+  if (view.mapImage && mb) {
     ctx.imageSmoothingEnabled = false;
-    ctx.drawImage(view.mapImage, T.ox, T.oy, (T.x1 - T.x0) * T.s, (T.y1 - T.y0) * T.s);
+    ctx.drawImage(view.mapImage, T.x(mb[0]), T.y(mb[3]), (mb[2] - mb[0]) * T.s, (mb[3] - mb[1]) * T.s);
   }
   const g = view.map && view.map.grid;
   if (g) {

@@ -74,6 +74,9 @@ def _wait(what: str, cond: Callable[[], Any], timeout_s: float, step_s: float = 
         time.sleep(step_s)
 
 
+# Its waits add up to more than the suite's 300 s per test; it takes about a minute on a
+# quiet 2-core machine.
+@pytest.mark.timeout(900)
 def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
     sync_playwright = _browser_or_skip()
     tmp = Path(tempfile.mkdtemp(prefix="cf-web-", dir="/tmp"))
