@@ -27,7 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from controller.app.commands import command, start_mission
 from controller.app.control import SUN_PATH_MAX, ControlServer
@@ -37,6 +37,9 @@ from controller.robot.linkconfig import STREAM_PERIOD_S
 from controller.runtime.clock import ScaledClock
 from controller.runtime.store import Store
 from controller.sim.launch import start_world, stop_world
+
+if TYPE_CHECKING:
+    from controller.web.server import Dashboard
 
 _BAR = 30
 # Wall seconds of scheduling jitter the watchdogs tolerate in a sim run: two processes on a
@@ -276,7 +279,7 @@ async def _control(
     )
     store = Store(out / "state")
     control: ControlServer | None = None
-    dashboard: Any = None
+    dashboard: Dashboard | None = None
 
     def publish(event: dict[str, Any]) -> None:
         if control is not None:
@@ -298,8 +301,14 @@ async def _control(
         from controller.runtime.config import DashboardConfig
         from controller.web.server import Dashboard
 
-        dashboard = Dashboard(fleet, DashboardConfig(port=args.dashboard_port))
-        print(f"dashboard: {await dashboard.start()}")
+        dash = Dashboard(fleet, DashboardConfig(port=args.dashboard_port))
+        try:
+            print(f"dashboard: {await dash.start()}")
+        except BaseException:
+            await control.close()  # no robot was moved: nothing else to undo but the store
+            await store.aclose()
+            raise
+        dashboard = dash
 
     async def skip(seconds: float) -> None:
         await night_in_world(proc, clock, seconds)
