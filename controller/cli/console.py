@@ -27,7 +27,7 @@ from controller.runtime.config import ConfigError
 
 METHODS = [
     "status", "survey", "clean", "dock", "pause", "resume", "stop", "estop", "reset", "plan",
-    "map_save", "robot_enable", "robot_disable", "log_level",
+    "map_save", "robot_enable", "robot_disable", "log_level", "keepout",
 ]  # fmt: skip
 
 

@@ -1,5 +1,5 @@
 """Implements `cleanfleet status | survey | clean | dock | pause | resume | stop | estop |
-reset | ...`, each one request on the control socket.
+reset | keepout | ...`, each one request on the control socket.
 
 Every console command has its one-shot twin here (``robot enable r1`` in the console is
 ``cleanfleet robot-enable r1``), but the console's ``plan`` (a dry run of the fleet's plan): the
@@ -37,6 +37,14 @@ def configure(parser: argparse.ArgumentParser, name: str) -> None:
         parser.add_argument("path", nargs="?", help="where to write (default: the state dir)")
     elif name in ("robot-enable", "robot-disable"):
         parser.add_argument("robots", nargs="+", help="robot names")
+    elif name == "keepout":
+        parser.add_argument(
+            "--set",
+            action="append",
+            metavar="X0,Y0,X1,Y1",
+            help="make these the operator's no-go zones (map metres; repeat for more)",
+        )
+        parser.add_argument("--clear", action="store_true", help="remove the operator's zones")
     elif name == "status":
         parser.add_argument(
             "--json", action="store_true", help="the whole reply as JSON (for scripts)"
@@ -52,6 +60,19 @@ def params_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"level": args.level}
     if args.command == "map-save":
         return {} if args.path is None else {"path": args.path}
+    if args.command == "keepout":
+        if args.clear:
+            return {"set": []}
+        if not args.set:
+            return {}
+        zones = []
+        for text in args.set:
+            try:
+                zone = [float(v) for v in text.split(",")]
+            except ValueError:
+                raise SystemExit(f"cleanfleet keepout: --set {text!r}: four numbers X0,Y0,X1,Y1")
+            zones.append(zone)
+        return {"set": zones}
     robots = getattr(args, "robots", None)
     return {"robots": list(robots)} if robots else {}
 

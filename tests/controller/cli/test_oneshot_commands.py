@@ -56,6 +56,12 @@ def _server() -> Iterator[tuple[Path, list[tuple[str, dict[str, Any]]]]]:
         (["log-level", "debug"], [("log_level", {"level": "debug"})]),
         (["map-save", "/tmp/m.yaml"], [("map_save", {"path": "/tmp/m.yaml"})]),
         (["map-save"], [("map_save", {})]),
+        (["keepout"], [("keepout", {})]),
+        (
+            ["keepout", "--set", "1,2,3,4", "--set", "0,0,0.5,0.5"],
+            [("keepout", {"set": [[1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.5, 0.5]]})],
+        ),
+        (["keepout", "--clear"], [("keepout", {"set": []})]),
         (["estop"], [("estop", {})]),
     ],
 )
