@@ -70,7 +70,9 @@ def params_of(args: argparse.Namespace) -> dict[str, Any]:
             try:
                 zone = [float(v) for v in text.split(",")]
             except ValueError:
-                raise SystemExit(f"cleanfleet keepout: --set {text!r}: four numbers X0,Y0,X1,Y1")
+                raise SystemExit(
+                    f"cleanfleet keepout: --set {text!r}: four numbers X0,Y0,X1,Y1"
+                ) from None
             zones.append(zone)
         return {"set": zones}
     robots = getattr(args, "robots", None)
