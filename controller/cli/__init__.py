@@ -43,6 +43,7 @@ COMMANDS: list[tuple[str, str, str]] = [
         "halt",
         "stop every configured robot: Drive 0, then Start (Passive); for ExecStopPost=",
     ),
+    ("doctor", "doctor", "bring-up check of every robot: OI link, stream, sensors, laser"),
     ("robot-enable", "oneshot", "take robots back into the fleet's work"),
     ("robot-disable", "oneshot", "stop robots and leave them out of the fleet's work"),
     ("log-level", "oneshot", "set the service's log level (debug, info, warning, error)"),
