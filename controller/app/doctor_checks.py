@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import math
+import os
 import socket
 import urllib.parse
 from collections.abc import Callable
@@ -146,6 +147,10 @@ def _reason(exc: BaseException) -> str:
         return "connection refused"
     if isinstance(exc, socket.gaierror):
         return f"cannot resolve the host ({exc.strerror})"
+    code = _errno(exc)
+    if code is not None:
+        # pyserial's own text repeats the port and the errno twice over.
+        return os.strerror(code)
     return str(exc) or type(exc).__name__
 
 
@@ -179,7 +184,7 @@ def _hint(url: str, exc: BaseException | None) -> str:
         return "the port is busy: stop the service (or ModemManager) that holds it"
     if code in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
         return (
-            "no such device: is the cable plugged in and the robot powered, and the udev "
-            "rule for its name installed (config/99-cleanfleet.rules)?"
+            "is the cable plugged in and the device powered, and the udev rule for its "
+            "name installed (config/99-cleanfleet.rules)?"
         )
-    return "is the cable plugged in and the robot powered?"
+    return "is the cable plugged in and the device powered?"

@@ -45,8 +45,8 @@ def report_latency(robot: RobotConfig, options: DoctorOptions, report: Report) -
     if "://" in robot.oi:
         result(
             Status.SKIP,
-            "a network bridge: the FTDI latency timer is on the bridge's computer",
-            "set it to 1 ms there (config/99-cleanfleet.rules); the stream check shows its effect",
+            "a network bridge: set the FTDI latency timer to 1 ms on the bridge's computer "
+            "(config/99-cleanfleet.rules)",
         )
         return
     dev = os.path.basename(os.path.realpath(robot.oi))

@@ -15,7 +15,7 @@ import sys
 from dataclasses import replace
 
 from controller.app.doctor import check_fleet, exit_code, select_robots, to_json
-from controller.app.doctor_checks import CheckResult, DoctorOptions
+from controller.app.doctor_checks import CheckResult, DoctorOptions, Status
 from controller.runtime.config import ConfigError, load_config
 
 
@@ -64,13 +64,39 @@ async def _main(args: argparse.Namespace, options: DoctorOptions) -> list[CheckR
     # SIGTERM ends the run like Ctrl-C: through every robot's safe stop.
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, task.cancel)
 
-    def show(r: CheckResult) -> None:
-        if not args.json:
-            print(r.line(width), flush=True)
-
+    printer = _Printer(width)
     # The battery warns where the fleet would send the robot to its dock.
     options = replace(options, dock_below_pct=cfg.battery.dock_below_pct)
-    return await check_fleet(robots, options, show)
+    try:
+        return await check_fleet(robots, options, None if args.json else printer.show)
+    finally:
+        printer.flush()
+
+
+class _Printer:
+    """Prints each result as it comes, folding a run of skips with one reason into one line
+    (the checks a failed port left undone)."""
+
+    def __init__(self, width: int) -> None:
+        self.width = width
+        self.held: list[CheckResult] = []
+
+    def show(self, r: CheckResult) -> None:
+        h = self.held
+        if h and not (r.robot == h[0].robot and r.summary == h[0].summary):
+            self.flush()
+        if r.status is Status.SKIP:
+            self.held.append(r)
+        else:
+            print(r.line(self.width), flush=True)
+
+    def flush(self) -> None:
+        h, self.held = self.held, []
+        if len(h) == 1:
+            print(h[0].line(self.width), flush=True)
+        elif h:
+            checks = ", ".join(r.check.value for r in h)
+            print(f"{h[0].robot:<{self.width}}  skip  {checks}: {h[0].summary}", flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"cleanfleet doctor: {e}", file=sys.stderr)
         return 2
+    except asyncio.CancelledError:
+        # SIGTERM: every robot already got its safe stop on the way out.
+        print("cleanfleet doctor: terminated; robots left stopped", file=sys.stderr)
+        return 128 + signal.SIGTERM
     if args.json:
         print(to_json(results))
     return exit_code(results)

@@ -190,7 +190,8 @@ def test_a_port_nobody_listens_on_fails_saying_what_to_check() -> None:
 def test_a_missing_device_says_to_check_the_cable_and_udev(tmp_path: Path) -> None:
     got = by_check(asyncio.run(check_robot(robot(str(tmp_path / "cleanfleet-r1-oi")), FAST)))
     assert got[Check.OI_PORT].status is Status.FAIL
-    assert "no such device" in got[Check.OI_PORT].fix
+    assert "No such file or directory" in got[Check.OI_PORT].summary
+    assert "cable plugged in" in got[Check.OI_PORT].fix and "udev" in got[Check.OI_PORT].fix
 
 
 def test_garbage_without_frames_fails_the_stream() -> None:
