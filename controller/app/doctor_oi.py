@@ -150,7 +150,10 @@ class _Session:
 async def check_oi(robot: RobotConfig, options: DoctorOptions, report: Report) -> None:
     """The OI checks of ``robot``, each result handed to ``report`` as soon as it is known."""
 
+    done: set[Check] = set()
+
     def result(check: Check, status: Status, summary: str, fix: str = "", **values: Value) -> None:
+        done.add(check)
         report(CheckResult(robot.name, check, status, summary, fix, dict(values)))
 
     later = (Check.FIRMWARE, Check.STREAM, Check.BATTERY, Check.SENSORS, Check.DOCK, Check.MODES)
@@ -210,12 +213,17 @@ async def check_oi(robot: RobotConfig, options: DoctorOptions, report: Report) -
         else:
             result(Check.MOVE, Status.SKIP, "not run (--move drives 2 cm and back)")
     except (LinkError, OSError) as exc:
+        # The check that was running when the link went is the one that failed.
+        running = next((c for c in (*later, Check.MOVE) if c not in done), Check.MOVE)
         result(
-            Check.OI_PORT,
+            running,
             Status.FAIL,
-            f"OI link {robot.oi} failed during the checks: {exc}",
+            f"OI link {robot.oi} failed: {exc}",
             "check the cable or bridge; a link that drops under load loses the robot",
         )
+        for c in (*later, Check.MOVE):
+            if c not in done:
+                result(c, Status.SKIP, "not checked: the OI link failed")
     finally:
         with contextlib.suppress(LinkError, OSError):
             await link.write(SAFE_END)  # never awaits the peer: it runs even when cancelled
@@ -290,6 +298,14 @@ async def _stream(
                 "write to the port?",
                 bytes=stats.bytes_in,
                 checksum_errors=stats.checksum_errors,
+            )
+        elif reader.eof:
+            result(
+                Check.STREAM,
+                Status.FAIL,
+                "the port closed before the robot sent anything",
+                "a bridge that hangs up at once serves another client: is the service (or "
+                "another doctor) connected to it?",
             )
         else:
             result(

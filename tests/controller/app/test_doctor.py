@@ -274,3 +274,28 @@ def test_latency_timer_warns_above_1_ms(tmp_path: Path) -> None:
     assert out[-1].status is Status.SKIP
     report_latency(robot(str(tmp_path / "ttyACM0")), options, out.append)
     assert out[-1].status is Status.SKIP
+
+
+def test_6xx_firmware_reporting_mode_plus_one_is_recognised() -> None:
+    async def main() -> list[CheckResult]:
+        async with robot_on_tcp(RecordingCreate2(seed=8, mode_report_offset=1)) as url:
+            return await check_robot(robot(url), DoctorOptions(move=True, measure_s=0.3))
+
+    got = by_check(asyncio.run(main()))
+    modes = got[Check.MODES]
+    assert modes.status is Status.WARN and "OI note 4" in modes.summary, modes.line()
+    assert "Safe → SAFE" in modes.summary
+    assert got[Check.MOVE].status is Status.PASS, got[Check.MOVE].line()
+
+
+def test_a_bridge_that_hangs_up_at_once_says_who_may_hold_it() -> None:
+    async def hang_up(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        return None
+
+    async def main() -> list[CheckResult]:
+        async with tcp_peer(hang_up) as url:
+            return await check_robot(robot(url), FAST)
+
+    stream = by_check(asyncio.run(main()))[Check.STREAM]
+    assert stream.status is Status.FAIL and "closed" in stream.summary
+    assert "another client" in stream.fix
