@@ -61,6 +61,8 @@ STREAM_LISTS: tuple[tuple[int, ...], ...] = ((PacketId.GROUP_100,), DEFAULT_STRE
 PERIOD_TOLERANCE = 0.10
 #: The service calls a link stale after three periods without a frame (robot/linkconfig).
 STALE_GAP_S = 3 * STREAM_PERIOD_S
+#: Bytes a text line may take beyond its stripped characters (CR LF, padding blanks).
+TEXT_SLACK = 8
 MOVE_MM = 20.0
 MOVE_MM_S = 50
 COUNTS_PER_MM = COUNTS_PER_REV / (math.pi * WHEEL_DIAMETER_MM)
@@ -83,14 +85,16 @@ class _Reader:
             while data := await link.read(4096):
                 t = loop.time()
                 skipped = self.parser.stats.skipped_bytes
+                # Text lines are skipped bytes too: each its characters, the blanks stripped
+                # from its ends and its CR LF (TEXT_SLACK covers those two).
                 text_bytes = 0
                 for ev in self.parser.feed(data):
                     if isinstance(ev, Text):
                         self.texts.append(ev.line)
-                        text_bytes += len(ev.line) + 1
+                        text_bytes += len(ev.line) + TEXT_SLACK
                     else:
                         self.frames.append((t, ev))
-                if self.parser.stats.skipped_bytes - skipped > text_bytes + 2:
+                if self.parser.stats.skipped_bytes - skipped > text_bytes:
                     self.skip_reads += 1
                 self.changed.set()
         finally:

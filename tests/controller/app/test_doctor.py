@@ -54,6 +54,22 @@ class NoisyCreate2(RecordingCreate2):
         return out
 
 
+class ChattyCreate2(RecordingCreate2):
+    """Prints a charging status line between frames every fifth output, as docked robots do."""
+
+    def __init__(self, **kw: object) -> None:
+        super().__init__(**kw)
+        self._n = 0
+
+    def output(self) -> bytes:
+        out = super().output()
+        if out:
+            self._n += 1
+            if self._n % 5 == 0:
+                out = b"bat:   min 3 sec 12 mV 16213 mA 1502 tenths-deg-C 250  \r\n" + out
+        return out
+
+
 @contextlib.asynccontextmanager
 async def robot_on_tcp(device: VirtualCreate2, clock: Clock | None = None) -> AsyncIterator[str]:
     host_end, device_end = memory_link_pair()
@@ -223,6 +239,17 @@ def test_stray_bytes_between_frames_are_counted_as_resyncs() -> None:
     assert stream.status is Status.WARN, stream.line()
     assert int(stream.values["resyncs"] or 0) >= 3
     assert int(stream.values["false_headers"] or 0) >= 3
+
+
+def test_text_lines_between_frames_are_not_resyncs() -> None:
+    async def main() -> list[CheckResult]:
+        async with robot_on_tcp(ChattyCreate2(seed=9)) as url:
+            return await check_robot(robot(url), FAST)
+
+    stream = by_check(asyncio.run(main()))[Check.STREAM]
+    assert stream.values["resyncs"] == 0 and stream.values["false_headers"] == 0, stream.line()
+    assert stream.status in (Status.PASS, Status.WARN)  # WARN only for a loaded host's gaps
+    assert "bunches" in stream.summary or stream.status is Status.PASS
 
 
 def test_a_stream_at_twice_the_period_fails() -> None:
