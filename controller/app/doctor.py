@@ -12,13 +12,40 @@ when a check fails or the run is cancelled (docs/design.md §7).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
 from collections.abc import Iterable, Sequence
 
 from controller.app.doctor_checks import CheckResult, DoctorOptions, Report, Status
 from controller.app.doctor_laser import check_laser
 from controller.app.doctor_oi import check_oi
 from controller.runtime.config import ConfigError, FleetConfig, RobotConfig
+
+
+class ServiceRunning(RuntimeError):
+    """The fleet's service is running: the doctor must not share its ports."""
+
+
+def check_service_stopped(cfg: FleetConfig, timeout_s: float = 0.5) -> None:
+    """Raise :class:`ServiceRunning` when the fleet's control socket answers.
+
+    Two processes on one serial port steal each other's bytes, and the mode check would put a
+    robot the service is driving into Passive.  A socket file nobody serves (a crashed
+    service) is no obstacle.
+    """
+    path = cfg.control_socket
+    with contextlib.closing(socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)) as s:
+        s.settimeout(timeout_s)
+        try:
+            s.connect(str(path))
+        except OSError:
+            return
+    raise ServiceRunning(
+        f"the service of fleet {cfg.name!r} is running (its control socket {path} answers): "
+        f"stop it first (systemctl stop cleanfleet@{cfg.name}); it and the doctor cannot share "
+        "the robots' ports"
+    )
 
 
 def select_robots(cfg: FleetConfig, names: Sequence[str]) -> list[RobotConfig]:

@@ -3,7 +3,7 @@ sensors and laser (controller/app/doctor.py), one pass/warn/fail line per check.
 
 Nothing moves unless ``--move`` is given and nothing reboots unless ``--reset`` is; every
 robot is left with Drive 0, Passive, then Stop.  Exit 0 when no check failed, 1 when one
-did, 2 on a bad config or bad arguments (nothing was touched).
+did, 2 on a bad config, bad arguments or a running service (nothing was touched).
 """
 
 from __future__ import annotations
@@ -14,7 +14,14 @@ import signal
 import sys
 from dataclasses import replace
 
-from controller.app.doctor import check_fleet, exit_code, select_robots, to_json
+from controller.app.doctor import (
+    ServiceRunning,
+    check_fleet,
+    check_service_stopped,
+    exit_code,
+    select_robots,
+    to_json,
+)
 from controller.app.doctor_checks import CheckResult, DoctorOptions, Status
 from controller.runtime.config import ConfigError, load_config
 
@@ -58,6 +65,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 async def _main(args: argparse.Namespace, options: DoctorOptions) -> list[CheckResult]:
     cfg = load_config(args.config)
     robots = select_robots(cfg, args.robot)
+    check_service_stopped(cfg)
     width = max((len(r.name) for r in robots), default=0)
     task = asyncio.current_task()
     assert task is not None
@@ -109,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         results = asyncio.run(_main(args, options))
-    except ConfigError as e:
+    except (ConfigError, ServiceRunning) as e:
         print(f"cleanfleet doctor: {e}", file=sys.stderr)
         return 2
     except asyncio.CancelledError:

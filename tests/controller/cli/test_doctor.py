@@ -4,6 +4,7 @@ lines, the JSON, the exit codes, and config errors."""
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -131,3 +132,17 @@ def test_config_errors_exit_2_naming_the_file_and_key(
     assert "bad.toml: robots[0]" in capsys.readouterr().err
     assert main(["doctor", "--config", str(cfg), "--seconds", "0"]) == 2
     assert "measure_s" in capsys.readouterr().err
+
+
+def test_refuses_while_the_service_answers_on_its_control_socket(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = config(tmp_path, [("r1", "socket://127.0.0.1:9")])
+    with socket.socket(socket.AF_UNIX) as s:
+        s.bind(str(tmp_path / "control.sock"))
+        s.listen()
+        assert main(["doctor", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "service of fleet 'doc' is running" in err and "systemctl stop cleanfleet@doc" in err
+    # A socket file left by a crashed service is no obstacle: the run goes on (and fails on r1).
+    assert main(["doctor", "--config", str(cfg), "--timeout", "0.2"]) == 1
