@@ -1,5 +1,5 @@
-"""Checks a fleet's robots one by one for bring-up (`cleanfleet doctor`): typed results, the
-run over a config, and the pass/warn/fail lines a person acts on.
+"""Runs the bring-up checks (`cleanfleet doctor`) over a fleet's robots one by one, after
+making sure the fleet's service is not running, and sums them up as an exit code or JSON.
 
 Each robot gets the OI checks of :mod:`controller.app.doctor_oi` (port, FTDI latency timer,
 firmware, stream period, OI modes, battery, sensors, dock, and with ``move`` a 2 cm motion

@@ -1,5 +1,5 @@
-"""The types every bring-up check shares: statuses, check names, results, options, and the
-port opener that turns a failure into a line saying what to do.
+"""Defines what every bring-up check shares -- statuses, check names, results, options -- and
+opens a port, turning a failure into a line that says what to do.
 
 Used by :mod:`controller.app.doctor_oi`, :mod:`controller.app.doctor_laser` and the run over a
 fleet in :mod:`controller.app.doctor`.
