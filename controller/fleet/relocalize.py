@@ -2,10 +2,10 @@
 
 A robot the fleet has just met is where its last stored pose says, or on its dock -- or
 anywhere else: carried while the controller was down, pushed off its dock, or rebooted
-mid-floor.  :func:`relocalize_near` matches the first scan both around that seed (the
-localizer's tracking window) and over the whole map (its global search), and keeps the seed's
-answer unless the whole map explains the scan clearly better: a hall is often alike in two
-places, and the seed is the best tie-breaker there is.
+mid-floor.  :func:`relocalize_near` matches the first scan around that seed (the localizer's
+tracking window), within :data:`REGION_M` of it, and over the whole map (its global search),
+and keeps the nearest answer unless a farther one explains the scan clearly better: a hall is
+often alike in two places, and the seed is the best tie-breaker there is.
 """
 
 from __future__ import annotations
@@ -27,7 +27,18 @@ I8 = npt.NDArray[np.int8]
 
 #: A global answer must beat the seed's by this much confidence to be taken instead of it.
 SEED_SLACK = 0.05
-#: Tracking matches that polish a global search's answer, at most.
+#: How far a robot can be from the pose it was last stored at: poses are kept every 5 s,
+#: and after a crash a Create drives on until `cleanfleet halt` reaches it (under a second);
+#: 0.5 m/s (its top speed) for 6 s.  Searched before the whole map: a factory has many
+#: places alike, and the one near where the robot was is the likely one.
+REGION_M = 3.0
+#: An answer farther than REGION_M from the seed -- the robot carried off, not driven -- must
+#: beat the nearer one by this much: a far place that fits a scan a little better is more
+#: often a look-alike than a carried robot (measured on the factory: a robot in front of its
+#: dock, truth 0.86, a place 7 m away 0.92; a wrong answer near the seed scores far lower,
+#: 0.07-0.25 here, and is beaten).  A lost robot is searched for again while it tracks.
+FAR_SLACK = 0.15
+#: Tracking matches that polish a search's answer, at most.
 POLISH_MATCHES = 4
 #: A robot's centre is at least this far from anything the map calls occupied (its body is
 #: 0.17 m round; the margin allows for a map a few centimetres off).  The global search only
@@ -40,6 +51,7 @@ class Found(StrEnum):
     """Which search gave the pose a relocalization adopted."""
 
     SEED = "seed"  # the match around the seed was as good as any on the map
+    REGION = "region"  # the search within REGION_M of the seed found a clearly better place
     GLOBAL = "global"  # the whole map's search found a clearly better place
     DOCK = "dock"  # on a home base: the best of the docks' matches (its own dock first)
 
@@ -68,17 +80,24 @@ def relocalize_near(
     loc = Localizer(occupancy, np.array([seed.x, seed.y, seed.theta]), resolution=resolution,
                     origin=origin)  # fmt: skip
     near, c_near = loc.update(scan, odom)  # the first update: the seed, matched in its window
-    far, c_far = loc.relocalize(scan)  # adopts ``far``; undone below if the seed wins
-    clear = has_clearance(occupancy, resolution, origin, float(far[0]), float(far[1]))
-    if not clear or c_near >= c_far - SEED_SLACK:
-        loc.pose = near.copy()
-        loc.confidence = c_near
-        pose, conf, found = near, c_near, Found.SEED
-    else:
-        pose, conf, found = far, c_far, Found.GLOBAL
-        # The global search ends on a 2-degree grid (centimetres of error at a few metres'
-        # range); tracking matches from its answer, on the same scan, polish it (each one's
-        # prior pulls towards where it starts, so a few are needed to settle).
+    # The region the robot can have reached since its seed was kept; then the whole map.
+    candidates = [(near, c_near, Found.SEED)]
+    for region, found_as in (((seed.x, seed.y, REGION_M), Found.REGION), (None, Found.GLOBAL)):
+        pose_c, conf_c = loc.relocalize(scan, near=region)
+        if has_clearance(occupancy, resolution, origin, float(pose_c[0]), float(pose_c[1])):
+            candidates.append((pose_c, conf_c, found_as))
+    # The nearer answer wins unless a farther one explains the scan clearly better: a hall is
+    # often alike in two places, and nearness to the seed is the best tie-breaker there is.
+    pose, conf, found = candidates[0]
+    for pose_c, conf_c, found_as in candidates[1:]:
+        away = math.hypot(float(pose_c[0]) - seed.x, float(pose_c[1]) - seed.y)
+        if conf_c > conf + (FAR_SLACK if away > REGION_M else SEED_SLACK):
+            pose, conf, found = pose_c, conf_c, found_as
+    loc.pose, loc.confidence = pose.copy(), conf
+    if found is not Found.SEED:
+        # The search ends on a 2-degree grid (centimetres of error at a few metres' range);
+        # tracking matches from its answer, on the same scan, polish it (each one's prior
+        # pulls towards where it starts, so a few are needed to settle).
         for _ in range(POLISH_MATCHES):
             polished, c_pol = loc.update(scan, odom)
             if c_pol < conf:

@@ -218,9 +218,12 @@ class Localizer:
             return m
         return None
 
-    def relocalize(self, scan: Scan) -> tuple[F64, float]:
-        """Global search over every free cell and heading; returns (pose, confidence) and
-        adopts the pose."""
+    def relocalize(
+        self, scan: Scan, near: tuple[float, float, float] | None = None
+    ) -> tuple[F64, float]:
+        """Global search over every free cell and heading -- or, with ``near`` = (x, y,
+        radius), over the free cells within ``radius`` of (x, y) -- returns (pose,
+        confidence) and adopts the pose."""
         cfg = self.config
         pts = self._points(scan)
         if pts.shape[0] < 5:
@@ -251,6 +254,11 @@ class Localizer:
         oky = (cy >= 0) & (cy < hc)
         sub = self._coarse_free[np.clip(cy, 0, hc - 1)][:, np.clip(cx, 0, wc - 1)]
         allowed[:] = sub & oky[:, None] & okx[None, :]
+        if near is not None:
+            nx, ny, radius = near
+            xs = centre[0] + off * cres
+            ys = centre[1] + off * cres
+            allowed &= np.hypot(xs[None, :] - nx, ys[:, None] - ny) <= radius + cres
         if not allowed.any():
             return self.pose.copy(), 0.0
         guess = np.array([centre[0], centre[1], 0.0])

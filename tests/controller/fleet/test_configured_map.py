@@ -144,7 +144,8 @@ def test_a_robot_off_its_dock_is_found_before_it_is_tasked(tmp_path: Path) -> No
     assert seen["pending"] == []
     assert seen["error"] < _FOUND_M, seen
     assert seen["error_later"] < _FOUND_M, seen
-    assert seen["record"]["found"] == "global", seen["record"]  # not within the dock's window
+    # Not within the dock's window: the search around the seed or over the map found it.
+    assert seen["record"]["found"] in ("region", "global"), seen["record"]
     assert seen["quality"] is PoseQuality.TRACKING
 
 

@@ -11,6 +11,7 @@ from controller.eval.fleet_on_sim import Harness
 from controller.fleet.fleet_map import set_map
 from controller.fleet.options import FleetOptions
 from controller.fleet.relocalize import Found
+from controller.fleet.unit import POSE_KEY
 from controller.mapping.mapfiles import load_ros_map
 from controller.sim.worldfile import DEFAULT_WORLD
 from tests.support.harness import run_fleet
@@ -39,3 +40,39 @@ def test_robots_on_their_docks_are_found_there_on_the_factory_map(tmp_path: Path
     for name, (how, err) in found.items():
         assert how == Found.DOCK.value, (name, how)
         assert err < 0.05, (name, err)
+
+
+def test_a_robot_that_drove_on_after_a_crash_is_found_near_its_stored_pose(
+    tmp_path: Path,
+) -> None:
+    """Stopped in front of its dock, off the contacts, 0.6 m and 25 degrees from its stored
+    pose: a place 7 m away explains the scan better than the truth does (measured in the
+    chaos soak: r1 put at (6.53, 7.35)), and the search within reach of the stored pose
+    finds the right one."""
+    occ, res, origin = load_ros_map(DEFAULT_WORLD.parent / "factory.yaml")
+    truth = (3.5, 0.75, -1.6)
+    stored = (3.2, 1.25, -1.15)
+
+    async def scenario(h: Harness) -> dict[str, Any]:
+        f = h.fleet
+        body = h.sim.bodies[0]
+        body.x, body.y, body.theta = truth
+        f.store.set_meta(
+            POSE_KEY.format(name="r1"), dict(zip(("x", "y", "theta"), stored, strict=True))
+        )
+        await f.store.flush()
+        assert await f.wait_connected() == []
+        set_map(f, occ[::-1].copy(), res, origin)
+        assert await f.wait_localized() == []
+        r1 = f.units["r1"]
+        p = r1.pose()
+        assert p is not None
+        turn = (p.theta - truth[2] + math.pi) % (2 * math.pi) - math.pi
+        return {"error": math.hypot(p.x - truth[0], p.y - truth[1]), "turn": turn,
+                "record": r1.relocalization}  # fmt: skip
+
+    seen = run_fleet(
+        DEFAULT_WORLD, tmp_path / "state", scenario, robots=2, seed=7,
+        options=FleetOptions(seed=7, localization_workers=1),
+    )  # fmt: skip
+    assert seen["error"] < 0.05 and abs(seen["turn"]) < math.radians(3), seen
