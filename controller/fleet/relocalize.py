@@ -135,6 +135,13 @@ def relocalize_on_docks(
             best = (loc, pose, float(conf))
     assert best is not None  # docks is not empty
     loc, pose, conf = best
+    if conf < loc.config.lost_threshold:
+        # Its contacts touch a powered dock, yet no dock's place explains the scan (measured:
+        # 0.09 for a robot Seek Dock left askew on a dock's edge, 0.7 m off its axis): search
+        # as for a robot off its dock, from its own.
+        other = relocalize_near(occupancy, resolution, origin, docks[0], scan, odom)
+        if other.confidence > conf:
+            return other
     return Relocalized(
         loc, Pose2D(float(pose[0]), float(pose[1]), float(pose[2])), conf, Found.DOCK, docks[0]
     )
