@@ -59,3 +59,33 @@ def test_slam_then_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     odo = json.loads(capsys.readouterr().out)
     assert ours["trans_mean_m"] < odo["trans_mean_m"]
     assert main(["slam-eval", str(tmp_path / "odo.txt"), str(tmp_path / "m.yaml")]) == 1
+
+
+def test_slam_eval_tolerance_breakdown_and_picture(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    truth = loop_path(laps=0.3, step=0.2)
+    stamps = [f"{1134864648.0 + 0.2 * k + 0.000004:.6f}" for k in range(len(truth))]
+    (tmp_path / "p.txt").write_text(
+        "".join(
+            f"{s} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}\n" for s, p in zip(stamps, truth, strict=True)
+        )
+    )
+    rel = tmp_path / "r.relations"
+    # Relation stamps to 5 decimals, as one published relations file writes them.
+    rel.write_text(
+        "".join(
+            f"{float(stamps[i]):.5f} {float(stamps[i + 3]):.5f} "
+            + " ".join(f"{v:.6f}" for v in between(truth[i], truth[i + 3])[:2])
+            + f" 0 0 0 {between(truth[i], truth[i + 3])[2]:.6f}\n"
+            for i in range(len(truth) - 3)
+        )
+    )
+    png = tmp_path / "e.png"
+    assert main(["slam-eval", str(tmp_path / "p.txt"), str(rel), "--picture", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "0.0000 ± 0.0000 m" in out and "minute   0" in out and "0-1 s:    47" in out
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    # With no tolerance the 4 µs difference is an error that names the stamp.
+    assert main(["slam-eval", str(tmp_path / "p.txt"), str(rel), "--tolerance", "0"]) == 1
+    assert f"{float(stamps[0]):.5f}" in capsys.readouterr().err
