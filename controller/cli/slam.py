@@ -1,4 +1,5 @@
-"""`cleanfleet slam LOG.clf[.gz] --out poses.txt [--map out.yaml]` — offline SLAM."""
+"""`cleanfleet slam LOG.clf[.gz] --out poses.txt [--map out.yaml]` — offline SLAM on a CARMEN
+log (FLASER or ROBOTLASER1 lines); the poses written are the robot base's."""
 
 from __future__ import annotations
 
@@ -7,13 +8,17 @@ import sys
 import time
 from pathlib import Path
 
-from controller.localization.carmen import read_log
+import numpy as np
+
+from controller.localization.carmen import laser_offset, read_log
 from controller.localization.occupancy import save_map
 from controller.localization.slam import Slam, SlamConfig
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", type=Path, help="CARMEN log (.clf or .clf.gz) with FLASER lines")
+    parser.add_argument(
+        "log", type=Path, help="CARMEN log (.clf or .clf.gz) with FLASER or ROBOTLASER1 lines"
+    )
     parser.add_argument("--out", type=Path, required=True, help="poses file: timestamp x y theta")
     parser.add_argument("--map", type=Path, help="also write the map as ROS map_server YAML + PGM")
     parser.add_argument(
@@ -21,6 +26,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="treat longer readings as no-return (5.6 emulates a URG-04LX; default: full range)",
+    )
+    parser.add_argument(
+        "--fov",
+        type=float,
+        default=None,
+        help="keep only the beams within this field of view, degrees (240 emulates a URG-04LX)",
+    )
+    parser.add_argument(
+        "--laser-offset",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "THETA"),
+        help="laser pose on the robot base (m, m, rad); default: from ROBOTLASER1 lines, else 0",
     )
     parser.add_argument("--limit", type=int, default=None, help="only the first N scans")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -30,11 +48,24 @@ def run(args: argparse.Namespace) -> int:
     if args.max_range is not None and not args.max_range > 0:
         print(f"--max-range must be > 0 m, got {args.max_range}", file=sys.stderr)
         return 2
-    records = list(read_log(args.log, max_range=args.max_range, limit=args.limit))
-    if not records:
-        print(f"{args.log}: no FLASER lines", file=sys.stderr)
+    if args.fov is not None and not 0 < args.fov <= 360:
+        print(f"--fov must be in (0, 360] degrees, got {args.fov}", file=sys.stderr)
+        return 2
+    fov = np.radians(args.fov) if args.fov is not None else None
+    try:
+        records = list(read_log(args.log, max_range=args.max_range, limit=args.limit, fov=fov))
+        offset = (
+            np.asarray(args.laser_offset, dtype=np.float64)
+            if args.laser_offset is not None
+            else laser_offset(records)
+        )
+    except (OSError, ValueError) as exc:
+        print(f"slam: {exc}", file=sys.stderr)
         return 1
-    slam = Slam(SlamConfig())
+    if not records:
+        print(f"{args.log}: no FLASER or ROBOTLASER1 lines", file=sys.stderr)
+        return 1
+    slam = Slam(SlamConfig(sensor_offset=(float(offset[0]), float(offset[1]), float(offset[2]))))
     t0 = time.perf_counter()
     n = len(records)
     next_pct = 5

@@ -24,7 +24,7 @@ from controller.localization.field import LikelihoodField
 from controller.localization.matcher import SearchWindow, match
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.posegraph import PoseGraph
-from controller.localization.se2 import between, compose, transform_points, wrap
+from controller.localization.se2 import between, compose, inverse, transform_points, wrap
 from controller.localization.submap import Submap
 
 F64 = npt.NDArray[np.float64]
@@ -94,6 +94,10 @@ class SlamConfig:
     range_margin: float = 0.5  # m below the sensor's range: such returns are not matched
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
     cache_submaps: int = 12  # decoded frozen submaps (with pyramids) kept in memory
+    # The laser's pose in the robot base's frame (x, y, θ): scans are in the laser's frame,
+    # odometry in and poses out are the base's.  A laser ahead of the base sweeps a circle
+    # when the robot turns on the spot; ignoring that smears every turn into the map.
+    sensor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, float, float, float]] = [
@@ -118,6 +122,8 @@ class SlamConfig:
         for name, v, lo, hi in checks:
             if not lo <= v <= hi:
                 raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+        if len(self.sensor_offset) != 3 or not np.all(np.isfinite(self.sensor_offset)):
+            raise ValueError(f"sensor_offset must be 3 finite numbers, got {self.sensor_offset!r}")
 
 
 def _info(sig_t: float, sig_r: float) -> F64:
@@ -167,11 +173,15 @@ class Slam:
         self._closed_since_opt = 0
         self._nodes_since_opt = 0
         self._typical_score = 0.5  # running mean of accepted local match scores
+        # The graph holds laser poses (the scans' frames); the base is laser ⊕ offset⁻¹.
+        self._offset = np.asarray(self.config.sensor_offset, dtype=np.float64)
+        self._to_base = inverse(self._offset)
 
     # ------------------------------------------------------------------ public API
     def add(self, scan: Scan, odom: npt.ArrayLike) -> F64:
-        """Feed one scan with the odometry pose at its time; returns its global pose estimate."""
-        od = np.asarray(odom, dtype=np.float64).reshape(3)
+        """Feed one scan with the base's odometry pose at its time; returns the base's global
+        pose estimate."""
+        od = compose(np.asarray(odom, dtype=np.float64).reshape(3), self._offset)
         self.stats.scans += 1
         if self._node_odom:
             last = len(self._node_odom) - 1
@@ -181,11 +191,11 @@ class Slam:
             if not (moved or turned):
                 self._scan_node.append(last)
                 self._scan_rel.append(inc)
-                return compose(self.graph.poses[last], inc)
+                return compose(compose(self.graph.poses[last], inc), self._to_base)
         node = self._add_node(scan, od)
         self._scan_node.append(node)
         self._scan_rel.append(np.zeros(3))
-        return np.array(self.graph.poses[node], dtype=np.float64)
+        return compose(self.graph.poses[node], self._to_base)
 
     def finish(self) -> None:
         """Last loop-closure pass is over: optimise the whole graph to convergence."""
@@ -194,15 +204,16 @@ class Slam:
             self.stats.optimizations += 1
 
     def trajectory(self) -> F64:
-        """Global pose of every scan added so far, in order, (n, 3)."""
+        """Global pose of the robot base at every scan added so far, in order, (n, 3)."""
         if not self._scan_node:
             return np.zeros((0, 3))
         nodes = self.graph.poses[np.asarray(self._scan_node)]
-        return compose(nodes, np.asarray(self._scan_rel))
+        return compose(compose(nodes, np.asarray(self._scan_rel)), self._to_base)
 
     @property
     def node_poses(self) -> F64:
-        return self.graph.poses.copy()
+        """The base's global pose at every node, (n, 3)."""
+        return compose(self.graph.poses, self._to_base)
 
     def occupancy(self, resolution: float | None = None) -> OccupancyGrid:
         """The map: every node scan ray-cast into a log-odds grid at the optimised poses."""
@@ -217,7 +228,8 @@ class Slam:
         if not self._local:
             # The first scan defines both frames: the map starts where the robot stands.
             local = np.zeros(3)
-            node = self.graph.add_node(np.zeros(3))
+            # The map's frame is the base's first pose; the laser starts at its mounting.
+            node = self.graph.add_node(self._offset.copy())
             self._local.append(local)
             self._node_odom.append(od)
             self._node_points.append(pts)

@@ -62,3 +62,19 @@ def test_slam_on_first_intel_scans(shared_dir: Path) -> None:
     assert ours.trans_mean < 0.03
     assert ours.trans_std < odom.trans_std / 2
     assert ours.rot_mean_deg < odom.rot_mean_deg / 2
+
+
+def test_clinic_log_is_read_as_robotlaser1(shared_dir: Path) -> None:
+    data = shared_dir / "data" / "slam"
+    log = data / "fr-clinic.clf.gz"
+    if not log.exists():
+        pytest.skip(f"{log} not found")
+    from controller.localization.carmen import Message, laser_offset
+
+    records = list(read_log(log, limit=200))
+    assert len(records) == 200 and all(r.message is Message.ROBOTLASER1 for r in records)
+    # The interlaced scanner: 181 beams from -90°, or 180 from -89.25/-89.5/-89.75°.
+    starts = {round(float(np.degrees(r.scan.angles[0])), 2) for r in records}
+    assert starts == {-90.0, -89.75, -89.5, -89.25}
+    assert {r.scan.angles.size for r in records} == {180, 181}
+    assert laser_offset(records) == pytest.approx([0.22, 0.0, 0.0], abs=1e-6)
