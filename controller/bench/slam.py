@@ -2,6 +2,9 @@
 same run.
 
 Full sensor range is used (no 5.6 m URG-04LX emulation unless ``--max-range`` is given).
+``--robust`` runs each log plain and perturbed (:mod:`controller.bench.slam_robust`): odometry
+noise ×3, every other scan dropped, the robots' own sensor (5.6 m, 240°), started a third of
+the way in — one table of mean translational error and real-time factor.
 Speed is wall time of ``Slam.add`` over every scan plus the final optimisation, on one core,
 against the log's duration.
 
@@ -15,18 +18,19 @@ estimate is compared with ground truth, against odometry alone in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from controller.eval.simeval import SurveyConfig, simulate, summarize
-from controller.eval.slam_metric import evaluate, read_relations
-from controller.localization.carmen import read_log
+from controller.eval.slam_metric import Relations, evaluate, read_relations, relations_within
+from controller.localization.carmen import LaserRecord, laser_offset, read_log
 from controller.localization.slam import Slam, SlamConfig
 
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "slam"
-LOGS = ["intel", "aces", "fr079"]
+LOGS = ["intel", "aces", "fr079", "fr-clinic"]
 # Kümmerle et al. 2009 (mean translational error, m): scan matching, RBPF (GMapping), graph.
 PUBLISHED = {
     "intel": {"scan_matching": 0.220, "gmapping": 0.070, "graph_mapping": 0.031},
@@ -44,6 +48,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-minutes", type=float, default=10.0, help="survey length")
     parser.add_argument("--sim-robots", type=int, default=3, choices=[1, 2, 3])
     parser.add_argument("--sim-seed", type=int, default=0)
+    from controller.bench.slam_robust import configure_robust
+
+    configure_robust(parser)
 
 
 # Issue 5's in-sim targets.
@@ -72,15 +79,21 @@ def bench_log(
 ) -> dict[str, Any]:
     records = list(read_log(path, max_range=max_range, limit=limit))
     rel = read_relations(relations)
-    if limit is not None:
-        have = {f"{float(r.stamp):.6f}" for r in records}
-        keep = [
-            i
-            for i, (a, b) in enumerate(zip(rel.t1, rel.t2, strict=True))
-            if f"{float(a):.6f}" in have and f"{float(b):.6f}" in have
-        ]
-        rel = type(rel)([rel.t1[i] for i in keep], [rel.t2[i] for i in keep], rel.delta[keep])
-    slam = Slam(SlamConfig())
+    return run_slam(records, rel, path.name, SlamConfig())
+
+
+def run_slam(
+    records: list[LaserRecord], rel_all: Relations, name: str, config: SlamConfig
+) -> dict[str, Any]:
+    """SLAM over ``records`` (the laser's mounting from them), scored on the relations whose
+    both scans are among them, against their raw odometry."""
+    rel = relations_within(rel_all, [r.stamp for r in records], 1e-3)
+    if not rel.t1 or len(records) < 2:
+        return {"scans": len(records), "skipped": f"{name}: no relation has both its scans here"}
+    off = laser_offset(records)
+    cfg = dataclasses.replace(config, sensor_offset=(float(off[0]), float(off[1]), float(off[2])))
+    slam = Slam(cfg)
+    path = Path(name)
     n = len(records)
     t0 = time.perf_counter()
     c0 = time.process_time()
@@ -112,9 +125,12 @@ def bench_log(
         "ours": ours.as_dict(),
         "raw_odometry": odom.as_dict(),
         "published_trans_mean_m": PUBLISHED.get(path.name.split(".")[0], {}),
+        "laser_offset": [round(float(v), 4) for v in off],
         "nodes": s.nodes,
         "loop_closures": s.closures,
         "closure_attempts": s.closure_attempts,
+        "closure_candidates": s.closure_candidates,
+        "closures_unverified": s.closures_unverified,
         "rejected_local_matches": s.rejected,
         "recovered_local_matches": s.recovered,
     }
@@ -123,6 +139,10 @@ def bench_log(
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.sim or not args.data.is_dir():
         return {"sim": bench_sim(args.sim_minutes, args.sim_robots, args.sim_seed)}
+    if args.robust:
+        from controller.bench.slam_robust import run_robust
+
+        return run_robust(args, run_slam)
     out: dict[str, Any] = {"max_range_m": args.max_range or "full"}
     for name in args.logs:
         log = args.data / f"{name}.clf.gz"

@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.lidar.scan import Scan
+from controller.localization.closures import Closure, ClosureVerifier, VerifierConfig
 from controller.localization.field import LikelihoodField
 from controller.localization.matcher import SearchWindow, match
 from controller.localization.occupancy import OccupancyGrid
@@ -85,6 +86,17 @@ class SlamConfig:
     # closure searches, so SLAM takes 1.2 x the CPU on the Intel log and the mapping robot of
     # `bench slam --sim` 1.36 x; a whole survey costs about the same.
     closure_max_candidates: int = 4
+    # Candidates are found by place: a frozen submap qualifies when the node lies within
+    # ``closure_radius`` of the path its scans were taken along, widened by how far the
+    # estimate may have drifted since the last verified closure (``closure_drift_per_m`` of
+    # the path driven since, the matched trajectory's drift — a fifth of the odometry model's
+    # 10 %/m — up to ``closure_radius_max``).  The nearest are tried first.
+    closure_drift_per_m: float = 0.02
+    closure_radius_max: float = 15.0
+    # Every closure is verified (:mod:`controller.localization.closures`) before it enters
+    # the graph: a second closure found within ``verify_window`` nodes must agree.
+    verify_closures: bool = True
+    verify_window: int = 40
     closure_min_score: float = 0.55
     closure_min_gap: int = 4  # submaps this close in index are never closure candidates
     optimize_every: int = 25  # nodes between optimisations (when closures arrived)
@@ -113,6 +125,9 @@ class SlamConfig:
             ("closure_every", self.closure_every, 1, 100_000),
             ("closure_radius", self.closure_radius, 0.0, 1e6),
             ("closure_max_candidates", self.closure_max_candidates, 0, 1000),
+            ("closure_drift_per_m", self.closure_drift_per_m, 0.0, 1.0),
+            ("closure_radius_max", self.closure_radius_max, 0.0, 1e6),
+            ("verify_window", self.verify_window, 1, 100_000),
             ("closure_min_score", self.closure_min_score, 0.0, 1.0),
             ("optimize_every", self.optimize_every, 1, 100_000),
             ("max_points", self.max_points, 3, 100_000),
@@ -150,6 +165,8 @@ class SlamStats:
     recovered: int = 0
     closures: int = 0
     closure_attempts: int = 0
+    closure_candidates: int = 0  # matches good enough to be offered to the verifier
+    closures_unverified: int = 0  # of them, expired without an agreeing partner
     optimizations: int = 0
 
 
@@ -173,6 +190,15 @@ class Slam:
         self._closed_since_opt = 0
         self._nodes_since_opt = 0
         self._typical_score = 0.5  # running mean of accepted local match scores
+        self._verifier = ClosureVerifier(
+            VerifierConfig(
+                window=self.config.verify_window,
+                closure_sigma=self.config.closure_sigma,
+            )
+        )
+        self._chain_var: list[F64] = []  # per node: summed variance of the sequential edges
+        self._path_m: list[float] = []  # per node: path length driven up to it
+        self._last_closure_m = 0.0
         # The graph holds laser poses (the scans' frames); the base is laser ⊕ offset⁻¹.
         self._offset = np.asarray(self.config.sensor_offset, dtype=np.float64)
         self._to_base = inverse(self._offset)
@@ -234,6 +260,8 @@ class Slam:
             self._node_odom.append(od)
             self._node_points.append(pts)
             self._insert(node, local, pts)
+            self._path_m.append(0.0)
+            self._chain_var.append(np.zeros(2))
             self.stats.nodes = 1
             return node
         prev = len(self._local) - 1
@@ -253,6 +281,8 @@ class Slam:
             d = float(np.hypot(inc[0], inc[1]))
             info = _info(*cfg.odometry.sigmas(d, float(inc[2])))
         self.graph.add_edge(prev, node, rel, info)
+        self._path_m.append(self._path_m[-1] + float(np.hypot(rel[0], rel[1])))
+        self._chain_var.append(self._chain_var[-1] + 1.0 / np.array([info[0, 0], info[2, 2]]))
         self._local.append(local)
         self._node_odom.append(od)
         self._node_points.append(pts)
@@ -358,14 +388,16 @@ class Slam:
         poses = self.graph.poses
         me = poses[node]
         current = self._live[0] if self._live else len(self._submaps)
+        drift = cfg.closure_drift_per_m * (self._path_m[node] - self._last_closure_m)
+        radius = min(cfg.closure_radius + drift, max(cfg.closure_radius_max, cfg.closure_radius))
+        d_nodes = np.hypot(poses[:, 0] - me[0], poses[:, 1] - me[1])
         cands: list[tuple[float, int]] = []
         for k in self._frozen_store:
             if current - k < cfg.closure_min_gap:
                 continue
-            sm = self._submaps[k]
-            centre = compose(poses[sm.anchor_node], np.array([*sm.centre, 0.0]))
-            dist = float(np.hypot(*(centre[:2] - me[:2])))
-            if dist <= cfg.closure_radius:
+            nodes = self._submaps[k].nodes
+            dist = float(d_nodes[nodes[0] : nodes[-1] + 1].min())
+            if dist <= radius:
                 cands.append((dist, k))
         cands.sort()
         pts = self._node_points[node]
@@ -378,11 +410,26 @@ class Slam:
             m = match(self._frozen_field(k), pts, guess, cfg.closure_window, cfg.closure_min_score)
             if m is None or m.score < cfg.closure_min_score:
                 continue
-            self.graph.add_edge(
-                sm.anchor_node, node, m.pose, _info(*cfg.closure_sigma), robust=True
-            )
+            self.offer_closure(Closure(sm.anchor_node, node, m.pose, m.score))
+
+    def offer_closure(self, closure: Closure) -> int:
+        """A loop-closure candidate (a match of ``closure.node`` in the frame of node
+        ``closure.anchor``): verified first when ``verify_closures``, then added to the graph
+        as a robust edge.  Returns how many closures entered the graph."""
+        cfg = self.config
+        self.stats.closure_candidates += 1
+        if cfg.verify_closures:
+            verified = self._verifier.offer(closure, self.graph.poses, np.asarray(self._chain_var))
+            self.stats.closures_unverified = self._verifier.rejected
+        else:
+            verified = [closure]
+        for c in verified:
+            self.graph.add_edge(c.anchor, c.node, c.z, _info(*cfg.closure_sigma), robust=True)
             self.stats.closures += 1
             self._closed_since_opt += 1
+        if verified:
+            self._last_closure_m = self._path_m[closure.node]
+        return len(verified)
 
 
 def odometry_trajectory(odom: F64) -> F64:
