@@ -55,54 +55,104 @@ class _Tree:
     """A region as a BFS spanning tree from its entry cell: the nodes, their parents and
     subtree weights (all vectorised through scipy's csgraph)."""
 
-    __slots__ = ("child_graph", "nodes", "root_local", "sub", "tin", "tout")
+    __slots__ = ("nodes", "root_local", "sub", "tin", "tout")
 
-    def __init__(self, grid: Grid, root: int, region: IntArray, w: FloatArray) -> None:
-        nodes = np.sort(region)
-        sub_adj = grid.adjacency[nodes][:, nodes]
-        root_local = int(np.searchsorted(nodes, root))
-        order, pred = csgraph.breadth_first_order(
-            sub_adj, root_local, directed=False, return_predecessors=True
-        )
+    def __init__(
+        self, nbr: IntArray, owner: IntArray, label: int, root: int, w: FloatArray
+    ) -> None:
+        # The region's own graph straight from the neighbour table (no sparse slicing of the
+        # whole floor's adjacency: the refinement builds thousands of these).
+        nodes = np.flatnonzero(owner == label)
         m = len(nodes)
-        # Subtree sums go level by level from the deepest, one vectorised step per level.
-        d_root = csgraph.shortest_path(
-            sub_adj, method="D", directed=False, unweighted=True, indices=root_local
+        pos = np.full(len(owner), -1, dtype=np.int64)
+        pos[nodes] = np.arange(m)
+        nb = nbr[nodes]
+        # Each row's neighbours in node order (up, left, right, down), as a sliced adjacency
+        # matrix would list them: the BFS breaks its ties the same way.
+        loc = np.sort(np.where(nb >= 0, pos[np.maximum(nb, 0)], -1), axis=1)
+        inside = loc >= 0
+        indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
+        sub_adj = sp.csr_matrix(
+            (np.ones(int(indptr[-1]), dtype=np.int8), loc[inside], indptr), shape=(m, m)
         )
-        depth = np.where(np.isfinite(d_root), d_root, 0).astype(np.int64)
-        sub = w[nodes].astype(np.float64).copy()
-        size = np.ones(m, dtype=np.int64)
+        root_local = int(pos[root])
+        order, pred = csgraph.breadth_first_order(
+            sub_adj, root_local, directed=True, return_predecessors=True
+        )
+        order = np.asarray(order, dtype=np.int64)
+        parent = np.asarray(pred, dtype=np.int64)
         children = order[1:]
-        parents = pred[children]
-        by_level = children[np.argsort(-depth[children], kind="stable")]
-        levels = depth[by_level]
-        bounds = np.flatnonzero(np.diff(levels)) + 1
-        for chunk in np.split(np.arange(len(by_level)), bounds):
-            kids = by_level[chunk]
-            np.add.at(sub, pred[kids], sub[kids])
-            np.add.at(size, pred[kids], size[kids])
+        parents = parent[children]
+        # The BFS tree's child lists as CSR (children grouped by parent), then its preorder.
+        by_parent = children[np.argsort(parents, kind="stable")]
+        child_ptr = np.concatenate([[0], np.cumsum(np.bincount(parents, minlength=m))])
+        child_graph = sp.csr_matrix(
+            (np.ones(len(children), dtype=np.int8), by_parent, child_ptr), shape=(m, m)
+        )
+        pre = np.asarray(
+            csgraph.depth_first_order(
+                child_graph, root_local, directed=True, return_predecessors=False
+            ),
+            dtype=np.int64,
+        )
+        tin = np.full(m, m, dtype=np.int64)  # unreached cells (never, if connected): empty
+        tin[pre] = np.arange(len(pre))
+        # The subtree of x is the preorder interval [tin[x], tout[x]]: it ends just before x's
+        # next sibling or, for a last child, where its parent's ends. Resolved for all nodes
+        # at once by pointer jumping along the last-child links (log2 of the depth steps).
+        tout = np.full(m, len(pre) - 1, dtype=np.int64)
+        link = np.arange(m)
+        sib = children[np.lexsort((tin[children], parents))]
+        same = parent[sib[1:]] == parent[sib[:-1]]
+        tout[sib[:-1][same]] = tin[sib[1:][same]] - 1
+        last = np.ones(len(sib), dtype=bool)
+        last[:-1] = ~same
+        link[sib[last]] = parent[sib[last]]
+        while True:
+            nxt = link[link]
+            if np.array_equal(nxt, link):
+                break
+            link = nxt
+        tout = np.where(link != np.arange(m), tout[link], tout)
+        tout[tin >= len(pre)] = m - 1
+        # Subtree weights from prefix sums over the preorder.
+        csum = np.concatenate([[0.0], np.cumsum(w[nodes][pre])])
+        sub = w[nodes].astype(np.float64).copy()
+        reached = tin < len(pre)
+        sub[reached] = csum[tout[reached] + 1] - csum[tin[reached]]
         self.nodes = nodes
         self.root_local = root_local
         self.sub = sub
-        self.child_graph = sp.csr_matrix(
-            (np.ones(len(children), dtype=np.int8), (parents, children)), shape=(m, m)
-        )
-        # Preorder intervals: the subtree of x is exactly the nodes with tin in
-        # [tin[x], tout[x]].
-        pre = csgraph.depth_first_order(
-            self.child_graph, root_local, directed=True, return_predecessors=False
-        )
-        tin = np.zeros(m, dtype=np.int64)
-        tin[np.asarray(pre, dtype=np.int64)] = np.arange(m)
         self.tin = tin
-        self.tout = tin + size - 1
+        self.tout = tout
+
+    def inside(self, local: int) -> npt.NDArray[np.bool_]:
+        """Mask over ``nodes`` of the subtree hanging from local index ``local``."""
+        out: npt.NDArray[np.bool_] = (self.tin >= self.tin[local]) & (self.tin <= self.tout[local])
+        return out
 
     def subtree(self, local: int) -> IntArray:
         """Global node numbers of the subtree hanging from local index ``local``."""
-        desc = csgraph.breadth_first_order(
-            self.child_graph, local, directed=True, return_predecessors=False
-        )
-        return self.nodes[np.asarray(desc, dtype=np.int64)]
+        out: IntArray = self.nodes[self.inside(local)]
+        return out
+
+    def without(self, local: int) -> _Tree:
+        """The tree once the subtree at ``local`` is handed away, updated in place of a
+        rebuild: what is left still hangs from the root by the same (shortest) paths, so it
+        is the BFS tree of the smaller region; only the ancestors' weights change, and the
+        preorder intervals stay valid with a gap where the subtree was."""
+        gone = self.inside(local)
+        t = self.tin[local]
+        ancestors = (self.tin < t) & (self.tout >= t)
+        sub = self.sub - np.where(ancestors, self.sub[local], 0.0)
+        keep = ~gone
+        out = object.__new__(_Tree)
+        out.nodes = self.nodes[keep]
+        out.sub = sub[keep]
+        out.tin = self.tin[keep]
+        out.tout = self.tout[keep]
+        out.root_local = int(np.count_nonzero(keep[: self.root_local]))
+        return out
 
 
 def _refine(
@@ -119,7 +169,7 @@ def _refine(
     extra: FloatArray,
 ) -> None:
     def tree(i: int) -> _Tree:
-        return _Tree(grid, int(entry_nodes[i]), np.flatnonzero(owner == i), w)
+        return _Tree(nbr, owner, i, int(entry_nodes[i]), w)
 
     trees = {int(i): tree(int(i)) for i in ids}
     budget = _MAX_MOVES_PER_ROBOT * len(ids)
@@ -147,6 +197,7 @@ def _refine(
                 owner[cells] = b
                 load[a] -= moved_w
                 load[b] += moved_w
+                kept = trees[a].without(local)
             else:
                 keep = _best_keep(a, trees[a], load, owner, nbr, dist, step_s, extra)
                 if keep is None:
@@ -159,10 +210,11 @@ def _refine(
                 owner[t.nodes[~inside]] = b
                 entry_nodes[a] = int(t.nodes[local])
                 load[a] = new_load
+                kept = None  # a new root: rebuilt below
             old_neighbours = _neighbours(trees[a], a, owner, nbr) | _neighbours(
                 trees[b], b, owner, nbr
             )
-            trees[a] = tree(a)
+            trees[a] = tree(a) if kept is None else kept
             trees[b] = tree(b)
             touched(a, b)
             stuck.difference_update(old_neighbours)
@@ -189,7 +241,8 @@ def _refine(
 def _neighbours(t: _Tree, x: int, owner: IntArray, nbr: IntArray) -> set[int]:
     nb = nbr[t.nodes].ravel()
     o = owner[nb[nb >= 0]]
-    return {int(v) for v in np.unique(o)} - {x, -1}
+    o = o[o >= 0]
+    return {int(v) for v in np.flatnonzero(np.bincount(o))} - {x} if len(o) else set()
 
 
 def _chain(
@@ -250,7 +303,7 @@ def _chain_along(
             owner[trees[a].subtree(local)] = b
             load[a] -= moved_w
             load[b] += moved_w
-            trees[a] = tree(a)
+            trees[a] = trees[a].without(local)
             trees[b] = tree(b)
             delta = moved_w  # the next region passes on what it just received
         if max(float(load[i]) for i in path) < saved_load[hi] - 1e-9:

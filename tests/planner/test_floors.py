@@ -1,0 +1,72 @@
+"""Tests plans on floors nobody tuned for: random rooms, desks, shelves and pockets with starts
+anywhere (tests/planner/floors.py), the regression corpus of the floors that failed, and the
+office floor with a robot in a room corner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+
+from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
+from planner.partition import lower_bound, partition
+from planner.plan import plan
+from tests.planner.floors import Floor, floors, office
+
+CORPUS = sorted((Path(__file__).parent / "corpus").glob("*.json"))
+# The partition's estimate against its bound: what the partition promises on any floor.
+PARTITION_OVER_BOUND = 1.10
+# No robot below this share of the mean time while it could reach more.
+STARVED = 0.5
+
+
+def check_floor(f: Floor) -> None:
+    grid, dirt = f.grid, f.dirt()
+    step_s = grid.cell_size / DEFAULT_SPEED_M_S
+    cost = np.where(grid.free, step_s + PAPER_DWELL.dwell_seconds(dirt), 0.0)
+    part = partition(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
+    bound = lower_bound(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
+    assert part.makespan_s <= PARTITION_OVER_BOUND * bound, (f.name, part.times_s, bound)
+    p = plan(grid, dirt, list(f.starts), turn_s=0.0)
+    times = np.array([r.time_s for r in p.robots])
+    if grid.n_free >= 4 * len(f.starts):  # every robot could reach more than a few cells
+        assert times.min() >= STARVED * times.mean(), (f.name, times)
+    assert p.makespan_s >= p.lower_bound_s - 1e-6
+
+
+@settings(max_examples=25)
+@given(floors())
+def test_random_floors_give_every_robot_its_share(f: Floor) -> None:
+    check_floor(f)
+
+
+@pytest.mark.parametrize("path", CORPUS, ids=[p.stem for p in CORPUS])
+def test_corpus_floors_give_every_robot_its_share(path: Path) -> None:
+    check_floor(Floor.load(path))
+
+
+def test_corpus_is_present() -> None:
+    assert len(CORPUS) >= 5
+
+
+def test_floor_files_round_trip_and_name_a_bad_file(tmp_path: Path) -> None:
+    f = office()
+    back = Floor.from_json(f.to_json())
+    assert np.array_equal(back.free, f.free) and back.starts == f.starts
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "x"}')
+    with pytest.raises(ValueError, match=r"bad\.json"):
+        Floor.load(bad)
+
+
+def test_office_robot_in_the_room_corner_pulls_its_weight() -> None:
+    f = office()
+    assert f.free[f.starts[-1]] and f.grid.n_free > 900
+    p = plan(f.grid, f.dirt(), list(f.starts), turn_s=0.0)
+    times = np.array([r.time_s for r in p.robots])
+    # the robot in the NE corner is not left with its strip
+    assert times[-1] >= 0.9 * times.mean()
+    assert times.max() <= 1.10 * times.mean()
+    assert p.makespan_s <= 1.10 * p.lower_bound_s
