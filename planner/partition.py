@@ -28,12 +28,16 @@ Default method, per component:
    so the estimate is what the tour achieves; and the graph is 4x smaller;
 1. seeds: every robot starts its region at its start cell (or, when that cell is already
    taken by another robot's seed, at the nearest free one — the commute);
-2. two starting partitions, each refined, the better kept: balanced growth (the robot with
-   the smallest T_i claims its unclaimed frontier cell nearest its start; ties by a seeded
-   random rank — the seed's only role) and an additive-weighted geodesic Voronoi
-   (argmin_i d(seed_i, c) + b_i, offsets tuned to even the loads; connected because a cell's
-   predecessor towards its seed scores one less for that seed and at most one less for any
-   other);
+2. three starting partitions, each refined in turn until one reaches the target, the best
+   kept: balanced growth (the robot with the smallest T_i claims its unclaimed frontier cell
+   nearest its start; ties by a seeded random rank — the seed's only role), an
+   additive-weighted geodesic Voronoi from the starts (argmin_i d(seed_i, c) + b_i, offsets
+   tuned to even the loads; connected because a cell's predecessor towards its seed scores
+   one less for that seed and at most one less for any other), and the same Voronoi from
+   seeds spread over the floor and paired with the robots (:mod:`planner.seeds`): where the
+   starts are not where the work is — docks side by side, a robot in a pocket, a strip or a
+   room corner — regions grown from the starts box some robot in, while spread seeds give
+   every robot a share and charge it the commute to it, across other regions;
 3. refinement by subtree moves between neighbouring regions (transfer, keep, chain,
    relocate; see :mod:`planner.refine`) until the makespan is within 1.001 x the bound or no
    move lowers the largest load it touches.
@@ -51,6 +55,7 @@ import numpy.typing as npt
 
 from planner.grid import Grid
 from planner.refine import _refine
+from planner.seeds import pair_robots, spread_seeds
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -453,9 +458,13 @@ def _grow_and_refine(
     vor_owner[members] = ids[vor]
     vor_load = load.copy()
     vor_load[ids] = commute + np.bincount(vor, weights=w[members], minlength=len(ids))
+    candidates = [
+        (vor_owner, vor_load, entry_nodes.copy()),
+        (grown, load, entry_nodes.copy()),
+        _spread_start(grid, members, ids, dist, w, rank, step_s, owner, entry_nodes, extra),
+    ]
     best: tuple[float, IntArray, FloatArray, IntArray] | None = None
-    for cand_owner, cand_load in ((vor_owner, vor_load), (grown, load)):
-        cand_entry = entry_nodes.copy()
+    for cand_owner, cand_load, cand_entry in candidates:
         # 3. refinement by subtree transfers
         if len(ids) > 1:
             _refine(
@@ -465,10 +474,41 @@ def _grow_and_refine(
         if best is None or score < best[0]:
             best = (score, cand_owner, cand_load, cand_entry)
         if score <= target:
-            break  # already at the bound: the other start cannot do better
+            break  # already at the bound: the others cannot do better
     assert best is not None
     owner[members] = best[1][members]
     entry_nodes[ids] = best[3][ids]
+
+
+def _spread_start(
+    grid: Grid,
+    members: IntArray,
+    ids: IntArray,
+    dist: FloatArray,
+    w: FloatArray,
+    rank: IntArray,
+    step_s: float,
+    owner: IntArray,
+    entry_nodes: IntArray,
+    extra: FloatArray,
+) -> tuple[IntArray, FloatArray, IntArray]:
+    """The starting partition grown from seeds spread over the floor, not from the starts
+    (see :mod:`planner.seeds`): owner, load and entry cell per robot."""
+    seeds, d_seeds = spread_seeds(grid, members, dist[ids], w, len(ids))
+    seeds_of = pair_robots(dist[ids], seeds)
+    commute = step_s * dist[ids, seeds[seeds_of]] + extra[ids]
+    lab = _weighted_voronoi(d_seeds[seeds_of][:, members], w[members], commute)
+    out_owner = owner.copy()
+    out_owner[members] = ids[lab]
+    out_entry = entry_nodes.copy()
+    load = np.zeros(len(dist))
+    for a, i in enumerate(ids.tolist()):
+        region = members[lab == a]
+        # Enter at the region's cell nearest the start; the walk there may cross others.
+        e = int(region[np.lexsort((rank[region], dist[i, region]))[0]])
+        out_entry[i] = e
+        load[i] = step_s * float(dist[i, e]) + float(extra[i]) + float(w[region].sum())
+    return out_owner, load, out_entry
 
 
 def _grow(

@@ -3,7 +3,11 @@
 
 A region is kept as a BFS spanning tree rooted at its entry cell, so handing away a *subtree*
 keeps both regions connected with no articulation-point test (the rest still hangs from the
-root; the subtree is connected and touches its receiver). Moves, the
+root; the subtree is connected and touches its receiver). A tree is its nodes, each node's
+subtree weight and preorder interval (the subtree of x is the nodes whose preorder index lies
+in [tin[x], tout[x]]), built from the neighbour table in a few vectorised passes; the donor's
+tree is updated in place when a subtree leaves (what is left is still the BFS tree of the
+smaller region), and only the receiver's is rebuilt. Moves, the
 heaviest region first:
 
 * transfer: a boundary subtree to a lighter neighbour, the one that best halves the gap;

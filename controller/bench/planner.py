@@ -9,6 +9,16 @@ each map of 8 000 cells or more (its first three roots), and the IPA PNG floor p
 rule. Maps above ``--max-cells`` are skipped and listed. Dirt is Gamma(0.6, 25) per cell,
 seeded per instance, so dwell times span the paper's whole table.
 
+Generated instances, which need no maps folder (``--generated-only`` runs only these):
+
+* ``factory-clustered``: the shipped factory world at 0.075 m cells (about 9,500 cells) with
+  three starts in adjacent cells of its south-west corner, docks side by side; measured in the
+  same run beside ``factory-spread``, the same floor with the default spread starts — the
+  baseline a clustered start is held to;
+* ``warehouse-150``: 150 x 150 cells of two-cell shelf rows between two-cell aisles, cross
+  aisles every 30 columns, 12 docks spread along the south wall; ``warehouse-60x80``: 60 x 80
+  cells of the same layout with three docks side by side in the south-west corner.
+
 Per instance, measured side by side in this run:
 
 * ``default`` and ``paper``: wall time of the whole ``planner.plan`` pipeline, makespan over
@@ -44,6 +54,7 @@ from planner.plan import Plan, plan
 from planner.tsp import order_length, tsp_order
 
 DEFAULT_MAPS = Path(__file__).resolve().parents[3] / "shared" / "data" / "maps"
+FACTORY = Path(__file__).resolve().parents[1] / "sim" / "worlds" / "factory.yaml"
 QUICK = ("floor_small", "floor_medium", "terrain_small", "real", "ost002d-3", "lab_ipa")
 BIG_FOR_3 = 8000
 
@@ -51,6 +62,12 @@ BIG_FOR_3 = 8000
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--maps", type=Path, default=DEFAULT_MAPS, help="the maps folder")
     parser.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}")
+    parser.add_argument(
+        "--only", nargs="+", metavar="NAME", help="only these instances (names as in the table)"
+    )
+    parser.add_argument(
+        "--generated-only", action="store_true", help="only the generated instances (no maps)"
+    )
     parser.add_argument("--max-cells", type=int, default=25_000, help="skip bigger maps")
     parser.add_argument("--tour-cells", type=int, default=2000, help="largest region toured")
     parser.add_argument("--seed", type=int, default=0)
@@ -79,6 +96,45 @@ def _instances(maps: Path, quick: bool) -> list[tuple[str, Path, list[tuple[int,
         out.append((f.stem, f, 3))
     if quick:
         out = [o for o in out if o[0] in QUICK]
+    return out
+
+
+Instance = tuple[str, Grid, list[tuple[int, int]]]
+
+
+def _warehouse(rows: int, cols: int) -> npt.NDArray[np.bool_]:
+    """Two-cell shelf rows between two-cell aisles, a three-cell cross aisle every 30 columns,
+    inside a one-cell wall (the module docstring)."""
+    free = np.zeros((rows, cols), dtype=bool)
+    free[1:-1, 1:-1] = True
+    for r in range(3, rows - 4, 4):
+        free[r : r + 2, 3 : cols - 3] = False
+    for c in range(3 + 27, cols - 6, 30):
+        free[1:-1, c : c + 3] = True
+    return free
+
+
+def _south_corner(grid: Grid, k: int) -> list[tuple[int, int]]:
+    """``k`` adjacent free cells along the lowest row, from its west end."""
+    cells = grid.free_cells()
+    r = int(cells[:, 0].max())
+    row = np.sort(cells[cells[:, 0] == r, 1])
+    return [(r, int(c)) for c in row[:k]]
+
+
+def _generated() -> list[Instance]:
+    factory = load_grid(FACTORY, cell_size=0.075)
+    out: list[Instance] = [
+        ("factory-clustered", factory, _south_corner(factory, 3)),
+        ("factory-spread", factory, default_starts(factory, 3)),
+    ]
+    big = Grid(_warehouse(150, 150), cell_size=0.3)
+    south = int(big.free_cells()[:, 0].max())
+    cols = np.flatnonzero(big.free[south])
+    docks = [(south, int(cols[i])) for i in np.linspace(0, len(cols) - 1, 12).astype(int)]
+    out.append(("warehouse-150", big, docks))
+    small = Grid(_warehouse(60, 80), cell_size=0.3)
+    out.append(("warehouse-60x80", small, _south_corner(small, 3)))
     return out
 
 
@@ -216,15 +272,25 @@ def _have_elkai() -> bool:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     maps: Path = args.maps
-    if not (maps / "movingai_format").is_dir() and not (maps / "ipa_png").is_dir():
-        return {
-            "error": f"no maps at {maps} (expected movingai_format/ and ipa_png/); pass --maps DIR"
-        }
+    have_maps = (maps / "movingai_format").is_dir() or (maps / "ipa_png").is_dir()
     lkh = _have_elkai() and not args.no_lkh
     records: list[dict[str, Any]] = []
     skipped: list[dict[str, Any]] = []
-    for name, path, robots in _instances(maps, args.quick):
-        grid = load_grid(path)
+    instances: list[Instance] = [] if args.quick else _generated()
+    if have_maps and not args.generated_only:
+        for name, path, robots in _instances(maps, args.quick):
+            if args.only and name not in args.only:
+                continue
+            grid = load_grid(path)
+            if isinstance(robots, list) and name.endswith("-3") and grid.n_free < BIG_FOR_3:
+                continue
+            starts = default_starts(grid, robots) if isinstance(robots, int) else robots
+            instances.append((name, grid, starts))
+    elif not args.generated_only:
+        skipped.append({"instance": str(maps), "reason": "no movingai_format/ or ipa_png/ there"})
+    for name, grid, starts in instances:
+        if args.only and name not in args.only:
+            continue
         if grid.n_free > args.max_cells:
             skipped.append(
                 {
@@ -234,9 +300,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 }
             )
             continue
-        if isinstance(robots, list) and name.endswith("-3") and grid.n_free < BIG_FOR_3:
-            continue
-        starts = default_starts(grid, robots) if isinstance(robots, int) else robots
         dirt = _dirt(grid, args.seed, name)
         ours, t_ours, c_ours = _timed_plan(grid, dirt, starts, "default")
         paper, t_paper, c_paper = _timed_plan(grid, dirt, starts, "paper")

@@ -95,6 +95,20 @@ def office() -> Floor:
     return Floor("office", free, (*docks, corner), dirt_seed=25)
 
 
+def warehouse(rows: int, cols: int, docks: int) -> Floor:
+    """Two-cell shelf rows between two-cell aisles, a three-cell cross aisle every 30 columns,
+    ``docks`` docks spread along the south wall."""
+    free = _walled(rows, cols)
+    for r in range(3, rows - 4, 4):
+        free[r : r + 2, 3 : cols - 3] = False
+    for c in range(30, cols - 6, 30):
+        free[1:-1, c : c + 3] = True
+    south = rows - 2
+    cs = np.flatnonzero(free[south])
+    starts = tuple((south, int(cs[i])) for i in np.linspace(0, len(cs) - 1, docks).astype(int))
+    return Floor(f"warehouse-{rows}x{cols}-{docks}", free, starts, dirt_seed=7)
+
+
 def _keep_largest(free: BoolArray) -> BoolArray:
     g = Grid(free)
     if not free.any():

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.partition import lower_bound, partition
 from planner.plan import plan
-from tests.planner.floors import Floor, floors, office
+from tests.planner.floors import Floor, floors, office, warehouse
 
 CORPUS = sorted((Path(__file__).parent / "corpus").glob("*.json"))
 # The partition's estimate against its bound: what the partition promises on any floor.
@@ -70,3 +70,15 @@ def test_office_robot_in_the_room_corner_pulls_its_weight() -> None:
     assert times[-1] >= 0.9 * times.mean()
     assert times.max() <= 1.10 * times.mean()
     assert p.makespan_s <= 1.10 * p.lower_bound_s
+
+
+def test_warehouse_docks_along_one_wall_leave_no_robot_boxed_in() -> None:
+    # 80 x 62 cells, 8 docks along the south wall: regions grown from the docks boxed one
+    # robot in (6 % of the mean) until seeds spread over the floor were tried too.
+    f = warehouse(80, 62, 8)
+    grid = f.grid
+    step_s = grid.cell_size / DEFAULT_SPEED_M_S
+    cost = np.where(grid.free, step_s + PAPER_DWELL.dwell_seconds(f.dirt()), 0.0)
+    part = partition(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
+    assert part.times_s.min() >= 0.9 * part.times_s.mean()
+    assert part.makespan_s <= 1.10 * part.lower_bound_s
