@@ -33,6 +33,7 @@ import numpy as np
 
 from controller.runtime.clock import ScaledClock
 from controller.sim.cleanable import cleanable_floor
+from controller.sim.dirtwhere import obstacle_band, where_left
 from controller.sim.endpoints import Endpoint, close_endpoint, serve_pty, serve_tcp
 from controller.sim.inprocess import SimWorld
 from controller.sim.worldfile import DEFAULT_WORLD, load_world
@@ -112,6 +113,7 @@ async def _serve(args: argparse.Namespace) -> int:
     period_ticks = max(1, round(args.truth_period / 0.015))
     cleanable = cleanable_floor(world, [r["dock"][:2] for r in robots if r["dock"] is not None])
     rate = world.dirt.rate
+    band = obstacle_band(world)
     with truth_path.open("w") as truth_file:
 
         def truth_line(s: SimWorld, grid: bool) -> str:
@@ -122,6 +124,8 @@ async def _serve(args: argparse.Namespace) -> int:
                 "remaining": float(s.world.dirt.amount[cleanable].sum()),
                 "rate_share": float(rate[cleanable].sum() / max(float(rate.sum()), 1e-12)),
             }
+            if grid:  # where the dirt lies, by the head's passes since the last night (units)
+                line["where"] = where_left(s.world, cleanable, band, 0.0).as_dict()
             return json.dumps(line) + "\n"
 
         def write_truth(s: SimWorld, f: IO[str] = truth_file) -> None:
@@ -166,6 +170,7 @@ async def _commands(
             if not (math.isfinite(seconds) and 0 <= seconds <= 30 * 86_400):
                 raise ValueError(f"seconds must be in [0, 2592000], got {seconds!r}")
             units = sim.world.dirt.deposit(seconds, night_rng)
+            sim.world.dirt.restart_passes()  # a cleaning after a night counts its own passes
             truth.write(truth_line(sim, True))
             truth.flush()
             reply: dict[str, Any] = {

@@ -25,6 +25,7 @@ from controller.eval.dirtbound import (
 from controller.sim.body import FOOTPRINT
 from controller.sim.cleanable import cleanable_floor
 from controller.sim.dirt import PAPER_CELL_M, block_sum
+from controller.sim.dirtwhere import obstacle_band, where_left
 from controller.sim.inprocess import TICK_S, SimWorld
 from oi.stream import Frame
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
@@ -116,11 +117,22 @@ class DirtLedger:
     deposited0: float
     picked0: float
     out_of_reach0: float  # on floor no inlet can pass over (corners, under dock towers)
+    cleanable: npt.NDArray[np.bool_] | None = None
+    band: npt.NDArray[np.bool_] | None = None  # within 10 cm of an obstacle
 
     @classmethod
     def start(cls, sim: SimWorld, cleanable: npt.NDArray[np.bool_]) -> DirtLedger:
+        """The counters now; the head's passes count afresh from here (the phase's own)."""
         d = sim.world.dirt
-        return cls(d.remaining, d.deposited, d.picked, float(d.amount[~cleanable].sum()))
+        d.restart_passes()
+        return cls(
+            d.remaining,
+            d.deposited,
+            d.picked,
+            float(d.amount[~cleanable].sum()),
+            cleanable,
+            obstacle_band(sim.world),
+        )
 
     def report(
         self, sim: SimWorld, unpassed: npt.NDArray[np.bool_] | None = None
@@ -144,6 +156,10 @@ class DirtLedger:
             left = float(d.amount[unpassed].sum())
             out["remaining_unpassed"] = left
             out["remaining_unpassed_frac"] = left / total if total > 0 else 0.0
+        if self.cleanable is not None and self.band is not None:
+            # Where it is left by the head's own passes (controller.sim.dirtwhere).
+            where = where_left(sim.world, self.cleanable, self.band, total)
+            out.update({f"where_{k}": v for k, v in where.as_dict().items()})
         return out
 
 
@@ -244,6 +260,9 @@ def _truth_arrays(
         "dirt_extent": np.array([x0, x0 + cols * cell, y0, y0 + rows * cell]),
         "covered": tracker.covered & tracker.cleanable,
         "cleanable": tracker.cleanable,
+        # The fine dirt left and the head's passes this phase, for the dirt-left picture.
+        "dirt_left_fine": np.where(tracker.cleanable, w.dirt.amount, 0.0),
+        "passes": np.minimum(w.dirt.passes, 255).astype(np.uint8),
         "fine_extent": np.array(
             [
                 w.origin[0],

@@ -2,7 +2,8 @@
 
 ``fig6.png``: duration and total battery per arm, mean ± std over the runs, one colour per
 arm, as in the paper's Fig. 6.  ``run-maps.png``: for one run, the true dirt deposit, where
-each arm's inlet went and the dirt it left.  ``run-00-plan-<arm>.png``: a fleet arm's plan of
+each arm's inlet went and the dirt it left, and (where the run recorded it) the dirt left per
+fine cell with the floor its head never passed marked (:func:`dirt_left_panel`).  ``run-00-plan-<arm>.png``: a fleet arm's plan of
 that run — expected-dirt map, partition, tours, dwell-time map — by :mod:`controller.eval.plan_picture`.
 """
 
@@ -73,7 +74,7 @@ def run_maps(run_dir: Path, path: Path) -> Path | None:
     for a in arms:
         with np.load(run_dir / f"arm-{a}.npz") as z:
             data[a] = {k: z[k] for k in z.files}
-    ncols = 3
+    ncols = 4 if all("dirt_left_fine" in d for d in data.values()) else 3
     fig, axes = plt.subplots(
         len(arms), ncols, figsize=(3.3 * ncols, 2.9 * len(arms)), squeeze=False
     )
@@ -91,11 +92,31 @@ def run_maps(run_dir: Path, path: Path) -> Path | None:
         im = _imshow(row[2], d["dirt_end"], d["dirt_extent"], f"({a}) dirt left: {100 * left:.1f} %",
                      cmap="YlOrBr", vmin=0, vmax=vmax)  # fmt: skip
         plt.colorbar(im, ax=row[2], fraction=0.04)
+        if ncols == 4:
+            dirt_left_panel(row[3], d, f"({a}) ")
     fig.suptitle(f"{run_dir.name}: the deposit, where each arm's inlet went, what it left")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def dirt_left_panel(ax: Axes, d: dict[str, npt.NDArray[Any]], prefix: str = "") -> None:
+    """The dirt left per fine cell (units, square-root scale) on the cleanable floor, the
+    floor the head never passed in blue, the share of what is left lying there in the title."""
+    from matplotlib.colors import PowerNorm
+
+    left = np.where(d["cleanable"], d["dirt_left_fine"], np.nan)
+    total = float(np.nansum(left))
+    never = d["cleanable"] & (d["passes"] == 0)
+    on_never = float(d["dirt_left_fine"][never].sum())
+    share = 100.0 * on_never / total if total > 0 else 0.0
+    vmax = max(float(np.nanpercentile(left, 99.5)) if total > 0 else 1.0, 1e-6)
+    _imshow(ax, left, d["fine_extent"], f"{prefix}dirt left; {share:.0f} % of it never passed",
+            cmap="YlOrBr", norm=PowerNorm(0.5, vmin=0.0, vmax=vmax))  # fmt: skip
+    overlay = np.where(never, 1.0, np.nan)
+    ax.imshow(overlay, origin="lower", extent=tuple(d["fine_extent"]), cmap="Blues",
+              vmin=0.0, vmax=1.5, alpha=0.55, interpolation="nearest")  # fmt: skip
 
 
 def plan_figures(run_dir: Path, out_dir: Path) -> list[Path]:

@@ -1,5 +1,5 @@
-"""Draws a run's pictures of the dirt map, partition, tours and dwell map, robot timelines and
-localization error.
+"""Draws a run's pictures of the dirt map, partition, tours and dwell map, robot timelines,
+localization error and the dirt left.
 
 PNGs for a person to look at, written into the run directory by
 :func:`controller.eval.runreport.write_run_dir`.
@@ -212,3 +212,39 @@ def write_localization(
     ax.legend(loc="upper right", fontsize=8)
     _save(fig, out / "localization.png")
     return ["localization.csv", "localization.png"]
+
+
+def write_dirt_left(out: Path, truth: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``dirt_left.png``: the world's true dirt per 0.4 m cell at the end of the run, titled
+    with where it lies (the last truth line with a grid and a ``where`` record); none if the
+    truth has no grid."""
+    last = next((x for x in reversed(truth) if "dirt_grid" in x), None)
+    if last is None:
+        return []
+    g = last["dirt_grid"]
+    cells = np.asarray(g["rows_from_bottom"], dtype=np.float64)
+    if cells.size == 0:
+        return []
+    cm = float(g["cell_m"])
+    ox, oy = (float(v) for v in g["origin"])
+    rows, cols = cells.shape
+    fig = Figure(figsize=(max(4.0, 5.5 * min(cols / max(rows, 1), 2.0)), 5.0), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    im = ax.imshow(cells, origin="lower", cmap="YlOrBr", interpolation="nearest",
+                   extent=(ox, ox + cols * cm, oy, oy + rows * cm))  # fmt: skip
+    fig.colorbar(im, ax=ax, fraction=0.04, label=f"dirt units per {cm:.1f} m cell")
+    w = last.get("where")
+    title = "dirt left at the end"
+    if w and float(w["left"]) > 0:
+        left = float(w["left"])
+        title += (
+            f": {100 * float(w['never']) / left:.0f} % on floor never passed, "
+            f"{100 * float(w['once']) / left:.0f} % passed once, "
+            f"{100 * float(w['band']) / left:.0f} % within 10 cm of an obstacle"
+        )
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    _save(fig, out / "dirt_left.png")
+    return ["dirt_left.png"]

@@ -18,7 +18,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.eval.run_pictures import write_localization, write_plan_pictures, write_timelines
+from controller.eval.run_pictures import (
+    write_dirt_left,
+    write_localization,
+    write_plan_pictures,
+    write_timelines,
+)
 from controller.eval.truthscore import (
     _rmse,
     _traces,
@@ -162,6 +167,9 @@ def _score_dirt(
         report["dirt_on_cleanable_at_clean"] = there
         report["dirt_remaining_cleanable"] = float(c1["remaining"])
         report["dirt_remaining_frac"] = float(c1["remaining"]) / there if there > 0 else 0.0
+        where = next((x["where"] for x in reversed(truth) if "where" in x), None)
+        if where is not None:
+            report["dirt_where"] = _where(where, there)
     # Most floor the robots cannot reach (against walls, under machines) keeps its dirt:
     # the share left on the cells the plan covered says how well the cleaning went.
     grid_line = next((x for x in reversed(truth) if "dirt_grid" in x), None)
@@ -183,6 +191,19 @@ def _score_dirt(
                     pass
         report["dirt_left_on_covered_cells"] = covered
         report["dirt_left_elsewhere"] = total - covered
+
+
+def _where(where: Mapping[str, Any], there: float) -> dict[str, float]:
+    """The world's record of where the dirt on the cleanable floor lies (units, by the head's
+    passes since the last night, controller.sim.dirtwhere) with each amount as a fraction of
+    ``there``, the dirt on that floor when the clean began."""
+    out = {k: float(where[k]) for k in ("left", "never", "once", "more", "band", "interior")}
+    out["band_never"] = float(where.get("band_never", 0.0))
+    for k in list(out):
+        out[f"{k}_frac"] = out[k] / there if there > 0 else 0.0
+    for k in ("floor_never_frac", "floor_once_frac", "floor_band_frac"):
+        out[k] = float(where[k])
+    return out
 
 
 def write_run_dir(
@@ -211,6 +232,7 @@ def write_run_dir(
     t1 = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
     files.append(write_timelines(out, fleet, mission.started_t, t1))
     files += write_localization(out, fleet, truth, clock_offset)
+    files += write_dirt_left(out, truth)
     report = build_report(fleet, mission, truth=truth, clock_offset=clock_offset, wall_s=wall_s)
     if extra:
         report.update(extra)

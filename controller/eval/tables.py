@@ -42,6 +42,39 @@ BOUND_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         lambda r: 100.0 * float(r["dirt_bound"].get("paper_table_pass_frac", math.nan)),
     ),
 }
+# Where the dirt is left (controller.sim.dirtwhere), in points of the deposit, by the head's
+# passes in the timed phase and by the 10 cm band along obstacles; results written before
+# these keys do not summarise them.
+WHERE_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
+    "left_never_pct": (
+        "left on floor never passed (pts)",
+        lambda r: 100.0 * float(r["dirt"]["where_never_frac"]),
+    ),
+    "left_once_pct": (
+        "left on floor passed once (pts)",
+        lambda r: 100.0 * float(r["dirt"]["where_once_frac"]),
+    ),
+    "left_more_pct": (
+        "left on floor passed more (pts)",
+        lambda r: 100.0 * float(r["dirt"]["where_more_frac"]),
+    ),
+    "left_band_pct": (
+        "left within 10 cm of an obstacle (pts)",
+        lambda r: 100.0 * float(r["dirt"]["where_band_frac"]),
+    ),
+    "left_interior_pct": (
+        "left in the interior (pts)",
+        lambda r: 100.0 * float(r["dirt"]["where_interior_frac"]),
+    ),
+    "floor_never_pct": (
+        "cleanable floor never passed (%)",
+        lambda r: 100.0 * float(r["dirt"]["where_floor_never_frac"]),
+    ),
+    "floor_once_pct": (
+        "cleanable floor passed once (%)",
+        lambda r: 100.0 * float(r["dirt"]["where_floor_once_frac"]),
+    ),
+}
 # Fleet arms only: the worst robot's localization RMSE against the world's truth.
 LOC_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
     "worst_loc_rmse_cm": (
@@ -62,6 +95,8 @@ def summarise(by_run: list[dict[str, Any]], arms: Sequence[str]) -> dict[str, An
         metrics = dict(METRICS)
         if all("dirt_bound" in r for r in results):
             metrics.update(BOUND_METRICS)
+        if all("where_total" in r["dirt"] for r in results):
+            metrics.update(WHERE_METRICS)
         if all(r.get("localization") for r in results):
             metrics.update(LOC_METRICS)
         for key, (_, get) in metrics.items():
@@ -114,12 +149,22 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def markdown_table(summary: dict[str, Any]) -> str:
-    """Mean ± std over the runs, one row per arm."""
+    """Mean ± std over the runs, one row per arm; then, where the results have it, where
+    the dirt is left."""
     names = {k: v[0] for k, v in METRICS.items()}
     if summary and all("least_dirt_pct" in s for s in summary.values()):
         names["least_dirt_pct"] = "least possible dirt (%)"
     if any("worst_loc_rmse_cm" in s for s in summary.values()):
         names["worst_loc_rmse_cm"] = "worst robot's localization RMSE (cm)"  # fleet arms
+    out = _table(summary, names)
+    if summary and all("left_never_pct" in s for s in summary.values()):
+        out += "\n\nWhere the dirt is left:\n\n" + _table(
+            summary, {k: v[0] for k, v in WHERE_METRICS.items()}
+        )
+    return out
+
+
+def _table(summary: dict[str, Any], names: dict[str, str]) -> str:
     keys = list(names)
     head = "| arm | runs | " + " | ".join(names[k] for k in keys) + " |"
     rule = "|" + "---|" * (len(keys) + 2)

@@ -22,6 +22,7 @@ from controller.sim.dirt import (
     MAIN_HEAD_DEPTH_M,
     MAIN_HEAD_WIDTH_M,
     MAIN_HEAD_X_M,
+    HeadKind,
     footprint_masks,
     pickup_fraction,
 )
@@ -131,6 +132,10 @@ class SimBody:
         self.fallen = False  # a wheel went over a drop-off: stuck until moved by hand
         self.odometer_m = 0.0
         self.dirt_picked = 0.0
+        # The vacuum tick each fine cell was last under this robot's head: a cell not under it
+        # on the tick before starts a new pass (DirtField.passes).
+        self._vac_tick = 0
+        self._under = np.full(world.dirt.amount.size, -2, dtype=np.int64)
         self._sense = BodySense()
         self._behaviour: Clean | Spot | SeekDock | None = None
         self._behaviour_kind = Behaviour.NONE
@@ -424,10 +429,11 @@ class SimBody:
         )
 
     def _vacuum(self, dt: float, motors: tuple[int, int, int]) -> int:
-        """Pick up dirt under the cleaning head and side brush; the dirt-detect reading counts
-        what was picked."""
+        """Pick up dirt under the cleaning head and side brush (the world's head model,
+        controller.sim.dirt); the dirt-detect reading counts what was picked."""
         main, side, vac = motors
         eff = min(1.0, 0.6 * abs(vac) / 127.0 + 0.4 * abs(main) / 127.0)
+        self._vac_tick += 1
         if dt <= 0 or eff <= 0 or self.fallen:
             return 0
         w = self.world
@@ -445,14 +451,24 @@ class SimBody:
             offsets = _FOOTPRINT_CACHE[key]
         # The footprint is inside the padded grid, so no bounds checks.
         base = row * ncols + col
-        frac = pickup_fraction(dt, self.pickup_tau_s, eff)
-        if abs(side) == 127:
-            # Head and side brush take the same fraction: their (distinct) cells in one pick.
-            got = w.dirt.pick_at(offsets[2] + base, frac)
+        head = offsets[0] + base
+        t = self._vac_tick
+        fresh = head[self._under[head] < t - 1]
+        if fresh.size:
+            w.dirt.note_passes(fresh)
+        self._under[head] = t
+        duty = abs(side) / 127.0
+        if w.dirt.head.kind is HeadKind.CALIBRATED:
+            got = w.dirt.pick_two_pool(head, offsets[1] + base, dt, eff, duty)
         else:
-            got = w.dirt.pick_at(offsets[0] + base, frac)
-            if side:
-                got += w.dirt.pick_at(offsets[1] + base, frac * abs(side) / 127.0)
+            frac = pickup_fraction(dt, self.pickup_tau_s, eff)
+            if abs(side) == 127:
+                # Head and side brush take the same fraction: their (distinct) cells in one pick.
+                got = w.dirt.pick_at(offsets[2] + base, frac)
+            else:
+                got = w.dirt.pick_at(head, frac)
+                if side:
+                    got += w.dirt.pick_at(offsets[1] + base, frac * duty)
         self.dirt_picked += got
         # One dirt unit is one expected count; the piezo saturates at 255.
         return int(min(255, self.np_rng.poisson(got))) if got > 0 else 0

@@ -11,8 +11,11 @@ The JSON says what a map cannot::
       "obstacles": [[xmin, ymin, xmax, ymax], ...],
       "cliffs": [[xmin, ymin, xmax, ymax], ...],   # drop-offs
       "docks": [{"name": "d1", "pose": [x, y, theta]}, ...],  # docked robot pose, rad
+      "floor": "hard",                  # "hard" (default) or "carpet": the whole floor...
+      "floors": [{"rect": [xmin, ymin, xmax, ymax], "floor": "carpet"}, ...],  # ...and regions
       "dirt": {"cycle_s": 3600, "background": 2, "initial_cycles": 1,
-               "pickup_tau_s": 0.5,
+               "head": "calibrated",    # or "legacy" (controller.sim.dirt, docs/physics.md)
+               "pickup_tau_s": 0.5,     # the legacy head's time constant
                "hotspots": [{"rect": [...], "peak": 60, "sigma": 0.35},
                             {"center": [x, y], "peak": 40, "sigma": 0.5}]}
     }
@@ -37,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.mapping import mapfiles as maps
-from controller.sim.dirt import DirtField, rate_grid
+from controller.sim.dirt import FLOOR_ORDER, DirtField, FloorKind, HeadKind, HeadModel, rate_grid
 from controller.sim.world import ROBOT_RADIUS_M, DockSpec, World
 
 BoolGrid = npt.NDArray[np.bool_]
@@ -67,6 +70,7 @@ class DirtSettings:
     cycle_s: float = 3600.0
     initial_cycles: float = 1.0
     pickup_tau_s: float = 0.5
+    head: HeadKind = HeadKind.CALIBRATED
 
 
 @dataclass(frozen=True)
@@ -163,6 +167,8 @@ def world_from_dict(spec: dict[str, Any], base: Path) -> tuple[World, DirtSettin
         docks=spec.get("docks", []),
         dirt=spec.get("dirt", {}),
         name=str(spec.get("name", "world")),
+        floor=spec.get("floor", FloorKind.HARD.value),
+        floors=spec.get("floors", []),
     )
 
 
@@ -178,6 +184,8 @@ def build_world(
     docks: list[dict[str, Any]] = (),  # type: ignore[assignment]
     dirt: dict[str, Any] | None = None,
     name: str = "world",
+    floor: str = FloorKind.HARD.value,
+    floors: list[dict[str, Any]] = (),  # type: ignore[assignment]
 ) -> tuple[World, DirtSettings]:
     """A world from an occupancy grid (row 0 at the bottom, True = solid) plus world-file
     items (same meaning as the JSON keys)."""
@@ -203,6 +211,7 @@ def build_world(
         cycle_s=float(ds.get("cycle_s", 3600.0)),
         initial_cycles=float(ds.get("initial_cycles", 1.0)),
         pickup_tau_s=float(ds.get("pickup_tau_s", 0.5)),
+        head=_enum(HeadKind, ds.get("head", HeadKind.CALIBRATED.value), "dirt.head"),
     )
     if not settings.initial_cycles >= 0:
         raise ValueError(f"dirt.initial_cycles must be >= 0, got {settings.initial_cycles!r}")
@@ -223,7 +232,11 @@ def build_world(
         origin=origin,
         cliff=cliff,
         docks=dock_specs,
-        dirt=DirtField(rate),
+        dirt=DirtField(
+            rate,
+            head=HeadModel(settings.head),
+            floor=_floor_grid(occupied.shape, origin, res, floor, list(floors)),
+        ),
         name=name,
         pad=pad,
     )
@@ -231,6 +244,36 @@ def build_world(
         if world.clearance(dock.x, dock.y)[0] < ROBOT_RADIUS_M:
             raise ValueError(f"dock {dock.name!r} at ({dock.x}, {dock.y}) is inside an obstacle")
     return world, settings
+
+
+def _enum(kind: Any, value: object, key: str) -> Any:
+    """The member of enum ``kind`` named by a world-file string, or an error naming ``key``."""
+    try:
+        return kind(value)
+    except ValueError:
+        known = " | ".join(repr(m.value) for m in kind)
+        raise ValueError(f"{key} must be {known}, got {value!r}") from None
+
+
+def _floor_grid(
+    shape: tuple[int, int],
+    origin: tuple[float, float],
+    res: float,
+    floor: object,
+    floors: list[dict[str, Any]],
+) -> npt.NDArray[np.int8]:
+    """Per cell, the floor type's index in FLOOR_ORDER: ``floor`` everywhere, then each of
+    ``floors`` (later regions over earlier ones)."""
+    base = _enum(FloorKind, floor, "floor")
+    grid = np.full(shape, FLOOR_ORDER.index(base), dtype=np.int8)
+    for i, region in enumerate(floors):
+        if not isinstance(region, dict) or "rect" not in region or "floor" not in region:
+            raise ValueError(f"floors[{i}] must be {{'rect': [...], 'floor': ...}}, got {region!r}")
+        kind = _enum(FloorKind, region["floor"], f"floors[{i}].floor")
+        mask = np.zeros(shape, dtype=bool)
+        _fill_rects(mask, origin, res, [list(region["rect"])], f"floors[{i}].rect")
+        grid[mask] = FLOOR_ORDER.index(kind)
+    return grid
 
 
 def load_world(path: Path | str | None = None) -> tuple[World, DirtSettings]:

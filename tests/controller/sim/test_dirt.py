@@ -112,9 +112,9 @@ def test_vacuum_picks_dirt_and_the_sensor_counts_it() -> None:
 
 def _dirty_patch_body(tau_s: float) -> tuple[SimBody, VirtualCreate2, np.ndarray]:
     """A robot at (0.5, 1.0) heading +x on a clean floor with one dirty 0.2 m x 0.2 m patch
-    centred on its path 1 m ahead."""
+    centred on its path 1 m ahead, under the legacy head (one pool, time constant tau_s)."""
     inner = np.zeros((40, 60), dtype=bool)
-    world, _ = build_world(inner, 0.05, (0.0, 0.0))
+    world, _ = build_world(inner, 0.05, (0.0, 0.0), dirt={"head": "legacy"})
     xs = world.origin[0] + (np.arange(world.shape[1]) + 0.5) * world.resolution
     ys = world.origin[1] + (np.arange(world.shape[0]) + 0.5) * world.resolution
     X, Y = np.meshgrid(xs, ys)
