@@ -73,6 +73,7 @@ def survey_seed(seed: int) -> int:
 
 def fleet_options(world: str, seed: int, method: str) -> Any:
     from controller.fleet.options import FleetOptions
+    from controller.robot.dirtdetect import DirtDetectOptions
 
     # The paper's arm plans what the paper plans -- partition, tours and dwell over its grid
     # of whole cells -- on cleanfleet's controller, which drives each planned cell (hugging
@@ -96,6 +97,8 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
         keepout=keepout_of(world),
         localization_workers=1,
         task_timeout_s=TASK_TIMEOUT_S,
+        # The paper dwells by a fixed table, with no feedback from the counts.
+        dirt_detect=DirtDetectOptions(enabled=not paper),
     )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from controller.robot.dirtdetect import DEFAULT_DIRT_DETECT, DirtDetectOptions
 from controller.robot.turncost import DEFAULT_TURN_S, MAX_TURN_S
 from controller.runtime.config import (
     DEFAULT_CELL_SIZE_M,
@@ -95,6 +96,9 @@ class FleetOptions:
     #: Dwell seconds per expected dirt for the paper's 0.4 m cell (``[dwell]`` in the fleet
     #: config); a grid of other cells gets it scaled by area (``DwellTable.for_cell``).
     dwell_table: DwellTable = PAPER_DWELL
+    #: Closed-loop Dirt Detect (controller/robot/dirtdetect.py): pass a cell again while its
+    #: counts say dirt remains.
+    dirt_detect: DirtDetectOptions = DEFAULT_DIRT_DETECT
     #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``); one
     #: sent home by a low battery takes no task until then.
     charged_frac: float = DEFAULT_RESUME_ABOVE_PCT / 100.0

@@ -12,6 +12,7 @@ import asyncio
 from controller.fleet.events import FleetEvent
 from controller.fleet.unit import RobotUnit
 from controller.mission.context import DriveOutcome, MissionContext, Phase, cell_mask, log
+from controller.mission.dirtdetect import CleanLoop
 from controller.mission.dock import home_early
 from controller.mission.plan import expected_dirt, make_plan, plan_cells
 from controller.motion.cells import steps_from
@@ -34,6 +35,11 @@ async def clean(m: MissionContext) -> None:
     current: Plan = m.plan
     rounds = 0
     max_rounds = 1 + f.options.sweep_rounds + len(f.units)
+    dd = f.options.dirt_detect
+    loop = CleanLoop(dd, m.expected, grid.cell_size) if dd.enabled else None
+    if loop is not None:
+        max_rounds += dd.max_passes - 1
+    again: dict[tuple[int, int], float] = {}
     while True:
         m.replan_event.clear()
         by_name = {r.name: r for r in current.robots}
@@ -52,6 +58,10 @@ async def clean(m: MissionContext) -> None:
         outcomes = await asyncio.gather(*(one(u, by_name[u.name]) for u in units))
         for u in units:
             m.done.update(u.agent.cells_done[m.round_base[u.name] :])
+        if loop is not None:
+            # Closed-loop Dirt Detect: cells whose counts say dirt remains go round again.
+            again = loop.after_round(units, m.round_base)
+            m.done -= again.keys()
         m.round_base = {}
         rounds += 1
         # A dead robot's body blocks the cells it holds, and those too close to them for
@@ -106,6 +116,8 @@ async def clean(m: MissionContext) -> None:
             m.stats.sweep_rounds += 1
         # The dirt model learned from this round's passes too.
         m.expected = await expected_dirt(m, f.clock.wall())
+        for (r, c), left_units in again.items():
+            m.expected[r, c] = left_units  # the dwell for what the counts say is left
         usable = grid
         if m.blocked:
             usable = Grid(grid.free & ~cell_mask(grid, m.blocked), grid.cell_size, grid.origin)

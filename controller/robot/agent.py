@@ -159,6 +159,9 @@ class RobotAgent:
         self.cells_skipped: list[Cell] = []
         self.skip_reasons: list[str] = []  # one per cells_skipped entry
         self.dirt_observations = 0  # cell visits with the vacuum on, handed to the store
+        # Dirt-detect counts per cell over this agent's cleaning visits (closed-loop Dirt
+        # Detect, controller/robot/dirtdetect.py, reads them after each clean round).
+        self.clean_counts: dict[Cell, float] = {}
         self.bump_count = 0  # bumper presses seen (rising edges), in any state
         # cell, entered t, dirt sum, where the cell lies (centre and size, or None)
         self._visit: tuple[Cell, float, float, Frame] | None = None
@@ -339,6 +342,9 @@ class RobotAgent:
         # One observation per cell visit: the sum of the dirt detector over the visit.
         # Only a pass with the vacuum running reads the floor: not Seek Dock, not a transit
         # with the motors off.
+        if self._visit is not None and self._cleaning and self.state is State.CLEAN:
+            cell = self._visit[0]
+            self.clean_counts[cell] = self.clean_counts.get(cell, 0.0) + self._visit[2]
         if (
             self._visit is not None
             and self.store is not None
