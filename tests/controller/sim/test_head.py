@@ -202,3 +202,18 @@ def test_the_side_brush_sweeps_the_wall_band_the_head_cannot_reach(side_brush: b
         assert picked == pytest.approx(FLOOR_HEADS[FloorKind.HARD].loose_share, abs=0.02)
     else:
         assert picked == 0.0
+
+
+def test_the_workshop_world_has_a_carpeted_corner_and_loads() -> None:
+    from controller.sim.worldfile import load_world, shipped_worlds
+
+    world, settings = load_world(shipped_worlds() / "workshop.json")
+    assert settings.head is HeadKind.CALIBRATED and len(world.docks) == 3
+    floor = world.dirt.floor
+    assert floor is not None
+    r, c = world.cell_of([6.5, 2.0], [4.7, 1.5])
+    assert floor[r[0], c[0]] == 1 and floor[r[1], c[1]] == 0  # carpet office, hard floor
+    # A deposit on carpet is about half embedded, on the hard floor a tenth.
+    world.dirt.add(world.free_area_mask(), 1.0)
+    share = world.dirt.embedded / np.maximum(world.dirt.amount, 1e-12)
+    assert share[r[0], c[0]] == pytest.approx(0.55) and share[r[1], c[1]] == pytest.approx(0.10)
