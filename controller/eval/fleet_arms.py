@@ -97,8 +97,9 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
         keepout=keepout_of(world),
         localization_workers=1,
         task_timeout_s=TASK_TIMEOUT_S,
-        # The paper dwells by a fixed table, with no feedback from the counts.
-        dirt_detect=DirtDetectOptions(enabled=not paper),
+        # The paper dwells by a fixed table, with no feedback from the counts; (c) runs the
+        # fleet's default.
+        dirt_detect=DirtDetectOptions(enabled=False) if paper else FleetOptions.dirt_detect,
     )
 
 

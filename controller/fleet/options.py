@@ -97,7 +97,7 @@ class FleetOptions:
     #: config); a grid of other cells gets it scaled by area (``DwellTable.for_cell``).
     dwell_table: DwellTable = PAPER_DWELL
     #: Closed-loop Dirt Detect (controller/robot/dirtdetect.py): pass a cell again while its
-    #: counts say dirt remains.
+    #: counts say dirt remains (off by default: ``DirtDetectOptions(enabled=True)``).
     dirt_detect: DirtDetectOptions = DEFAULT_DIRT_DETECT
     #: A docked robot reports ``charged`` at this charge (``battery.resume_above_pct``); one
     #: sent home by a low battery takes no task until then.

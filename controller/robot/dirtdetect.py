@@ -34,7 +34,9 @@ Cell = tuple[int, int]
 class DirtDetectOptions:
     """The closed-loop rule's parameters (``FleetOptions.dirt_detect``)."""
 
-    enabled: bool = True
+    #: Off by default: on the factory it took (c) from 14.9 % to 9.8 % of the dirt left at
+    #: 2.1 x the time and 2.2 x the battery (docs/experiment.md).
+    enabled: bool = False
     #: The share of a cell's dirt one cleaning pass is believed to pick up.  Deliberately
     #: below both heads' figures at 0.4 m/s (about 0.9 calibrated on a hard floor, 0.63
     #: legacy, docs/physics.md): believing the head weaker costs a pass, stronger leaves dirt.
