@@ -115,6 +115,11 @@ class RobotUnit:
             cell_of=fleet.grid.reading_cell_of,
             start_pose=Pose2D(*spec.dock),
             pose_source=self.pose,
+            # A match set the pose since it was last assumed (a robot with no laser has only
+            # odometry, and that is all anyone can vouch for).
+            pose_vouched=lambda: (
+                self.tracker.matcher is None or self.tracker.quality is not PoseQuality.ASSUMED
+            ),
             store=fleet.store,
             opener=fleet.oi_opener,
             on_report=fleet.on_agent_report,

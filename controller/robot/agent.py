@@ -108,6 +108,7 @@ class RobotAgent:
         cell_of: Callable[[float, float], Cell] | None = None,
         start_pose: Pose2D | None = None,
         pose_source: Callable[[], Pose2D | None] | None = None,
+        pose_vouched: Callable[[], bool] | None = None,
         store: Store | None = None,
         mission_id: int | None = None,
         opener: Opener = _default_opener,
@@ -129,6 +130,11 @@ class RobotAgent:
         self.cell_of = cell_of
         self.start_pose = start_pose if start_pose is not None else Pose2D()
         self.pose_source = pose_source
+        #: Whether the localizer vouches for the pose now (None: no localizer, odometry is
+        #: all there is).  A cell passed while it does not is not counted cleaned: after a
+        #: restart the re-run once counted 40 cells from poses up to 5.2 m off.
+        self.pose_vouched = pose_vouched
+        self.cells_unvouched = 0
         self.store = store
         self.mission_id = mission_id
         self.on_report = on_report
@@ -225,6 +231,7 @@ class RobotAgent:
             "cells_done": len(self.cells_done),
             "dirt_observations": self.dirt_observations,
             "cells_remaining": len(self.remaining),
+            "cells_unvouched": self.cells_unvouched,
             "hazards": str(self._hazards),
             "link_lost_since": self.link_lost_since,
             "needs_relocalization": (
@@ -559,7 +566,11 @@ class RobotAgent:
         out = self.follower.update(pose, now)
         sup.drive_direct(out.wheels.left_mm_s, out.wheels.right_mm_s)
         self._set_cleaning(out.cleaning)
+        vouched = self.pose_vouched is None or self.pose_vouched()
         for cell in out.cells_done:
+            if not vouched and self.state is State.CLEAN:
+                self.cells_unvouched += 1  # passed, but nobody knows where: clean it again
+                continue
             self.cells_done.append(cell)
             if self.store is not None and self.state is State.CLEAN:
                 xy, size = self._frame(cell)
