@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         out["baseline"] = base
         _progress(f"baseline clean: {base['wall_s']:.0f} s wall, {base['cells_total']} cells")
         thrown: Counter[str] = Counter()
+        low: set[str] = set()  # robots sent home by a low battery, to be charged at once
         cleans: list[dict[str, Any]] = []
         restarts: list[dict[str, Any]] = []
         while sum(thrown.values()) < args.faults:
@@ -94,10 +95,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             t0 = time.monotonic()
             while not _ended(sr) and sum(thrown.values()) < args.faults:
                 time.sleep(rng.expovariate(1.0) * args.gap_s / args.speed)
+                _top_up(sr, low)
                 if _ended(sr):
                     break
                 kind = rng.choice(kinds)
-                info = _throw(sr, kind, rng)
+                info = _throw(sr, kind, rng, low)
                 thrown[kind] += 1
                 faults_this[kind] += 1
                 if info is not None:
@@ -105,7 +107,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     with contextlib.suppress(RuntimeError):
                         sr.call("clean")  # the operator's (or a timer's) next clean resumes
                 _progress(f"fault {sum(thrown.values())}/{args.faults}: {kind}")
-            st = sr.wait_mission_end(args.timeout_s)
+            st = _wait_end(sr, args.timeout_s, low)
             sr.fill_disk(False)
             cleans.append(_clean_result(sr, st, time.monotonic() - t0, faults_this))
             _progress(f"clean {len(cleans)}: {cleans[-1]}")
@@ -159,7 +161,29 @@ def _clean_result(
     }
 
 
-def _throw(sr: ServiceRun, kind: Fault, rng: random.Random) -> dict[str, Any] | None:
+def _top_up(sr: ServiceRun, low: set[str]) -> None:
+    """Charge at once the robots a low battery sent home, once they are on their docks: a
+    Create takes most of an hour to charge, which a soak cannot wait for (the service never
+    re-tasks them before ``resume_above_pct``, which is what the fault tests)."""
+    if not low:
+        return
+    on_dock = {r["name"] for r in sr.truth()[0]["robots"] if r["on_home_base"]}
+    for name in sorted(low & on_dock):
+        sr.world_command({"cmd": "battery", "robot": name, "pct": 95.0})
+        low.discard(name)
+
+
+def _wait_end(sr: ServiceRun, timeout: float, low: set[str]) -> dict[str, Any]:
+    end = time.monotonic() + timeout
+    while not _ended(sr):
+        if time.monotonic() > end:
+            raise TimeoutError(f"the clean did not end within {timeout:g} s")
+        _top_up(sr, low)
+        time.sleep(1.0)
+    return sr.status()
+
+
+def _throw(sr: ServiceRun, kind: Fault, rng: random.Random, low: set[str]) -> dict[str, Any] | None:
     """Throw one fault at a random robot; for SIGKILL, the restart's figures."""
     robot = rng.choice(sr.robots).name
     p = sr.proxies.proxies
@@ -176,6 +200,7 @@ def _throw(sr: ServiceRun, kind: Fault, rng: random.Random) -> dict[str, Any] | 
         call(p[f"{robot}/oi"].to_robot, b"\x07")
     elif kind is Fault.LOW_BATTERY:
         sr.world_command({"cmd": "battery", "robot": robot, "pct": rng.uniform(10.0, 14.0)})
+        low.add(robot)
     elif kind is Fault.BRIDGE_DOWN:
         call(p[f"{robot}/oi"].refuse, rng.uniform(1.0, 5.0) / sr.speed)
     elif kind is Fault.CROWD:

@@ -60,6 +60,10 @@ class TrackerStats:
         return dict(self.__dict__)
 
 
+#: Scans matched after a relocalization whether the robot moves or not.
+SETTLE_MATCHES = 3
+
+
 class PoseTracker:
     """Map pose = the last scan-matched pose, carried forward by odometry since that scan.
 
@@ -83,6 +87,7 @@ class PoseTracker:
         self._busy = False
         self._last_odom: F64 | None = None
         self._matched = False  # a match was adopted since the last reset
+        self._settle = 0  # scans still to match though the robot stands still
 
     @property
     def quality(self) -> PoseQuality:
@@ -119,6 +124,9 @@ class PoseTracker:
         self._last_odom = pose_array(odom)
         self.confidence = float(confidence)
         self._matched = True
+        # A search's answer is a few centimetres off (measured after restarts: up to 7 cm);
+        # the next scans, matched from it even if the robot stands still, settle it.
+        self._settle = SETTLE_MATCHES
 
     def wants(self, odom: Pose2D) -> bool:
         if self.matcher is None:
@@ -127,6 +135,9 @@ class PoseTracker:
             self.stats.skipped_busy += 1
             return False
         if self._last_odom is None:
+            return True
+        if self._settle > 0:
+            self._settle -= 1
             return True
         inc = between(self._last_odom, pose_array(odom))
         if math.hypot(inc[0], inc[1]) >= self.every_m or abs(inc[2]) >= self.every_rad:

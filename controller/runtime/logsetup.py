@@ -99,7 +99,7 @@ def configure_logging(
         foreign_pre_chain=shared,
         processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, renderer],
     )
-    handler = logging.StreamHandler(out)
+    handler = _StreamHandler(out)
     handler.setFormatter(formatter)
     root = logging.getLogger()
     root.handlers[:] = [handler]
@@ -110,6 +110,23 @@ def configure_logging(
         wrapper_class=structlog.stdlib.BoundLogger,
         cache_logger_on_first_use=False,
     )
+
+
+class _StreamHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A stream handler that skips the records the rate limiter drops: a foreign record
+    (asyncio's, say) goes through the formatter's pre-chain, where DropEvent would otherwise
+    escape into whatever logged it."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = self.format(record)
+        except structlog.DropEvent:
+            return
+        try:
+            self.stream.write(msg + self.terminator)
+            self.flush()
+        except Exception:
+            self.handleError(record)
 
 
 def set_level(level: str) -> None:

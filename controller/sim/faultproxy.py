@@ -119,6 +119,13 @@ class FaultProxy:
 
     # -- forwarding ---------------------------------------------------------------------------
     async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            await self._connect(reader, writer)
+        except asyncio.CancelledError:
+            # The proxy closed (or its loop ended) while this client was being connected.
+            _abort(writer)
+
+    async def _connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if time.monotonic() < self._refuse_until:
             self.stats.refused += 1
             _abort(writer)

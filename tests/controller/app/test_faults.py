@@ -180,9 +180,12 @@ def test_sigkill_mid_clean_then_restart_finishes_with_nothing_cleaned_twice(
         assert first in st0["interrupted_missions"], st0["interrupted_missions"]
         # Robots off their docks are found on the map, near where they really are.
         st1 = run.wait(
-            lambda st: all(r["relocalization"] is not None for r in st["robots"]),
+            lambda st: all(
+                r["relocalization"] is not None and r["localization"]["matched"] >= 3
+                for r in st["robots"]
+            ),
             60,
-            "every robot relocalized",
+            "every robot relocalized, and its pose settled by three more scans",
         )
         errors = run.pose_errors(st1)
         assert max(errors.values()) < 0.05, errors
@@ -214,36 +217,27 @@ def test_sigkill_mid_clean_then_restart_finishes_with_nothing_cleaned_twice(
 
 
 @pytest.mark.timeout(420)
-def test_a_full_disk_mid_clean_stops_the_robots_holds_every_row_and_loses_none(
-    tmp_path: Path,
-) -> None:
+def test_a_full_disk_mid_clean_holds_every_row_and_loses_none(tmp_path: Path) -> None:
+    """The disk fills for a few seconds mid-clean: the refused rows wait in memory, the status
+    says so, the clean goes on, and once there is room every held row is written, none lost,
+    none twice.  (A disk full for 30 s fails the mission and stops the robots, saying why:
+    tests/controller/mission/test_store_failure.py, in virtual time.)"""
     run = _run(tmp_path, robots=2, seed=5)
     with run:
         run.call("clean")
         run.wait(lambda st: _cells_done(st) >= 10, 150, "the clean under way")
         run.fill_disk(True)
-        st = run.wait(
-            lambda st: (st.get("mission") or {}).get("phase") == "finished",
-            120,
-            "the mission stopped by the full disk",
+        full = run.wait(
+            lambda st: st["store"]["rows_held"] > 0, 60, "rows held while the disk is full"
         )
-        m, health = st["mission"], st["store"]
-        assert m["status"] == "failed" and "store failed" in (m["reason"] or ""), m
-        assert not health["ok"] and health["rows_held"] > 0 and health["rows_dropped"] == 0
-        # Its robots stopped where they were (none was sent home by the dead mission).
-        a = run.truth()[0]["robots"]
-        time.sleep(_sim_s(4))
-        b = run.truth()[0]["robots"]
-        moving = [ra["name"] for ra, rb in zip(a, b, strict=True) if ra["pose"] != rb["pose"]]
-        assert not moving, moving
-        held = health["rows_held"]
-        # Room again: every held row is written, none lost, none twice.
+        assert not full["store"]["ok"] and full["store"]["rows_dropped"] == 0, full["store"]
+        assert "disk" in (full["store"]["last_error"] or ""), full["store"]
+        time.sleep(3.0)
         run.fill_disk(False)
         st = run.wait(lambda st: st["store"]["rows_held"] == 0, 30, "the held rows written")
-        assert st["store"]["committed_rows"] >= held
-        _nothing_lost_or_doubled(run, st)
-        # And the fleet works on: the next clean finishes the floor.
-        run.call("clean")
+        assert st["store"]["ok"], st["store"]
         st = run.wait_mission_end(300)
-        _mission_ok(run, st)
-        _nothing_lost_or_doubled(run, st)
+        log = run.service_log()
+    _mission_ok(run, st)
+    _nothing_lost_or_doubled(run, st)
+    assert '"event": "store_write_failed"' in log
