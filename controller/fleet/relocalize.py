@@ -53,7 +53,7 @@ class Found(StrEnum):
     SEED = "seed"  # the match around the seed was as good as any on the map
     REGION = "region"  # the search within REGION_M of the seed found a clearly better place
     GLOBAL = "global"  # the whole map's search found a clearly better place
-    DOCK = "dock"  # on a home base: the best of the docks' matches (its own dock first)
+    DOCK = "dock"  # on a home base: the best of the docks' matches (the likeliest first)
 
 
 @dataclass(frozen=True)
@@ -120,9 +120,9 @@ def relocalize_on_docks(
     scan: Scan,
     odom: F64,
 ) -> Relocalized:
-    """Where ``scan`` puts a robot that is on one of ``docks`` (its own first): each dock's
-    match in the localizer's tracking window, the own dock's kept unless another's is better
-    by :data:`SEED_SLACK` (robots are put on each other's docks, but rarely)."""
+    """Where ``scan`` puts a robot that is on one of ``docks`` (the likeliest first: the one
+    nearest its last known pose): each dock's match in the localizer's tracking window, the
+    first one's kept unless another's is better by :data:`SEED_SLACK`."""
     if not docks:
         raise ValueError("relocalize_on_docks needs at least one dock")
     best: tuple[Localizer, F64, float] | None = None

@@ -250,10 +250,15 @@ class RobotUnit:
                 self.log.warning("stored_pose_unreadable", error=str(exc))
         return self.pose() or Pose2D(*self.spec.dock)
 
-    def _dock_candidates(self) -> list[Pose2D]:
-        """The fleet's docks, this robot's own first."""
+    def _dock_candidates(self, seed: Pose2D) -> list[Pose2D]:
+        """The fleet's docks, the one nearest ``seed`` (its last stored pose) first, its own
+        next: docks side by side look alike, and a robot Seek Dock took home may sit on a
+        neighbour's (measured in the soak: put 1.5 m off, on its own dock's place)."""
         own = Pose2D(*self.spec.dock)
-        return [own, *(Pose2D(*d) for d in self.fleet.dock_poses() if Pose2D(*d) != own)]
+        docks = [own, *(Pose2D(*d) for d in self.fleet.dock_poses() if Pose2D(*d) != own)]
+        return sorted(
+            docks, key=lambda d: (round(math.hypot(d.x - seed.x, d.y - seed.y), 2), d != own)
+        )
 
     async def _relocalize(self, scan: Scan, od: Pose2D) -> None:
         gen = self._reloc_gen
@@ -267,7 +272,7 @@ class RobotUnit:
             odom = pose_array(od)
             # On a powered home base the robot is on a dock: its contacts say so, and they
             # are surer than any scan (see controller.fleet.relocalize).
-            docks = self._dock_candidates() if self.agent.on_dock else None
+            docks = self._dock_candidates(seed) if self.agent.on_dock else None
 
             def work() -> Relocalized:
                 if docks:

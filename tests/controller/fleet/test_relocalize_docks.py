@@ -76,3 +76,39 @@ def test_a_robot_that_drove_on_after_a_crash_is_found_near_its_stored_pose(
         options=FleetOptions(seed=7, localization_workers=1),
     )  # fmt: skip
     assert seen["error"] < 0.05 and abs(seen["turn"]) < math.radians(3), seen
+
+
+def test_robots_on_each_others_docks_are_found_where_they_were_last_seen(
+    tmp_path: Path,
+) -> None:
+    """r1 and r2 swapped docks (Seek Dock takes a robot to the dock it sees): docks side by side
+    look alike, and the dock nearest each robot's stored pose is tried first."""
+    occ, res, origin = load_ros_map(DEFAULT_WORLD.parent / "factory.yaml")
+
+    async def scenario(h: Harness) -> dict[str, float]:
+        f = h.fleet
+        b1, b2 = h.sim.bodies[0], h.sim.bodies[1]
+        (b1.x, b1.y, b1.theta), (b2.x, b2.y, b2.theta) = (
+            (b2.x, b2.y, b2.theta),
+            (b1.x, b1.y, b1.theta),
+        )
+        for name, b in (("r1", b1), ("r2", b2)):
+            f.store.set_meta(
+                POSE_KEY.format(name=name), {"x": b.x, "y": b.y + 0.02, "theta": b.theta}
+            )
+        await f.store.flush()
+        assert await f.wait_connected() == []
+        set_map(f, occ[::-1].copy(), res, origin)
+        assert await f.wait_localized() == []
+        out = {}
+        for name, b in (("r1", b1), ("r2", b2)):
+            p = f.units[name].pose()
+            assert p is not None
+            out[name] = math.hypot(p.x - b.x, p.y - b.y)
+        return out
+
+    errors = run_fleet(
+        DEFAULT_WORLD, tmp_path / "state", scenario, robots=2, seed=7,
+        options=FleetOptions(seed=7, localization_workers=1),
+    )  # fmt: skip
+    assert max(errors.values()) < 0.05, errors
