@@ -155,7 +155,6 @@ async def serve(
             installed.append(sig)
 
     store = Store(cfg.state_dir)
-    control: ControlServer | None = None
     fleet_box: list[Fleet] = []
 
     async def handler(method: str, params: dict[str, Any]) -> Any:
@@ -187,14 +186,7 @@ async def serve(
                 running.append(ext)
     except BaseException:
         # Nothing was opened to a robot: close what was, and say why (run.py: exit 2).
-        for ext in running:
-            with contextlib.suppress(Exception):
-                await ext.close()
-        with contextlib.suppress(Exception):
-            await control.close()
-        await asyncio.to_thread(store.close)
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+        await _tear_down(running, control, store, installed)
         raise
     run_task = asyncio.ensure_future(fleet.run())
     try:
@@ -226,13 +218,24 @@ async def serve(
         run_task.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await run_task
-        for ext in running:
-            with contextlib.suppress(Exception):
-                await ext.close()
-        with contextlib.suppress(Exception):
-            await control.close()
-        await asyncio.to_thread(store.close)
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+        await _tear_down(running, control, store, installed)
         log.info("service_stopped", fleet=cfg.name)
     return 0
+
+
+async def _tear_down(
+    running: list[Extension],
+    control: ControlServer,
+    store: Store,
+    installed: list[signal.Signals],
+) -> None:
+    """Close the extensions, the control socket and the store; give the signals back."""
+    for ext in running:
+        with contextlib.suppress(Exception):
+            await ext.close()
+    with contextlib.suppress(Exception):
+        await control.close()
+    await asyncio.to_thread(store.close)
+    loop = asyncio.get_running_loop()
+    for sig in installed:
+        loop.remove_signal_handler(sig)

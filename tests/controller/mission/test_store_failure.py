@@ -3,9 +3,8 @@ the mission ends FAILED saying the store failed, instead of cleaning on recordin
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import pytest
 
@@ -16,34 +15,15 @@ from controller.fleet.options import FleetOptions
 from controller.mission.context import MissionContext, StoreLimits
 from controller.robot.state import State
 from controller.runtime import store as store_module
+from tests.support.fulldisk import FullDisks
 from tests.support.harness import map_from_world, run_fleet, write_small_world
-
-
-class _FullDisk:
-    """The store writer's connection on a disk that fills up: writes fail while ``full``."""
-
-    def __init__(self, con: sqlite3.Connection) -> None:
-        self.con = con
-        self.full = False
-
-    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
-        if self.full and sql.lstrip().upper().startswith(("INSERT", "UPDATE")):
-            raise sqlite3.OperationalError("database or disk is full")
-        return self.con.execute(sql, params)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.con, name)
 
 
 def test_a_full_disk_stops_the_robots_and_fails_the_mission_saying_why(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     world = write_small_world(tmp_path)
-    disks: list[_FullDisk] = []
-
-    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
-        disks.append(_FullDisk(con))
-        return cast(sqlite3.Connection, disks[-1])
+    disks = wrap = FullDisks()
 
     real = store_module.Store
 

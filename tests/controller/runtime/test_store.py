@@ -10,7 +10,6 @@ import sys
 import textwrap
 import time
 from pathlib import Path
-from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -20,6 +19,7 @@ import structlog.testing
 from controller.runtime.clock import run_virtual
 from controller.runtime.store import DB_NAME, Store, StoreClosedError
 from controller.runtime.storehealth import INTERRUPTED, StoreHealth
+from tests.support.fulldisk import FullDisks
 
 
 def test_round_trip_in_virtual_time(tmp_path: Path) -> None:
@@ -278,30 +278,12 @@ def test_a_mission_left_running_is_closed_as_interrupted_on_the_next_open(tmp_pa
 
 
 # -- store errors: a full disk ---------------------------------------------------------------
-class _FullDisk:
-    """The writer's connection with a disk that fills up: writes fail while ``full``."""
-
-    def __init__(self, con: sqlite3.Connection) -> None:
-        self.con = con
-        self.full = False
-
-    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
-        if self.full and sql.lstrip().upper().startswith(("INSERT", "UPDATE")):
-            raise sqlite3.OperationalError("database or disk is full")
-        return self.con.execute(sql, params)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.con, name)
 
 
 def test_a_full_disk_holds_rows_logs_and_reports_and_writes_them_when_room_returns(
     tmp_path: Path,
 ) -> None:
-    disks: list[_FullDisk] = []
-
-    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
-        disks.append(_FullDisk(con))
-        return cast(sqlite3.Connection, disks[-1])
+    disks = wrap = FullDisks()
 
     heard: list[StoreHealth] = []
     with structlog.testing.capture_logs() as logs, Store(tmp_path, wrap_connection=wrap) as s:
@@ -342,11 +324,7 @@ def test_a_disk_full_for_long_drops_only_the_oldest_past_the_cap(
     import controller.runtime.store as store_mod
 
     monkeypatch.setattr(store_mod, "MAX_HELD_ROWS", 50)
-    disks: list[_FullDisk] = []
-
-    def wrap(con: sqlite3.Connection) -> sqlite3.Connection:
-        disks.append(_FullDisk(con))
-        return cast(sqlite3.Connection, disks[-1])
+    disks = wrap = FullDisks()
 
     with Store(tmp_path, wrap_connection=wrap) as s:
         disks[0].full = True
