@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from controller.fleet.pose import PoseTracker
 from controller.lidar.scan import Scan
-from controller.localization.localizer import Localizer
+from controller.localization.localizer import Localizer, same_place
 from oi.odometry import Pose2D
 
 F64 = npt.NDArray[np.float64]
@@ -38,8 +38,6 @@ REGION_M = 3.0
 #: dock, truth 0.86, a place 7 m away 0.92; a wrong answer near the seed scores far lower,
 #: 0.07-0.25 here, and is beaten).  A lost robot is searched for again while it tracks.
 FAR_SLACK = 0.15
-#: Tracking matches that polish a search's answer, at most.
-POLISH_MATCHES = 4
 #: A robot's centre is at least this far from anything the map calls occupied (its body is
 #: 0.17 m round; the margin allows for a map a few centimetres off).  The global search only
 #: knows coarse free cells, and a pose half inside a wall can explain a scan of a dock's
@@ -81,35 +79,33 @@ def relocalize_near(
                     origin=origin)  # fmt: skip
     near, c_near = loc.update(scan, odom)  # the first update: the seed, matched in its window
     # The region the robot can have reached since its seed was kept; then the whole map.
+    # Every distinct place each search refined is a candidate, not only its best: a hall
+    # alike in two places fits the wrong one a little better as often as not (measured: the
+    # truth 0.81, a place 2.9 m off 0.83), and only nearness to the seed tells them apart.
     candidates = [(near, c_near, Found.SEED)]
     for region, found_as in (((seed.x, seed.y, REGION_M), Found.REGION), (None, Found.GLOBAL)):
-        pose_c, conf_c = loc.relocalize(scan, near=region)
-        if has_clearance(occupancy, resolution, origin, float(pose_c[0]), float(pose_c[1])):
-            candidates.append((pose_c, conf_c, found_as))
-    # The nearer answer wins unless a farther one explains the scan clearly better: a hall is
-    # often alike in two places, and nearness to the seed is the best tie-breaker there is.
-    pose, conf, found = candidates[0]
-    for pose_c, conf_c, found_as in candidates[1:]:
-        away = math.hypot(float(pose_c[0]) - seed.x, float(pose_c[1]) - seed.y)
-        if conf_c > conf + (FAR_SLACK if away > REGION_M else SEED_SLACK):
-            pose, conf, found = pose_c, conf_c, found_as
+        for m in loc.relocalize_candidates(scan, near=region):
+            if has_clearance(occupancy, resolution, origin, float(m.pose[0]), float(m.pose[1])):
+                candidates.append((m.pose, m.score, found_as))
+    pose, conf, found = max(candidates, key=lambda c: c[1] - _distance_cost(seed, c[0]))
+    if found is not Found.SEED and same_place(pose, near):
+        pose, conf, found = near, c_near, Found.SEED  # the search agrees with the tracking
     loc.pose, loc.confidence = pose.copy(), conf
-    if found is not Found.SEED:
-        # The search ends on a 2-degree grid (centimetres of error at a few metres' range);
-        # tracking matches from its answer, on the same scan, polish it (each one's prior
-        # pulls towards where it starts, so a few are needed to settle).
-        for _ in range(POLISH_MATCHES):
-            polished, c_pol = loc.update(scan, odom)
-            if c_pol < conf:
-                loc.pose, loc.confidence = pose.copy(), conf
-                break
-            settled = float(np.hypot(*(polished[:2] - pose[:2]))) < 0.005
-            pose, conf = polished, c_pol
-            if settled:
-                break
+    # Each answer is on a 2-degree grid, or (the seed's) pulled towards the seed by the
+    # tracking's odometry prior -- and the robot has driven on since that seed was kept.
+    # It stands still now: where its scan fits best, near the answer, is where it is.
+    pose, conf = loc.settle(scan)
     return Relocalized(
         loc, Pose2D(float(pose[0]), float(pose[1]), float(pose[2])), float(conf), found, seed
     )
+
+
+def _distance_cost(seed: Pose2D, pose: F64) -> float:
+    """What an answer ``pose`` gives up against the seed for its distance: up to
+    :data:`SEED_SLACK` across the region the robot can have driven (it drives at most
+    ~0.4 m/s for the 5 s between two stored poses), :data:`FAR_SLACK` beyond it."""
+    away = math.hypot(float(pose[0]) - seed.x, float(pose[1]) - seed.y)
+    return SEED_SLACK * away / REGION_M if away <= REGION_M else FAR_SLACK
 
 
 def relocalize_on_docks(
@@ -135,6 +131,9 @@ def relocalize_on_docks(
             best = (loc, pose, float(conf))
     assert best is not None  # docks is not empty
     loc, pose, conf = best
+    # A robot sits on its dock a few centimetres from the dock's pose, which the tracking's
+    # prior pulls it towards: where its scan fits best is where it is.
+    pose, conf = loc.settle(scan)
     if conf < loc.config.lost_threshold:
         # Its contacts touch a powered dock, yet no dock's place explains the scan (measured:
         # 0.09 for a robot Seek Dock left askew on a dock's edge, 0.7 m off its axis): search

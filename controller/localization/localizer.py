@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 
 from controller.lidar.scan import Scan
 from controller.localization.field import LikelihoodField, field_from_occupied
@@ -58,6 +59,12 @@ class LocalizerConfig:
     fast_min_score: float = 0.5
     fast_max_shift: float = 0.05
     fast_max_turn: float = float(np.radians(2.0))
+    # The fine field is the distance to the *surface* of what is mapped: occupied cells that
+    # touch floor that is not occupied.  A field of every occupied cell is as high inside a wall as on
+    # its face, so a robot that sees one wall across its heading (the rest behind it, out of
+    # its 240 degrees) could slide the wall's returns into the wall by its thickness: measured
+    # 6.4 cm off with a noiseless scan in front of a 10 cm wall, against 2.3 cm on surfaces.
+    surface_field: bool = True
 
     def __post_init__(self) -> None:
         if not 0 < self.sigma <= 1:
@@ -109,7 +116,9 @@ class Localizer:
         self.origin = org
         occupied = grid >= 65
         self.free = (grid >= 0) & (grid <= 25)
-        self.field: LikelihoodField = field_from_occupied(occupied, org, res, cfg.sigma)
+        open_ = grid < 65  # not occupied: free, undecided or unknown (a map's edge is none)
+        seen = surface_cells(occupied, open_) if cfg.surface_field else occupied
+        self.field: LikelihoodField = field_from_occupied(seen, org, res, cfg.sigma)
         f = cfg.coarse_factor
         h, w = grid.shape
         hc, wc = -(-h // f), -(-w // f)
@@ -224,10 +233,43 @@ class Localizer:
         """Global search over every free cell and heading -- or, with ``near`` = (x, y,
         radius), over the free cells within ``radius`` of (x, y) -- returns (pose,
         confidence) and adopts the pose."""
+        found = self.relocalize_candidates(scan, near)
+        if not found:
+            return self.pose.copy(), 0.0
+        m = found[0]
+        self.pose = m.pose.copy()
+        self.covariance = m.covariance
+        self.confidence = m.score
+        self._low = 0 if m.score >= self.config.lost_threshold else self._low
+        return self.pose.copy(), m.score
+
+    def settle(self, scan: Scan) -> tuple[F64, float]:
+        """Refine the current pose on ``scan`` with no odometry prior, and adopt the result if
+        it fits at least as well (and stays within two cells): a robot standing still, whose
+        odometry says nothing, is where its scan fits best.  Returns (pose, confidence)."""
+        pts = self._points(scan)
+        if pts.shape[0] < 5:
+            return self.pose.copy(), self.confidence
+        m = refine(self.field, pts, self.pose)
+        moved = float(np.hypot(*(m.pose[:2] - self.pose[:2])))
+        if m.score >= self.confidence and moved <= 2.0 * self.resolution:
+            self.pose = m.pose.copy()
+            self.pose[2] = float(wrap(self.pose[2]))
+            self.covariance = m.covariance
+            self.confidence = m.score
+            self._low = 0 if m.score >= self.config.lost_threshold else self._low
+        return self.pose.copy(), self.confidence
+
+    def relocalize_candidates(
+        self, scan: Scan, near: tuple[float, float, float] | None = None
+    ) -> list[Match]:
+        """The search of :meth:`relocalize`, every distinct answer it refined, best first (at
+        most ``hypotheses``; none when the scan is too sparse).  Adopts nothing: a caller that
+        knows where the robot should be picks among places that fit alike."""
         cfg = self.config
         pts = self._points(scan)
         if pts.shape[0] < 5:
-            return self.pose.copy(), 0.0
+            return []
         coarse = self._coarse
         # One point per coarse cell is all the coarse field can tell apart.
         cpts = voxel_filter(pts, coarse.resolution, cfg.max_points)
@@ -260,7 +302,7 @@ class Localizer:
             ys = centre[1] + off * cres
             allowed &= np.hypot(xs[None, :] - nx, ys[:, None] - ny) <= radius + cres
         if not allowed.any():
-            return self.pose.copy(), 0.0
+            return []
         guess = np.array([centre[0], centre[1], 0.0])
         step = float(np.radians(2.0))
         # Several coarse hypotheses, each refined on the fine field: a corridor looks alike
@@ -277,21 +319,37 @@ class Localizer:
             max_depth=6,
         )
         if not found:
-            return self.pose.copy(), 0.0
+            return []
         fine_win = SearchWindow(linear=1.5 * cres, angular=1.5 * step)
-        best: Match | None = None
+        out: list[Match] = []
         for pose0, _ in found:
             m = match(self.field, pts, pose0, fine_win, 0.0)
             if m is None:
                 m = refine(self.field, pts, pose0)
-            if best is None or m.score > best.score:
-                best = m
-        assert best is not None
-        m = best
-        pose = m.pose.copy()
-        pose[2] = float(wrap(pose[2]))
-        self.pose = pose
-        self.covariance = m.covariance
-        self.confidence = m.score
-        self._low = 0 if m.score >= cfg.lost_threshold else self._low
-        return pose.copy(), m.score
+            m.pose[2] = float(wrap(m.pose[2]))
+            # Two coarse hypotheses a cell apart refine to one place: keep it once, its best.
+            twin = next((i for i, o in enumerate(out) if same_place(m.pose, o.pose)), None)
+            if twin is None:
+                out.append(m)
+            elif m.score > out[twin].score:
+                out[twin] = m
+        out.sort(key=lambda m: -m.score)
+        return out
+
+
+def surface_cells(
+    occupied: npt.NDArray[np.bool_], open_: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.bool_]:
+    """The occupied cells that touch an ``open`` cell (8-neighbours; beyond the map's edge is
+    not open): what a laser can hit.  A SLAM map's occupied cells are all hits, so all stay;
+    a drawn map loses the inside of its walls.  A map with no open cell keeps them all."""
+    if not open_.any():
+        return occupied
+    touches = ndimage.binary_dilation(open_, structure=np.ones((3, 3), dtype=bool))
+    return np.asarray(occupied & touches, dtype=bool)
+
+
+def same_place(a: F64, b: F64) -> bool:
+    """Two poses within 5 cm and 3 degrees of each other."""
+    turn = abs(float(wrap(a[2] - b[2])))
+    return float(np.hypot(a[0] - b[0], a[1] - b[1])) < 0.05 and turn < np.radians(3.0)

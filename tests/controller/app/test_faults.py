@@ -188,10 +188,9 @@ def test_sigkill_mid_clean_then_restart_finishes_with_nothing_cleaned_twice(
             "every robot relocalized, and its pose settled by three more scans",
         )
         errors = run.pose_errors(st1)
-        # The target is 5 cm; measured 1.2-7.1 cm over these runs and the soaks (one
-        # 1.5 m there, on a neighbour's dock), so this bound holds what is reached, not the
-        # target: before, restarts put robots metres off.
-        assert max(errors.values()) < 0.12, errors
+        # Before: robots assumed on their docks, metres off; then searched for, 1.2-7.1 cm
+        # (a wall's returns slid into it; a place alike 3 m away taken now and then).
+        assert max(errors.values()) < 0.05, errors
         truth = {r["name"]: r["pose"] for r in run.truth()[0]["robots"]}
         for r in st1["robots"]:
             turn = (r["pose"][2] - truth[r["name"]][2] + math.pi) % (2 * math.pi) - math.pi
