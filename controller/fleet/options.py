@@ -81,6 +81,9 @@ class FleetOptions:
     #: cannot see, marked by the operator as a Roomba's virtual walls are.
     keepout: tuple[tuple[float, float, float, float], ...] = ()
     localization_workers: int = 2
+    #: Worker processes tracking matches run in (controller.fleet.matchpool), off the loop's
+    #: GIL; 0 keeps them on the ``localization_workers`` threads.  Virtual time always does.
+    localization_processes: int = 2
     #: Watchdog periods before a link is stale, and the laser's timeouts (clock seconds).
     #: Real robots use the defaults; a simulation run N times faster than real time scales
     #: them so that a few milliseconds of wall-clock jitter are not read as a dead link.
@@ -148,6 +151,10 @@ class FleetOptions:
         ):
             if not (math.isfinite(v) and 0.01 <= v <= 600.0):
                 raise ValueError(f"{name} must be in [0.01, 600] s, got {v!r}")
+        if not 0 <= self.localization_processes <= 64:
+            raise ValueError(
+                f"localization_processes must be in 0..64, got {self.localization_processes!r}"
+            )
         if not 1 <= self.localization_workers <= 64:
             raise ValueError(
                 f"localization_workers must be in 1..64, got {self.localization_workers!r}"

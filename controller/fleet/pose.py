@@ -3,19 +3,26 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import structlog
 
 from controller.lidar.scan import Scan
 from controller.localization.se2 import between
 from oi.odometry import Pose2D
+
+if TYPE_CHECKING:
+    from controller.fleet.matchpool import MatchPool
+
+log = structlog.get_logger("cleanfleet.fleet")
 
 F64 = npt.NDArray[np.float64]
 
@@ -51,7 +58,9 @@ class TrackerStats:
     matched: int = 0
     skipped_busy: int = 0  # a scan arrived while the previous match was still running
     skipped_still: int = 0  # the robot had not moved enough since the last match
-    match_seconds: float = 0.0  # wall time spent matching (thread time)
+    match_seconds: float = 0.0  # wall time spent matching (in the thread or the worker)
+    in_workers: int = 0  # matches made in a worker process (controller.fleet.matchpool)
+    worker_failures: int = 0  # matches the worker pool gave up on, made on a thread instead
     low_confidence: int = 0
     relocalized: int = 0  # global searches of a localizer that reported itself lost
     start_relocalized: int = 0  # global searches on start (a map set, or one requested)
@@ -63,18 +72,23 @@ class TrackerStats:
 #: Scans matched after a relocalization whether the robot moves or not.
 SETTLE_MATCHES = 3
 
+_serial = itertools.count()
+
 
 class PoseTracker:
     """Map pose = the last scan-matched pose, carried forward by odometry since that scan.
 
     ``matcher`` is any object with ``update(scan, odom) -> (pose, confidence)`` (a
-    :class:`Localizer`, or the survey's SLAM adapter); it runs on a thread pool, one match
-    per robot in flight, and only when the robot moved ``every_m`` or turned ``every_rad``
-    since the last match, so an idle fleet costs nothing and a moving one is matched at least
-    that often.
+    :class:`Localizer`, or the survey's SLAM adapter); it runs in a worker process when a
+    :class:`~controller.fleet.matchpool.MatchPool` is given and takes it, else on a thread
+    pool, one match per robot in flight, and only when the robot moved ``every_m`` or turned
+    ``every_rad`` since the last match, so an idle fleet costs nothing and a moving one is
+    matched at least that often.
     """
 
-    def __init__(self, start: Pose2D, every_m: float, every_rad: float) -> None:
+    def __init__(self, start: Pose2D, every_m: float, every_rad: float, name: str = "") -> None:
+        #: This tracker's key in a match pool: unique in the process (fleets may share names).
+        self.key = f"{name or 'robot'}#{next(_serial)}"
         self.anchor_map = pose_array(start)
         self.anchor_odom = np.zeros(3)
         self.every_m = every_m
@@ -146,20 +160,31 @@ class PoseTracker:
         return False
 
     async def match(
-        self, scan: Scan, odom: Pose2D, t: float, executor: ThreadPoolExecutor | None
+        self,
+        scan: Scan,
+        odom: Pose2D,
+        t: float,
+        executor: ThreadPoolExecutor | None,
+        pool: MatchPool | None = None,
     ) -> None:
+        """Match ``scan`` (taken at ``odom``) and take its pose: in ``pool``'s worker if it
+        takes this matcher, else on ``executor`` (a thread; also when the pool fails)."""
         matcher = self.matcher
         od = pose_array(odom)
         self._busy = True
         try:
+            found = None if pool is None else await self._in_worker(pool, matcher, scan, od)
+            if found is None:
 
-            def work() -> tuple[F64, float, float]:
-                t0 = time.perf_counter()
-                pose, conf = matcher.update(scan, od)
-                return np.asarray(pose, dtype=np.float64), float(conf), time.perf_counter() - t0
+                def work() -> tuple[F64, float, float]:
+                    t0 = time.perf_counter()
+                    pose, conf = matcher.update(scan, od)
+                    spent = time.perf_counter() - t0
+                    return np.asarray(pose, dtype=np.float64), float(conf), spent
 
-            loop = asyncio.get_running_loop()
-            pose, conf, spent = await loop.run_in_executor(executor, work)
+                loop = asyncio.get_running_loop()
+                found = await loop.run_in_executor(executor, work)
+            pose, conf, spent = found
         finally:
             self._busy = False
         if matcher is not self.matcher:
@@ -175,3 +200,24 @@ class PoseTracker:
         self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
         if len(self.trace) > 200_000:
             del self.trace[:100_000]
+
+    async def _in_worker(
+        self, pool: MatchPool, matcher: Any, scan: Scan, od: F64
+    ) -> tuple[F64, float, float] | None:
+        from controller.fleet.matchpool import MatchPoolError, accepts
+
+        if not accepts(matcher):
+            return None
+        if not pool.ready(self.key):  # starting (or restarting): this one on a thread
+            pool.invalidate(self.key)
+            return None
+        try:
+            reply = await pool.update(self.key, matcher, scan, od)
+        except MatchPoolError as exc:
+            # The matcher's state is as the last good reply left it: the thread goes on.
+            pool.invalidate(self.key)
+            self.stats.worker_failures += 1
+            log.warning("match_in_worker_failed", robot=self.key, error=str(exc))
+            return None
+        self.stats.in_workers += 1
+        return reply.pose, reply.confidence, reply.seconds

@@ -17,6 +17,7 @@ import structlog
 from controller.fleet.events import FleetEvent
 from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener
+from controller.fleet.matchpool import MatchPool, shared_pool
 from controller.fleet.options import FleetOptions, RobotSpec
 from controller.fleet.pose import VOUCH_CONFIDENCE, PoseQuality, PoseTracker, pose_array
 from controller.fleet.relocalize import (
@@ -36,7 +37,7 @@ from controller.robot.linkfaults import Backoff
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import State
 from controller.robot.supervisor import Opener
-from controller.runtime.clock import Clock
+from controller.runtime.clock import Clock, on_virtual_time
 from controller.runtime.store import Store
 from oi.link import Link, LinkError
 from oi.odometry import Pose2D
@@ -96,7 +97,9 @@ class RobotUnit:
         self.fleet = fleet
         opts = fleet.options
         self.enabled = spec.enabled
-        self.tracker = PoseTracker(Pose2D(*spec.dock), opts.match_every_m, opts.match_every_rad)
+        self.tracker = PoseTracker(
+            Pose2D(*spec.dock), opts.match_every_m, opts.match_every_rad, spec.name
+        )
         limits = MotionLimits(max_speed=opts.clean_speed_m_s, max_accel=opts.max_accel_m_s2)
         self.agent = RobotAgent(
             spec.name,
@@ -311,6 +314,9 @@ class RobotUnit:
 
     # -- tasks ----------------------------------------------------------------------------
     async def run(self) -> None:
+        pool = self._match_pool() if self.spec.laser is not None else None
+        if pool is not None:
+            pool.ready(self.tracker.key)  # its worker starts while the links come up
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self.agent.run(), name=f"{self.name}:agent")
@@ -385,6 +391,15 @@ class RobotUnit:
             return
         if self.tracker.wants(od):
             self.fleet.spawn(
-                self.tracker.match(scan, od, scan.t, self.fleet.executor),
+                self.tracker.match(scan, od, scan.t, self.fleet.executor, self._match_pool()),
                 f"{self.name}:match",
             )
+
+    def _match_pool(self) -> MatchPool | None:
+        """The worker processes tracking matches run in, or None for the fleet's threads: on
+        virtual time (the clock stands still while a thread works, so an experiment's numbers
+        for a seed are those of the synchronous path) or when the options ask for threads."""
+        n = self.fleet.options.localization_processes
+        if n == 0 or on_virtual_time():
+            return None
+        return shared_pool(n)

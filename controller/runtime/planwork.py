@@ -9,32 +9,26 @@ rhythm whatever the plan costs.  The worker is started once, on first use (``spa
 of a process with threads and an event loop is unsafe), and reused; if it cannot be started
 or dies, the call runs on a thread instead, with a warning -- a plan is never lost to the pool.
 
-The worker dies with the controller: a ``SIGKILL``-ed parent runs no atexit, and a worker
-blocked on its call queue (it holds both ends of the pipe) would wait for ever.  On Linux the
-kernel kills it (``prctl(PR_SET_PDEATHSIG)``); everywhere a thread in the worker watches its
-parent's pid and exits when it changes.
+The worker dies with the controller, even a ``SIGKILL``-ed one
+(:mod:`controller.runtime.childproc`: the kernel's parent-death signal, and a thread watching the
+parent's pid).
 """
 
 from __future__ import annotations
 
 import asyncio
 import atexit
-import contextlib
-import ctypes
 import multiprocessing
 import os
-import queue
-import signal
-import sys
 import threading
-import time
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 import structlog
 
+from controller.runtime.childproc import die_with_parent, lower_priority, on_parent_thread
 from controller.runtime.clock import on_virtual_time
 
 log = structlog.get_logger("cleanfleet.planwork")
@@ -59,7 +53,7 @@ def _executor() -> Executor | None:
                 # The pool starts its process in the first submit, on the submitting thread;
                 # the kernel's parent-death signal follows that *thread*, so it is made on
                 # one that lives as long as this process (a loop's executor thread may not).
-                _on_parent_thread(lambda: pool.submit(len, ()))
+                on_parent_thread(lambda: pool.submit(len, ()))
             except (OSError, ValueError) as exc:  # no /dev/shm, too many processes, ...
                 log.warning("plan_worker_unavailable", error=str(exc))
                 return None
@@ -68,69 +62,16 @@ def _executor() -> Executor | None:
         return _pool
 
 
-_calls: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = queue.SimpleQueue()
-_parent: threading.Thread | None = None
-
-
-def _on_parent_thread(fn: Callable[[], T]) -> T:
-    """``fn()`` on the one thread that starts worker processes, never ending (daemon)."""
-    global _parent
-    if _parent is None:
-        _parent = threading.Thread(target=_serve_parent, name="plan-worker-parent", daemon=True)
-        _parent.start()
-    fut: Future[T] = Future()
-    _calls.put((fn, fut))
-    return fut.result()
-
-
-def _serve_parent() -> None:
-    while True:
-        fn, fut = _calls.get()
-        try:
-            fut.set_result(fn())
-        except BaseException as exc:
-            fut.set_exception(exc)
-
-
 # Niceness added to the worker: on a 2-core laptop the fleet, the simulator and the planner
 # are three busy processes, and whichever the kernel deschedules stalls.  Measured: plans in
 # `cleanfleet sim` stalled the loop 29-50 ms at equal priority.  A plan that takes a little
 # longer costs nothing; a link that misses its watchdog does.
 WORKER_NICENESS = 5
 
-#: How often the worker checks that its parent still lives (where the kernel cannot tell it).
-PARENT_POLL_S = 0.5
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
 
 def _worker_init(parent_pid: int) -> None:
-    _lower_priority()
+    lower_priority(WORKER_NICENESS)
     die_with_parent(parent_pid)
-
-
-def _lower_priority() -> None:
-    with contextlib.suppress(OSError, AttributeError):  # not on every platform
-        os.nice(WORKER_NICENESS)
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """Make this process exit when ``parent_pid`` (its parent) dies, however it dies."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent_pid:
-        os._exit(1)  # the parent died before the signal was asked for: no one will send it
-    threading.Thread(
-        target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True
-    ).start()
-
-
-def _watch_parent(parent_pid: int) -> None:
-    # An orphan is re-parented (to init or a subreaper): its parent's pid changes.
-    while os.getppid() == parent_pid:
-        time.sleep(PARENT_POLL_S)
-    os._exit(1)
 
 
 def shutdown() -> None:
