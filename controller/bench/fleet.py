@@ -9,9 +9,12 @@ robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.
 * the loop thread's CPU per robot — links, parsing, safety, state machines, motion — as a
   percentage of one core (``time.thread_time`` on the loop thread, so localization threads
   are not counted);
-* localization throughput: every robot's tracker matching every scan on the thread pool
-  (its worst case), scans matched per second in total and per robot, against the rate
-  needed to match a robot at top speed (0.5 m/s) every 10 cm;
+* localization at its worst case, every robot's tracker matching every scan: in the worker
+  processes (:mod:`controller.fleet.matchpool`, ``--processes``) and, as the baseline in the
+  same run on the same fleet, on the fleet's thread pool (which shares the loop's GIL) --
+  the loop's lag, scans matched per second per robot against those offered and against the
+  rate needed to match a robot at top speed (0.5 m/s) every 10 cm, and the CPU of the whole
+  controller (every thread, plus the workers) and of the simulator beside it;
 * on the first size, the web dashboard's cost: the loop lag with two event-stream clients
   connected against none just before and after (:mod:`controller.bench.dashboard`);
 * the loop lag while ``planner.plan`` computes a 10,000-cell plan in the worker process
@@ -27,8 +30,10 @@ import argparse
 import asyncio
 import gc
 import json
+import os
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +58,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="revolutions the lasers skip after each one sent (default: the fleet's, 1 = 5 Hz)",
     )
+    parser.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="matcher worker processes (default: the fleet's localization_processes)",
+    )
 
 
 async def _probe(seconds: float) -> dict[str, float]:
@@ -70,11 +81,16 @@ def _dock_pose(dock: Any) -> tuple[float, float, float]:
 
 
 async def _fleet_phase(
-    n: int, seconds: float, world: Path, laser_skip: int, dashboard: bool = False
+    n: int,
+    seconds: float,
+    world: Path,
+    laser_skip: int,
+    processes: int,
+    dashboard: bool = False,
 ) -> dict[str, Any]:
     from controller.fleet.fleet import Fleet
+    from controller.fleet.matchpool import shared_pool
     from controller.fleet.options import FleetOptions, RobotSpec
-    from controller.localization.localizer import Localizer
     from controller.mapping.mapfiles import load_ros_map
     from controller.runtime.store import Store
     from controller.sim.launch import start_world, stop_world
@@ -89,7 +105,11 @@ async def _fleet_phase(
                 for r in info["robots"]
             ]
             store = Store(Path(tmp) / "state")
-            options = FleetOptions(localization_workers=2, laser_scan_skip=laser_skip)
+            options = FleetOptions(
+                localization_workers=2,
+                localization_processes=processes,
+                laser_scan_skip=laser_skip,
+            )
             fleet = Fleet(specs, store, options=options)
             task = asyncio.create_task(fleet.run())
             await fleet.started()
@@ -108,25 +128,20 @@ async def _fleet_phase(
 
                 dash_cost = await dashboard_cost(fleet, seconds, _probe)
 
-            # Localization at its worst: every scan of every robot matched, off the loop.
+            # Localization at its worst: every scan of every robot matched, off the loop:
+            # on the fleet's threads (the baseline) and in the worker processes.
             spec = json.loads(Path(world).read_text())
             occ, res, origin = load_ros_map(Path(world).parent / spec["map"])
             ros = occ[::-1].copy()
-            for u in fleet.units.values():
-                p = u.pose()
-                start = (0.0, 0.0, 0.0) if p is None else (p.x, p.y, p.theta)
-                u.tracker.every_m = 0.0
-                u.tracker.every_rad = 0.0
-                u.tracker.matcher = Localizer(ros, start, resolution=res, origin=origin)
-            matched0 = sum(u.tracker.stats.matched for u in fleet.units.values())
-            scans0 = sum(u.tracker.stats.scans for u in fleet.units.values())
-            t0 = time.perf_counter()
-            loc_lag = await _probe(seconds)
-            dt = time.perf_counter() - t0
-            matched = sum(u.tracker.stats.matched for u in fleet.units.values()) - matched0
-            scans = sum(u.tracker.stats.scans for u in fleet.units.values()) - scans0
-            spent = sum(u.tracker.stats.match_seconds for u in fleet.units.values())
-            total = sum(u.tracker.stats.matched for u in fleet.units.values())
+            base = fleet.options
+            sim_pid = proc.pid
+            fleet.options = replace(base, localization_processes=0)
+            on_threads = await _matching(fleet, seconds, ros, res, origin, sim_pid, None)
+            fleet.options = replace(base, localization_processes=processes)
+            pool = shared_pool(processes)
+            await pool.warm_up()  # started with the fleet; waited for here, not measured
+            in_workers = await _matching(fleet, seconds, ros, res, origin, sim_pid, pool)
+            fleet.options = base
             await fleet.shutdown()
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
@@ -134,7 +149,6 @@ async def _fleet_phase(
         finally:
             stop_world(proc)
             log.close()
-    per_robot_hz = matched / dt / n
     return {
         "robots": n,
         "laser_hz": 1.0 / (SCAN_PERIOD_S * (laser_skip + 1)),
@@ -145,19 +159,90 @@ async def _fleet_phase(
         "loop_cpu_pct_of_core": cpu_pct,
         "loop_cpu_pct_per_robot": cpu_pct / n,
         "localization": {
-            "scans_per_s": scans / dt,
-            "matched_per_s": matched / dt,
-            "matched_per_s_per_robot": per_robot_hz,
+            "processes": in_workers,
+            "baseline_threads": on_threads,
             "needed_per_robot_at_top_speed": NEEDED_MATCH_HZ,
-            "keeps_up": per_robot_hz >= NEEDED_MATCH_HZ,
-            "match_ms_mean": 1000.0 * spent / total if total else None,
-            "loop_lag_ms": loc_lag,
         },
         "dashboard": dash_cost,
         "targets_met": {
             "loop_lag_p99": lag["p99_ms"] <= TARGET_LAG_P99_MS,
             "cpu_per_robot": cpu_pct / n <= TARGET_CPU_PCT_PER_ROBOT,
+            "loop_lag_p99_matching_in_processes": in_workers["loop_lag_ms"]["p99_ms"]
+            <= TARGET_LAG_P99_MS,
+            "every_scan_matched_in_processes": in_workers["every_scan_matched"],
         },
+    }
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; None elsewhere
+    or when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_of(pids: list[int]) -> float | None:
+    vals = [_proc_cpu_s(p) for p in pids]
+    return None if any(v is None for v in vals) else sum(v for v in vals if v is not None)
+
+
+async def _matching(
+    fleet: Any,
+    seconds: float,
+    ros: Any,
+    res: float,
+    origin: Any,
+    sim_pid: int,
+    pool: Any,
+) -> dict[str, Any]:
+    """Every robot matches every scan for ``seconds``: the loop's lag, the matches made, and
+    the CPU of the controller (its every thread, plus the worker processes when ``pool``) and
+    of the simulator, in % of one core."""
+    from controller.localization.localizer import Localizer
+
+    n = len(fleet.units)
+    for u in fleet.units.values():
+        p = u.pose()
+        start = (0.0, 0.0, 0.0) if p is None else (p.x, p.y, p.theta)
+        u.tracker.every_m = 0.0
+        u.tracker.every_rad = 0.0
+        u.tracker.matcher = Localizer(ros, start, resolution=res, origin=origin)
+    await asyncio.sleep(1.0)  # the maps and states reach the workers, the threads warm up
+    stats = [u.tracker.stats for u in fleet.units.values()]
+    matched0, scans0 = sum(s.matched for s in stats), sum(s.scans for s in stats)
+    spent0, workers0 = sum(s.match_seconds for s in stats), sum(s.in_workers for s in stats)
+    pids = [] if pool is None else pool.pids()
+    cpu0, wcpu0, scpu0 = time.process_time(), _cpu_of(pids), _proc_cpu_s(sim_pid)
+    t0 = time.perf_counter()
+    lag = await _probe(seconds)
+    dt = time.perf_counter() - t0
+    cpu1, wcpu1, scpu1 = time.process_time(), _cpu_of(pids), _proc_cpu_s(sim_pid)
+    matched = sum(s.matched for s in stats) - matched0
+    scans = sum(s.scans for s in stats) - scans0
+    spent = sum(s.match_seconds for s in stats) - spent0
+    workers = sum(s.in_workers for s in stats) - workers0
+    ctl = cpu1 - cpu0
+    if wcpu0 is not None and wcpu1 is not None:
+        ctl += wcpu1 - wcpu0
+    sim = None if scpu0 is None or scpu1 is None else 100.0 * (scpu1 - scpu0) / dt
+    per_robot_hz = matched / dt / n
+    return {
+        "where": "threads" if pool is None else f"{pool.size} processes",
+        "loop_lag_ms": lag,
+        "scans_per_s": scans / dt,
+        "matched_per_s": matched / dt,
+        "matched_per_s_per_robot": per_robot_hz,
+        "matched_in_workers": workers,
+        # A match in flight when a scan arrives skips it (one per robot at a time).
+        "every_scan_matched": matched >= 0.97 * scans,
+        "keeps_up": per_robot_hz >= 0.97 * NEEDED_MATCH_HZ,  # a 5 Hz laser offers 5.0
+        "match_ms_mean": 1000.0 * spent / matched if matched else None,
+        "controller_cpu_pct_of_core": 100.0 * ctl / dt,
+        "controller_cpu_pct_per_robot": 100.0 * ctl / dt / n,
+        "simulator_cpu_pct_of_core": sim,
     }
 
 
@@ -228,12 +313,15 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     skip = FleetOptions.laser_scan_skip if args.laser_skip is None else int(args.laser_skip)
     if not 0 <= skip <= 9:
         raise SystemExit(f"--laser-skip must be in 0..9, got {args.laser_skip!r}")
+    procs = FleetOptions.localization_processes if args.processes is None else args.processes
+    if not 1 <= procs <= 16:
+        raise SystemExit(f"--processes must be in 1..16, got {args.processes!r}")
     idle = await _probe(min(args.seconds, 3.0))
     fleets = []
     for n in sizes:
         # The dashboard's cost on the first (smallest) fleet: three robots by default.
         first = n == sizes[0]
-        fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip, first))
+        fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip, procs, first))
         # Each phase on a clean heap: the cyclic GC's pass over a 32-robot fleet's leftovers
         # stalled the next phase's loop by 28-54 ms, which was charged to planning.
         gc.collect()
