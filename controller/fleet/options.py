@@ -11,6 +11,7 @@ from controller.runtime.config import (
     DEFAULT_CELL_SIZE_M,
     DEFAULT_CLEANING_SPEED_M_S,
     DEFAULT_DOCK_BELOW_PCT,
+    DEFAULT_LOCALIZATION_PROCESSES,
     DEFAULT_RESUME_ABOVE_PCT,
     RobotConfig,
 )
@@ -83,7 +84,7 @@ class FleetOptions:
     localization_workers: int = 2
     #: Worker processes tracking matches run in (controller.fleet.matchpool), off the loop's
     #: GIL; 0 keeps them on the ``localization_workers`` threads.  Virtual time always does.
-    localization_processes: int = 2
+    localization_processes: int = DEFAULT_LOCALIZATION_PROCESSES
     #: Watchdog periods before a link is stale, and the laser's timeouts (clock seconds).
     #: Real robots use the defaults; a simulation run N times faster than real time scales
     #: them so that a few milliseconds of wall-clock jitter are not read as a dead link.

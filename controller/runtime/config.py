@@ -28,6 +28,8 @@ DEFAULT_CLEANING_SPEED_M_S = 0.4
 # Battery thresholds (percent of capacity), one source for the config file and FleetOptions.
 DEFAULT_DOCK_BELOW_PCT = 20.0
 DEFAULT_RESUME_ABOVE_PCT = 95.0
+#: Worker processes for tracking scan matches (controller.fleet.matchpool); 0: threads.
+DEFAULT_LOCALIZATION_PROCESSES = 2
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,31}$")
 BAUDS = (115200, 19200)
@@ -156,6 +158,7 @@ class FleetConfig:
     control_socket: Path
     map: Path | None = None
     cell_size_m: float = DEFAULT_CELL_SIZE_M
+    localization_processes: int = DEFAULT_LOCALIZATION_PROCESSES
     tcp_control: tuple[str, int] | None = None
     log_level: str = "info"
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -174,6 +177,7 @@ _FLEET_KEYS = {
     "control_socket",
     "map",
     "cell_size_m",
+    "localization_processes",
     "tcp_control",
     "log_level",
 }
@@ -438,6 +442,9 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
     )
     map_path = Path(c.string(fleet, "map", "fleet.map")) if "map" in fleet else None
     cell = c.number(fleet, "cell_size_m", "fleet.cell_size_m", DEFAULT_CELL_SIZE_M, 0.1, 2.0)
+    procs = fleet.get("localization_processes", DEFAULT_LOCALIZATION_PROCESSES)
+    if isinstance(procs, bool) or not isinstance(procs, int) or not 0 <= procs <= 64:
+        raise c.fail("fleet.localization_processes", f"must be an integer 0..64, got {procs!r}")
     tcp: tuple[str, int] | None = None
     if "tcp_control" in fleet:
         raw = c.string(fleet, "tcp_control", "fleet.tcp_control")
@@ -551,6 +558,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         control_socket=control_socket,
         map=map_path,
         cell_size_m=cell,
+        localization_processes=procs,
         tcp_control=tcp,
         log_level=level,
         motion=MotionConfig(clean_speed, max_speed, accel),

@@ -280,3 +280,20 @@ def _alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_the_config_chooses_processes_or_threads() -> None:
+    from controller.app.service import _options_of
+    from controller.runtime.config import ConfigError, parse_config
+
+    doc: dict[str, Any] = {
+        "fleet": {"name": "f1"},
+        "robots": [{"name": "r1", "oi": "socket://127.0.0.1:1", "dock": [0, 0, 0]}],
+    }
+    assert _options_of(parse_config(doc)).localization_processes == 2
+    doc["fleet"]["localization_processes"] = 0  # the thread path
+    assert _options_of(parse_config(doc)).localization_processes == 0
+    for bad in (-1, 1.5, True, "2", 65):
+        doc["fleet"]["localization_processes"] = bad
+        with pytest.raises(ConfigError, match=r"fleet\.localization_processes"):
+            parse_config(doc)
