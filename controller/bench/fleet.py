@@ -139,7 +139,7 @@ async def _fleet_phase(
             on_threads = await _matching(fleet, seconds, ros, res, origin, sim_pid, None)
             fleet.options = replace(base, localization_processes=processes)
             pool = shared_pool(processes)
-            await pool.warm_up()  # started with the fleet; waited for here, not measured
+            await pool.warm_up()  # started, not measured: a worker's start costs 1-2 s of CPU
             in_workers = await _matching(fleet, seconds, ros, res, origin, sim_pid, pool)
             fleet.options = base
             await fleet.shutdown()
@@ -231,6 +231,8 @@ async def _matching(
     per_robot_hz = matched / dt / n
     return {
         "where": "threads" if pool is None else f"{pool.size} processes",
+        # The machine's load as the phase ended: on a shared machine it explains the figures.
+        "load_average_1m": os.getloadavg()[0],
         "loop_lag_ms": lag,
         "scans_per_s": scans / dt,
         "matched_per_s": matched / dt,

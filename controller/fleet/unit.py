@@ -314,9 +314,6 @@ class RobotUnit:
 
     # -- tasks ----------------------------------------------------------------------------
     async def run(self) -> None:
-        pool = self._match_pool() if self.spec.laser is not None else None
-        if pool is not None:
-            pool.ready(self.tracker.key)  # its worker starts while the links come up
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self.agent.run(), name=f"{self.name}:agent")
