@@ -16,11 +16,12 @@ back into the robot's own :class:`Localizer` and adapter, so they are what an in
 match would have left (a test holds both paths to the same poses).  A worker that dies is
 restarted in the background and its robots' state re-sent from the mirror; until it answers
 (and while one starts, at first) those robots match on the fleet's threads from that same
-mirror, so no scan is lost and no pose differs.  Workers die with the controller (:mod:`controller.runtime.childproc`).
+mirror, so no scan is lost and no pose differs.  Workers die with the controller
+(:mod:`controller.runtime.childproc`).
 
 Only tracking goes here; the start-up relocalization (:mod:`controller.fleet.relocalize`)
 stays on the fleet's thread pool, and so does any other matcher (the survey's SLAM).  On
-virtual time nothing goes here either (:meth:`controller.fleet.unit.RobotUnit`): the clock
+virtual time nothing goes here either (``RobotUnit._match_pool``): the clock
 stands still while a thread works, so an experiment's numbers for a seed stay as they were.
 """
 
