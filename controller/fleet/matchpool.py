@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 import structlog
 
-from controller.fleet.pose import TrackerStats
+from controller.fleet.pose import Offload, PoseTracker, TrackerStats
 from controller.fleet.relocalize import LocalizerAdapter
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
@@ -509,6 +509,31 @@ class MatchPool:
         w.robots.add(key)
         r.attached = matcher
         self.stats.attaches += 1
+
+    def offload_for(self, tracker: PoseTracker) -> Offload:
+        """What ``tracker.match`` runs a match by: in this pool when it takes the matcher and
+        the robot's worker is up, else None and the tracker matches on its thread (then the
+        worker's copy is stale: it is sent again before the next match there)."""
+        key = tracker.key
+
+        async def offload(matcher: Any, scan: Scan, od: F64) -> tuple[F64, float, float] | None:
+            if not accepts(matcher):
+                return None
+            if not self.ready(key):  # starting (or restarting): this one on a thread
+                self.invalidate(key)
+                return None
+            try:
+                reply = await self.update(key, matcher, scan, od)
+            except MatchPoolError as exc:
+                # The matcher is as the last good reply left it: the thread goes on from it.
+                self.invalidate(key)
+                tracker.stats.worker_failures += 1
+                log.warning("match_in_worker_failed", robot=key, error=str(exc))
+                return None
+            tracker.stats.in_workers += 1
+            return reply.pose, reply.confidence, reply.seconds
+
+        return offload
 
     async def warm_up(self) -> None:
         """Start every worker now (each takes a second or two to import numpy and scipy)."""

@@ -6,25 +6,25 @@ import asyncio
 import itertools
 import math
 import time
+from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import structlog
 
 from controller.lidar.scan import Scan
 from controller.localization.se2 import between
 from oi.odometry import Pose2D
 
-if TYPE_CHECKING:
-    from controller.fleet.matchpool import MatchPool
-
-log = structlog.get_logger("cleanfleet.fleet")
-
 F64 = npt.NDArray[np.float64]
+
+#: Runs a match elsewhere (:meth:`controller.fleet.matchpool.MatchPool.offload_for`):
+#: ``(matcher, scan, odom) -> (pose, confidence, seconds)``, or None when it does not take
+#: this one, and the tracker matches on its thread.
+Offload = Callable[[Any, Scan, F64], Awaitable[tuple[F64, float, float] | None]]
 
 #: A match at least this good vouches for the pose (the localizer's confidence is the mean
 #: likelihood-field value of the returns: above ~0.5 about half of them sit on a mapped wall).
@@ -79,9 +79,8 @@ class PoseTracker:
     """Map pose = the last scan-matched pose, carried forward by odometry since that scan.
 
     ``matcher`` is any object with ``update(scan, odom) -> (pose, confidence)`` (a
-    :class:`Localizer`, or the survey's SLAM adapter); it runs in a worker process when a
-    :class:`~controller.fleet.matchpool.MatchPool` is given and takes it, else on a thread
-    pool, one match per robot in flight, and only when the robot moved ``every_m`` or turned
+    :class:`Localizer`, or the survey's SLAM adapter); it runs in a worker process when an
+    :data:`Offload` is given and takes it, else on a thread pool, one match per robot in flight, and only when the robot moved ``every_m`` or turned
     ``every_rad`` since the last match, so an idle fleet costs nothing and a moving one is
     matched at least that often.
     """
@@ -165,15 +164,15 @@ class PoseTracker:
         odom: Pose2D,
         t: float,
         executor: ThreadPoolExecutor | None,
-        pool: MatchPool | None = None,
+        offload: Offload | None = None,
     ) -> None:
-        """Match ``scan`` (taken at ``odom``) and take its pose: in ``pool``'s worker if it
-        takes this matcher, else on ``executor`` (a thread; also when the pool fails)."""
+        """Match ``scan`` (taken at ``odom``) and take its pose: by ``offload`` (a worker
+        process) if it takes this matcher, else on ``executor`` (a thread)."""
         matcher = self.matcher
         od = pose_array(odom)
         self._busy = True
         try:
-            found = None if pool is None else await self._in_worker(pool, matcher, scan, od)
+            found = None if offload is None else await offload(matcher, scan, od)
             if found is None:
 
                 def work() -> tuple[F64, float, float]:
@@ -200,24 +199,3 @@ class PoseTracker:
         self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
         if len(self.trace) > 200_000:
             del self.trace[:100_000]
-
-    async def _in_worker(
-        self, pool: MatchPool, matcher: Any, scan: Scan, od: F64
-    ) -> tuple[F64, float, float] | None:
-        from controller.fleet.matchpool import MatchPoolError, accepts
-
-        if not accepts(matcher):
-            return None
-        if not pool.ready(self.key):  # starting (or restarting): this one on a thread
-            pool.invalidate(self.key)
-            return None
-        try:
-            reply = await pool.update(self.key, matcher, scan, od)
-        except MatchPoolError as exc:
-            # The matcher's state is as the last good reply left it: the thread goes on.
-            pool.invalidate(self.key)
-            self.stats.worker_failures += 1
-            log.warning("match_in_worker_failed", robot=self.key, error=str(exc))
-            return None
-        self.stats.in_workers += 1
-        return reply.pose, reply.confidence, reply.seconds

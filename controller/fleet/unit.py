@@ -19,7 +19,13 @@ from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener
 from controller.fleet.matchpool import MatchPool, shared_pool
 from controller.fleet.options import FleetOptions, RobotSpec
-from controller.fleet.pose import VOUCH_CONFIDENCE, PoseQuality, PoseTracker, pose_array
+from controller.fleet.pose import (
+    VOUCH_CONFIDENCE,
+    Offload,
+    PoseQuality,
+    PoseTracker,
+    pose_array,
+)
 from controller.fleet.relocalize import (
     LocalizerAdapter,
     Relocalized,
@@ -388,9 +394,13 @@ class RobotUnit:
             return
         if self.tracker.wants(od):
             self.fleet.spawn(
-                self.tracker.match(scan, od, scan.t, self.fleet.executor, self._match_pool()),
+                self.tracker.match(scan, od, scan.t, self.fleet.executor, self._offload()),
                 f"{self.name}:match",
             )
+
+    def _offload(self) -> Offload | None:
+        pool = self._match_pool()
+        return None if pool is None else pool.offload_for(self.tracker)
 
     def _match_pool(self) -> MatchPool | None:
         """The worker processes tracking matches run in, or None for the fleet's threads: on

@@ -178,7 +178,7 @@ def test_a_tracker_matches_every_scan_on_its_thread_while_its_worker_restarts(
                 if k == 8:
                     os.kill(pool.pids()[0], signal.SIGKILL)
                     await asyncio.sleep(0.2)
-                await tracker.match(scan, Pose2D(*od), scan.t, None, pool)
+                await tracker.match(scan, Pose2D(*od), scan.t, None, pool.offload_for(tracker))
             return tracker
         finally:
             pool.close()
@@ -210,11 +210,13 @@ def test_the_tracker_matches_in_the_pool_and_keeps_other_matchers_on_its_thread(
         tracker.matcher = LocalizerAdapter(Localizer(grid, TRUTH[0]), tracker)
         await pool.warm_up()
         for scan, od in steps:
-            await tracker.match(scan, Pose2D(*od), scan.t, None, pool)
+            await tracker.match(scan, Pose2D(*od), scan.t, None, pool.offload_for(tracker))
         assert tracker.stats.in_workers == len(steps) == tracker.stats.matched
         tracker.matcher = Other()
         assert not accepts(tracker.matcher)
-        await tracker.match(steps[0][0], Pose2D(1.0, 2.0, 0.5), 0.0, None, pool)
+        await tracker.match(
+            steps[0][0], Pose2D(1.0, 2.0, 0.5), 0.0, None, pool.offload_for(tracker)
+        )
         assert tracker.stats.in_workers == len(steps) and tracker.stats.matched == len(steps) + 1
         assert tracker.pose(Pose2D(1.0, 2.0, 0.5)) == Pose2D(1.0, 2.0, 0.5)
         pool.close()
