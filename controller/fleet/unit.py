@@ -17,8 +17,15 @@ import structlog
 from controller.fleet.events import FleetEvent
 from controller.fleet.gridref import GridRef
 from controller.fleet.links import LaserOpener
+from controller.fleet.matchpool import MatchPool, shared_pool
 from controller.fleet.options import FleetOptions, RobotSpec
-from controller.fleet.pose import VOUCH_CONFIDENCE, PoseQuality, PoseTracker, pose_array
+from controller.fleet.pose import (
+    VOUCH_CONFIDENCE,
+    Offload,
+    PoseQuality,
+    PoseTracker,
+    pose_array,
+)
 from controller.fleet.relocalize import (
     LocalizerAdapter,
     Relocalized,
@@ -36,7 +43,7 @@ from controller.robot.linkfaults import Backoff
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import State
 from controller.robot.supervisor import Opener
-from controller.runtime.clock import Clock
+from controller.runtime.clock import Clock, on_virtual_time
 from controller.runtime.store import Store
 from oi.link import Link, LinkError
 from oi.odometry import Pose2D
@@ -96,7 +103,9 @@ class RobotUnit:
         self.fleet = fleet
         opts = fleet.options
         self.enabled = spec.enabled
-        self.tracker = PoseTracker(Pose2D(*spec.dock), opts.match_every_m, opts.match_every_rad)
+        self.tracker = PoseTracker(
+            Pose2D(*spec.dock), opts.match_every_m, opts.match_every_rad, spec.name
+        )
         limits = MotionLimits(max_speed=opts.clean_speed_m_s, max_accel=opts.max_accel_m_s2)
         self.agent = RobotAgent(
             spec.name,
@@ -385,6 +394,19 @@ class RobotUnit:
             return
         if self.tracker.wants(od):
             self.fleet.spawn(
-                self.tracker.match(scan, od, scan.t, self.fleet.executor),
+                self.tracker.match(scan, od, scan.t, self.fleet.executor, self._offload()),
                 f"{self.name}:match",
             )
+
+    def _offload(self) -> Offload | None:
+        pool = self._match_pool()
+        return None if pool is None else pool.offload_for(self.tracker)
+
+    def _match_pool(self) -> MatchPool | None:
+        """The worker processes tracking matches run in, or None for the fleet's threads: on
+        virtual time (the clock stands still while a thread works, so an experiment's numbers
+        for a seed are those of the synchronous path) or when the options ask for threads."""
+        n = self.fleet.options.localization_processes
+        if n == 0 or on_virtual_time():
+            return None
+        return shared_pool(n)
