@@ -114,11 +114,11 @@ class PoseGraph:
         B[:, 2, 2] = 1.0
         return e, A, B
 
-    def _weights(self, e: F64, omega: F64) -> tuple[F64, F64]:
+    def _weights(self, e: F64, omega: F64, scale: float | None = None) -> tuple[F64, F64]:
         chi2 = np.einsum("ni,nij,nj->n", e, omega, e)
         w = np.ones_like(chi2)
         rob = np.asarray(self._robust, dtype=bool)
-        c2 = self.robust_scale**2
+        c2 = (scale or self.robust_scale) ** 2
         # Cauchy: ρ(s) = c² log(1 + s/c²); IRLS weight ρ'(s) = 1 / (1 + s/c²).
         w[rob] = 1.0 / (1.0 + chi2[rob] / c2)
         cost = np.where(rob, c2 * np.log1p(chi2 / c2), chi2)
@@ -130,10 +130,16 @@ class PoseGraph:
         e, _, _ = self._errors(self.poses)
         return float(np.sum(self._weights(e, np.asarray(self._info))[1]))
 
-    def optimize(self, iterations: int = 10, tolerance: float = 1e-6) -> float:
-        """Levenberg–Marquardt from the current poses; returns the final (robust) cost."""
+    def optimize(
+        self, iterations: int = 10, tolerance: float = 1e-6, robust_scale: float | None = None
+    ) -> float:
+        """Levenberg–Marquardt from the current poses; returns the final (robust) cost.
+        ``robust_scale`` overrides the Cauchy kernel's scale for this run (see
+        :meth:`optimize_graduated`)."""
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if robust_scale is not None and not robust_scale > 0:
+            raise ValueError(f"robust_scale must be > 0, got {robust_scale!r}")
         x = self.poses.copy()
         n = x.shape[0]
         if n < 2 or not self._i:
@@ -142,7 +148,7 @@ class PoseGraph:
         ii = np.asarray(self._i)
         jj = np.asarray(self._j)
         e, A, B = self._errors(x)
-        w, cost_v = self._weights(e, omega)
+        w, cost_v = self._weights(e, omega, robust_scale)
         cost = float(cost_v.sum())
         lam = 1e-4
         base = np.arange(3)
@@ -187,7 +193,7 @@ class PoseGraph:
                 x_new = x + dx.reshape(n, 3)
                 x_new[:, 2] = wrap(x_new[:, 2])
                 e_new, A_new, B_new = self._errors(x_new)
-                w_new, cost_new_v = self._weights(e_new, omega)
+                w_new, cost_new_v = self._weights(e_new, omega, robust_scale)
                 cost_new = float(cost_new_v.sum())
                 if cost_new < cost:
                     improved = True
@@ -200,3 +206,21 @@ class PoseGraph:
                 break
         self.set_poses(x)
         return cost
+
+    def optimize_graduated(self, start_scale: float, iterations: int = 5) -> float:
+        """Graduated non-convexity for a large verified correction: the Cauchy kernel starts
+        ``start_scale`` wide and narrows by 10× per stage down to its own scale.
+
+        A closure that says the map is 30 m off has a χ² of ~10⁵ against its 5 cm std: the
+        kernel at its working scale (3) gives it a weight of ~10⁻⁴, so one optimisation
+        barely moves the map towards it, and the next closure search still looks 30 m off
+        the truth.  Wide first, every closure pulls as in least squares and the map moves;
+        as the kernel narrows, closures that then disagree with the rest lose their weight.
+        """
+        if not start_scale > 0:
+            raise ValueError(f"start_scale must be > 0, got {start_scale!r}")
+        scale = max(float(start_scale), self.robust_scale)
+        while scale > self.robust_scale:
+            self.optimize(iterations, robust_scale=scale)
+            scale /= 10.0
+        return self.optimize(iterations)

@@ -24,6 +24,13 @@ from controller.localization.closures import Closure, ClosureVerifier, VerifierC
 from controller.localization.field import LikelihoodField
 from controller.localization.matcher import SearchWindow, match
 from controller.localization.occupancy import OccupancyGrid
+from controller.localization.place import (
+    PlaceConfig,
+    PlaceMatch,
+    coarse_field,
+    place_hypotheses,
+    unique_best,
+)
 from controller.localization.posegraph import PoseGraph
 from controller.localization.se2 import between, compose, inverse, transform_points, wrap
 from controller.localization.submap import Submap
@@ -96,6 +103,23 @@ class SlamConfig:
     # Every closure is verified (:mod:`controller.localization.closures`) before it enters
     # the graph: a second closure found within ``verify_window`` nodes must agree.
     verify_closures: bool = True
+    # Place recognition (:mod:`controller.localization.place`): once the path driven since the
+    # last verified closure has drifted the estimate (``closure_drift_per_m`` of it) past half
+    # the closure window, the window no longer reaches where the robot really is.  Every
+    # ``place_every``-th node is then matched against whole old submaps, over any translation
+    # along their path and any rotation the chain's heading uncertainty allows (see
+    # ``Slam._search_places``).  Candidates: submaps within ``closure_radius`` + ``place_drift_per_m`` of the path
+    # (up to ``place_radius_max``), nearest first, ``place_max_candidates`` per attempt, the
+    # next ones at the next attempt.  A drift bound wider than the recency search's: an
+    # unmatched return is what this search is for, so it must not assume the estimate is good.
+    place_every: int = 8
+    place_max_candidates: int = 3
+    place_drift_per_m: float = 0.05
+    place_radius_max: float = 60.0
+    # A unique place match enters the graph only when the nodes this far back along the path
+    # (m) match where its correction puts them (``Slam._check_place``).
+    place_check_m: tuple[float, ...] = (1.5, 3.5, 6.0)
+    place: PlaceConfig = field(default_factory=PlaceConfig)
     verify_window: int = 40
     closure_min_score: float = 0.55
     closure_min_gap: int = 4  # submaps this close in index are never closure candidates
@@ -128,6 +152,10 @@ class SlamConfig:
             ("closure_drift_per_m", self.closure_drift_per_m, 0.0, 1.0),
             ("closure_radius_max", self.closure_radius_max, 0.0, 1e6),
             ("verify_window", self.verify_window, 1, 100_000),
+            ("place_every", self.place_every, 0, 100_000),
+            ("place_max_candidates", self.place_max_candidates, 0, 1000),
+            ("place_drift_per_m", self.place_drift_per_m, 0.0, 1.0),
+            ("place_radius_max", self.place_radius_max, 0.0, 1e6),
             ("closure_min_score", self.closure_min_score, 0.0, 1.0),
             ("optimize_every", self.optimize_every, 1, 100_000),
             ("max_points", self.max_points, 3, 100_000),
@@ -167,6 +195,10 @@ class SlamStats:
     closure_attempts: int = 0
     closure_candidates: int = 0  # matches good enough to be offered to the verifier
     closures_unverified: int = 0  # of them, expired without an agreeing partner
+    place_attempts: int = 0  # whole-submap place searches
+    place_candidates: int = 0  # of them, unique matches
+    place_verified: int = 0  # of those, confirmed by the nodes before them
+    large_corrections: int = 0  # verified closures that moved the map by > 10 kernel scales
     optimizations: int = 0
 
 
@@ -185,6 +217,9 @@ class Slam:
         self._live: list[int] = []
         self._frozen_cache: OrderedDict[int, LikelihoodField] = OrderedDict()
         self._frozen_store: dict[int, tuple[npt.NDArray[np.uint8], tuple[float, float]]] = {}
+        self._coarse: dict[int, LikelihoodField] = {}  # frozen submaps, max-pooled
+        self._submap_path: dict[int, F64] = {}  # frozen submaps: node positions in their frame
+        self._place_cursor = 0
         self._scan_node: list[int] = []
         self._scan_rel: list[F64] = []
         self._closed_since_opt = 0
@@ -199,6 +234,7 @@ class Slam:
         self._chain_var: list[F64] = []  # per node: summed variance of the sequential edges
         self._path_m: list[float] = []  # per node: path length driven up to it
         self._last_closure_m = 0.0
+        self._last_closure_node = 0
         # The graph holds laser poses (the scans' frames); the base is laser ⊕ offset⁻¹.
         self._offset = np.asarray(self.config.sensor_offset, dtype=np.float64)
         self._to_base = inverse(self._offset)
@@ -291,6 +327,8 @@ class Slam:
         self._nodes_since_opt += 1
         if node % cfg.closure_every == 0:
             self._search_closures(node)
+        if cfg.place_every and node % cfg.place_every == 0:
+            self._search_places(node)
         if self._closed_since_opt and self._nodes_since_opt >= cfg.optimize_every:
             self.graph.optimize(iterations=3)
             self.stats.optimizations += 1
@@ -366,6 +404,10 @@ class Slam:
         sm.freeze()
         q = np.round(sm.field.values * 255.0).astype(np.uint8)
         self._frozen_store[k] = (q, sm.field.origin)
+        self._coarse[k] = coarse_field(sm.field, self.config.place.coarse_factor)
+        self._submap_path[k] = np.array(
+            [between(sm.anchor, self._local[n])[:2] for n in sm.nodes], dtype=np.float64
+        ).reshape(-1, 2)
         # The live field's memory is released; the quantised copy decodes on demand.
         sm.field = LikelihoodField(np.zeros((3, 3), dtype=np.float32), (0.0, 0.0), sm.resolution)
 
@@ -387,19 +429,9 @@ class Slam:
             return
         poses = self.graph.poses
         me = poses[node]
-        current = self._live[0] if self._live else len(self._submaps)
         drift = cfg.closure_drift_per_m * (self._path_m[node] - self._last_closure_m)
         radius = min(cfg.closure_radius + drift, max(cfg.closure_radius_max, cfg.closure_radius))
-        d_nodes = np.hypot(poses[:, 0] - me[0], poses[:, 1] - me[1])
-        cands: list[tuple[float, int]] = []
-        for k in self._frozen_store:
-            if current - k < cfg.closure_min_gap:
-                continue
-            nodes = self._submaps[k].nodes
-            dist = float(d_nodes[nodes[0] : nodes[-1] + 1].min())
-            if dist <= radius:
-                cands.append((dist, k))
-        cands.sort()
+        cands = self._candidates(me[:2], radius)
         pts = self._node_points[node]
         if pts.shape[0] < 20:
             return
@@ -412,6 +444,119 @@ class Slam:
                 continue
             self.offer_closure(Closure(sm.anchor_node, node, m.pose, m.score))
 
+    def _candidates(self, xy: F64, radius: float) -> list[tuple[float, int]]:
+        """Frozen submaps (old enough) whose nodes come within ``radius`` of ``xy``, as
+        (distance, submap), nearest first."""
+        cfg = self.config
+        poses = self.graph.poses
+        current = self._live[0] if self._live else len(self._submaps)
+        d_nodes = np.hypot(poses[:, 0] - xy[0], poses[:, 1] - xy[1])
+        cands: list[tuple[float, int]] = []
+        for k in self._frozen_store:
+            if current - k < cfg.closure_min_gap:
+                continue
+            nodes = self._submaps[k].nodes
+            dist = float(d_nodes[nodes[0] : nodes[-1] + 1].min())
+            if dist <= radius:
+                cands.append((dist, k))
+        cands.sort()
+        return cands
+
+    def _check_place(self, c: Closure) -> list[Closure] | None:
+        """Geometric verification of a place match: the correction it implies must also hold
+        for the nodes ``place_check_m`` metres of path before it.  Each is matched, in a small
+        window, at the pose the correction predicts, in the old submap nearest that pose; each
+        match must agree with ``c`` (the verifier's pairwise gate).  A place that aliased (the
+        wrong one of two alike corners) puts the nodes before it into walls or another
+        corridor.  Returns the agreeing closures, or ``None``."""
+        cfg = self.config
+        poses = self.graph.poses
+        chain = np.asarray(self._chain_var)
+        correction = compose(compose(poses[c.anchor], c.z), inverse(poses[c.node]))
+        path = np.asarray(self._path_m)
+        out = []
+        for back in cfg.place_check_m:
+            m = int(np.searchsorted(path, path[c.node] - back, side="right")) - 1
+            if m < 0 or m >= c.node or self._node_points[m].shape[0] < 20:
+                return None
+            predicted = compose(correction, poses[m])
+            near = self._candidates(predicted[:2], cfg.closure_radius)
+            if not near:
+                return None
+            k = near[0][1]
+            sm = self._submaps[k]
+            guess = between(poses[sm.anchor_node], predicted)
+            got = match(
+                self._frozen_field(k),
+                self._node_points[m],
+                guess,
+                cfg.place.refine_window,
+                cfg.closure_min_score,
+            )
+            if got is None or got.score < cfg.closure_min_score:
+                return None
+            check = Closure(sm.anchor_node, m, got.pose, got.score)
+            if not self._verifier.consistent(c, check, poses, chain):
+                return None
+            out.append(check)
+        return out
+
+    def _search_places(self, node: int) -> None:
+        """Whole-submap place search, when the estimate may have drifted past the recency
+        search's window (see ``SlamConfig.place_every``)."""
+        cfg = self.config
+        since = self._path_m[node] - self._last_closure_m
+        if cfg.closure_drift_per_m * since <= 0.5 * cfg.closure_window.linear:
+            return
+        pts = self._node_points[node]
+        if not self._frozen_store or cfg.place_max_candidates == 0 or pts.shape[0] < 20:
+            return
+        poses = self.graph.poses
+        me = poses[node]
+        radius = min(cfg.closure_radius + cfg.place_drift_per_m * since, cfg.place_radius_max)
+        cands = self._candidates(me[:2], radius)
+        if not cands:
+            return
+        take = min(cfg.place_max_candidates, len(cands))
+        start = self._place_cursor % len(cands)
+        self._place_cursor += take
+        # The heading may have drifted by what the chain's own sequential edges allow since
+        # the last closure (3σ of their summed variance), no more: a place that matches only
+        # turned further (one corridor corner seen as another) is not searched for.
+        var_r = float(self._chain_var[node][1] - self._chain_var[self._last_closure_node][1])
+        angular = min(np.pi, cfg.closure_window.angular + 3.0 * np.sqrt(max(var_r, 0.0)))
+        # Every distinct place in every candidate, in the world frame: the best must be
+        # unique among all of them, not only within its own submap.
+        found: list[tuple[F64, PlaceMatch]] = []
+        anchors: list[int] = []
+        for j in range(take):
+            k = cands[(start + j) % len(cands)][1]
+            sm = self._submaps[k]
+            guess = between(poses[sm.anchor_node], me)
+            self.stats.place_attempts += 1
+            for h in place_hypotheses(
+                self._frozen_field(k),
+                self._coarse[k],
+                pts,
+                guess,
+                self._submap_path[k],
+                angular,
+                cfg.closure_min_score,
+                cfg.place,
+            ):
+                found.append((compose(poses[sm.anchor_node], h.pose), h))
+                anchors.append(sm.anchor_node)
+        best = unique_best(found, cfg.closure_min_score, cfg.place)
+        if best is None:
+            return
+        self.stats.place_candidates += 1
+        h = found[best][1]
+        c = Closure(anchors[best], node, h.pose, h.score)
+        checks = self._check_place(c)
+        if checks is not None:
+            self.stats.place_verified += 1
+            self._admit([*checks, c])
+
     def offer_closure(self, closure: Closure) -> int:
         """A loop-closure candidate (a match of ``closure.node`` in the frame of node
         ``closure.anchor``): verified first when ``verify_closures``, then added to the graph
@@ -423,12 +568,34 @@ class Slam:
             self.stats.closures_unverified = self._verifier.rejected
         else:
             verified = [closure]
+        return self._admit(verified)
+
+    def _admit(self, verified: list[Closure]) -> int:
+        """Verified closures into the graph as robust edges."""
+        cfg = self.config
+        poses = self.graph.poses
+        big = 0.0  # largest correction among them, in closure stds
         for c in verified:
+            d = between(poses[c.node], compose(poses[c.anchor], c.z))
+            big = max(
+                big,
+                float(np.hypot(d[0], d[1])) / cfg.closure_sigma[0],
+                abs(float(d[2])) / cfg.closure_sigma[1],
+            )
             self.graph.add_edge(c.anchor, c.node, c.z, _info(*cfg.closure_sigma), robust=True)
             self.stats.closures += 1
             self._closed_since_opt += 1
         if verified:
-            self._last_closure_m = self._path_m[closure.node]
+            self._last_closure_node = max(c.node for c in verified)
+            self._last_closure_m = self._path_m[self._last_closure_node]
+        # A verified closure far outside the kernel's scale (the estimate had drifted metres):
+        # optimise now and graduated, so the map moves before the next search looks from it.
+        if big > 10.0 * self.graph.robust_scale:
+            self.graph.optimize_graduated(2.0 * big)
+            self.stats.optimizations += 1
+            self.stats.large_corrections += 1
+            self._closed_since_opt = 0
+            self._nodes_since_opt = 0
         return len(verified)
 
 

@@ -43,12 +43,21 @@ def loop_world() -> F64:
 def loop_path(laps: float = 1.0, step: float = 0.1) -> F64:
     """True poses every ``step`` metres around :func:`loop_world`'s block, counter-clockwise,
     turning smoothly at the corners."""
+    corners = np.array([[2.0, 1.8], [12.0, 1.8], [12.0, 8.2], [2.0, 8.2]])
+    return polygon_path(corners, laps, step)
+
+
+def polygon_path(corners: F64, laps: float = 1.0, step: float = 0.1) -> F64:
+    """True poses every ``step`` metres along the closed polygon ``corners`` (k, 2), in their
+    order, turning smoothly at the corners."""
     if not 0 < laps <= 20 or not 0.01 <= step <= 1.0:
         raise ValueError(f"laps must be in (0, 20] and step in [0.01, 1] m, got {laps}, {step}")
-    corners = np.array([[2.0, 1.8], [12.0, 1.8], [12.0, 8.2], [2.0, 8.2]])
+    corners = np.asarray(corners, dtype=np.float64)
+    if corners.ndim != 2 or corners.shape[0] < 3 or corners.shape[1] != 2:
+        raise ValueError(f"corners must be (k >= 3, 2), got {corners.shape}")
     pts = []
-    for k in range(4):
-        a, b = corners[k], corners[(k + 1) % 4]
+    for k in range(corners.shape[0]):
+        a, b = corners[k], corners[(k + 1) % corners.shape[0]]
         n = int(np.ceil(np.hypot(*(b - a)) / step))
         pts.append(a + (b - a) * np.linspace(0, 1, n, endpoint=False)[:, None])
     xy = np.concatenate(pts)
@@ -60,6 +69,48 @@ def loop_path(laps: float = 1.0, step: float = 0.1) -> F64:
     kernel = np.ones(9) / 9
     th = np.convolve(np.pad(th, 4, mode="edge"), kernel, mode="valid")
     return np.column_stack((xy, (th + np.pi) % (2 * np.pi) - np.pi))
+
+
+def ring_world(
+    width: float = 30.0,
+    height: float = 20.0,
+    corridor: float = 3.0,
+    seed: int = 0,
+    pillar_sides: tuple[int, ...] = (0, 1, 2, 3),
+) -> tuple[F64, F64]:
+    """A corridor ring (a building's loop of hallways): a ``width`` × ``height`` outer wall, an
+    inner block ``corridor`` metres in, and seeded niches and pillars along both walls so
+    that places differ — on the sides (0 bottom, 1 right, 2 top, 3 left) in
+    ``pillar_sides``; the others are featureless along their length, as long hospital
+    corridors are to a short-range laser.  Returns the segments and the corridor's centre line (4 corners) for
+    :func:`polygon_path`."""
+    if not (4 * corridor <= min(width, height) <= 500.0 and corridor >= 1.0):
+        raise ValueError(
+            f"need 1 m <= corridor and 4 corridor <= width, height <= 500 m, got "
+            f"{width}, {height}, {corridor}"
+        )
+    rng = np.random.default_rng(seed)
+    segs = [box(0, 0, width, height), box(corridor, corridor, width - corridor, height - corridor)]
+    c = corridor / 2
+    centre = np.array([[c, c], [width - c, c], [width - c, height - c], [c, height - c]])
+    # Along each side, pillars against the walls at irregular spacing (0.3-0.6 m square).
+    for k in pillar_sides:
+        if k not in range(4):
+            raise ValueError(f"pillar sides must be in 0..3, got {pillar_sides}")
+        a, b = centre[k], centre[(k + 1) % 4]
+        length = float(np.hypot(*(b - a)))
+        u = (b - a) / length
+        nrm = np.array([-u[1], u[0]])
+        t = 1.5
+        while t < length - 1.5:
+            t += float(rng.uniform(1.5, 5.0))
+            if t >= length - 1.5:
+                break
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            r = float(rng.uniform(0.15, 0.3))
+            p = a + u * t + nrm * side * (c - r - 0.05)
+            segs.append(box(p[0] - r, p[1] - r, p[0] + r, p[1] + r))
+    return np.concatenate(segs), centre
 
 
 def office(width: float = 12.0, height: float = 8.0) -> F64:
