@@ -131,6 +131,10 @@ def run_slam(
         "closure_attempts": s.closure_attempts,
         "closure_candidates": s.closure_candidates,
         "closures_unverified": s.closures_unverified,
+        "place_attempts": s.place_attempts,
+        "place_candidates": s.place_candidates,
+        "place_verified": s.place_verified,
+        "large_corrections": s.large_corrections,
         "rejected_local_matches": s.rejected,
         "recovered_local_matches": s.recovered,
     }

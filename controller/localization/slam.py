@@ -112,8 +112,8 @@ class SlamConfig:
     # (up to ``place_radius_max``), nearest first, ``place_max_candidates`` per attempt, the
     # next ones at the next attempt.  A drift bound wider than the recency search's: an
     # unmatched return is what this search is for, so it must not assume the estimate is good.
-    place_every: int = 8
-    place_max_candidates: int = 3
+    place_every: int = 16
+    place_max_candidates: int = 2
     place_drift_per_m: float = 0.05
     place_radius_max: float = 60.0
     # A unique place match enters the graph only when the nodes this far back along the path
