@@ -3,8 +3,10 @@
 Cartographer's split (Hess et al. 2016), kept small: *local* tracking matches each new node
 scan against the live submap, with the odometry increment as prior and fallback; *global*
 optimisation searches older, frozen submaps near the current estimate for loop closures
-(branch-and-bound correlative search, then Gauss–Newton), adds them as robust edges to a pose
-graph of node poses, and re-optimises.  Only scans after the robot moved far enough become
+(branch-and-bound correlative search, then Gauss–Newton) and, once the estimate may have
+drifted beyond that search's window, whole old submaps for the place the robot is at
+(:mod:`controller.localization.place`); verified closures go as robust edges into a pose
+graph of node poses, which is re-optimised (graduated, when a closure moves it by metres).  Only scans after the robot moved far enough become
 nodes; every scan still gets a pose, carried from its node by odometry.
 
 Objects are thread-confined and synchronous: create, feed and read a :class:`Slam` from one
