@@ -45,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL, DwellTable
+from planner.edges import brushed_sides, edge_walk
 from planner.grid import Grid
 from planner.partition import METHODS, IntArray, Partition, neighbour_table, partition
 from planner.tour import path_turns, tour
@@ -224,6 +225,7 @@ def plan(
     dwell_table: DwellTable | None = None,
     seed: int = 0,
     turn_s: float = 0.0,
+    edges: bool = False,
 ) -> Plan:
     """Plan the cleaning of every reachable free cell by the robots at ``starts``."""
     return plan_remaining(
@@ -237,6 +239,7 @@ def plan(
         dwell_table=dwell_table,
         seed=seed,
         turn_s=turn_s,
+        edges=edges,
     )
 
 
@@ -252,11 +255,20 @@ def plan_remaining(
     dwell_table: DwellTable | None = None,
     seed: int = 0,
     turn_s: float = 0.0,
+    edges: bool = False,
 ) -> Plan:
     """Plan only the cells of ``remaining_mask`` (e.g. what is left when a robot faults).
 
     Robots may cross cells already done; those cost nothing in the partition, so the regions
     balance the remaining work, and each path visits only its region's remaining cells.
+
+    ``edges`` ends each robot's path
+    with an edge pass (planner.edges): past every wall side of its region that its tour does
+    not already pass with the wall on the robot's right, where the side brush is.  Its moves
+    and turns count in the robot's time, and so in the overhead fed back to the partition
+    (module docstring), which balances the regions with it.  (Weighing the wall cells more in
+    the partition's cost instead starved robots on random floors: the partition's block pass
+    does not take uneven cells well.)
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -297,7 +309,7 @@ def plan_remaining(
         )
         robots = tuple(
             _robot_plan(
-                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed
+                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
             )
             for i in range(len(starts))
         )
@@ -351,6 +363,7 @@ def _robot_plan(
     turn_s: float,
     method: str,
     seed: int,
+    edges: bool = False,
 ) -> RobotPlan:
     start = (int(start[0]), int(start[1]))
     mine = (part.labels == i) & must
@@ -358,6 +371,9 @@ def _robot_plan(
     path = tour(
         grid, region_cells, start, method="paper" if method == "paper" else "default", seed=seed
     )
+    if edges and len(region_cells) and path:
+        walk = edge_walk(grid, mine, path[-1], skip=brushed_sides(grid, path))
+        path = [*path, *walk[1:]]
     seen: set[Cell] = set()
     dwells = []
     for c in path:

@@ -53,6 +53,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="processes at a time (default: one per CPU this process may use)",
     )
     parser.add_argument(
+        "--no-edges",
+        action="store_true",
+        help="arm (c) without its edge passes (planner.edges), to show what they buy",
+    )
+    parser.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="arm (c) with closed-loop Dirt Detect ([dirt_detect] in the fleet config)",
+    )
+    parser.add_argument(
         "--live-dirt",
         action="store_true",
         help="keep dirt falling while an arm cleans (default: the deposit only)",
@@ -104,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             spec = ArmSpec(args.arm, args.replay, args.robots, world, args.live_dirt,
                            survey_dir=str(survey_dir_of(out, args.arm)),
-                           explore=args.explore)  # fmt: skip
+                           explore=args.explore, edges=not args.no_edges,
+                           closed_loop=args.closed_loop)  # fmt: skip
         except ValueError as exc:
             return _fail(str(exc))
         if args.survey_only:
@@ -131,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
             jobs=args.jobs if args.jobs is not None else default_jobs(),
             live_dirt=args.live_dirt,
             explore=args.explore,
+            edges=not args.no_edges,
+            closed_loop=args.closed_loop,
         )
     except ValueError as exc:
         return _fail(str(exc))

@@ -114,6 +114,8 @@ class ExperimentConfig:
     jobs: int = field(default_factory=default_jobs)
     live_dirt: bool = False
     explore: bool = False
+    edges: bool = True  # arm (c)'s edge passes
+    closed_loop: bool = False  # arm (c)'s closed-loop Dirt Detect
 
     def __post_init__(self) -> None:
         if not 1 <= self.runs <= 1000:
@@ -149,6 +151,10 @@ def replay_argv(spec: ArmSpec, out_dir: Path, survey_only: bool = False) -> list
         argv.append("--live-dirt")
     if spec.explore:
         argv.append("--explore")
+    if spec.arm == "c" and not survey_only:
+        argv += ([] if spec.edges else ["--no-edges"]) + (
+            ["--closed-loop"] if spec.closed_loop else []
+        )
     return argv
 
 
@@ -210,7 +216,8 @@ def run_experiment(
         for i, s in enumerate(seeds):
             d = out_dir / f"run-{i:02d}"
             for a in fleet_arms:
-                spec = ArmSpec(a, s, cfg.robots, cfg.world, cfg.live_dirt, explore=cfg.explore)
+                spec = ArmSpec(a, s, cfg.robots, cfg.world, cfg.live_dirt, explore=cfg.explore,
+                               edges=cfg.edges, closed_loop=cfg.closed_loop)  # fmt: skip
                 done.append((i, spec, pool.submit(survey_then_arm, spec, d)))
         singles = [
             (i, ArmSpec("a", s, 1, cfg.world, cfg.live_dirt), out_dir / f"run-{i:02d}")
@@ -243,6 +250,8 @@ def run_experiment(
             "jobs": cfg.jobs,
             "live_dirt": cfg.live_dirt,
             "explore": cfg.explore,
+            "edges": cfg.edges,
+            "closed_loop": cfg.closed_loop,
         },
         "runs": by_run,
         "summary": summary,

@@ -71,9 +71,13 @@ def survey_seed(seed: int) -> int:
     return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0] & MAX_SEED)
 
 
-def fleet_options(world: str, seed: int, method: str) -> Any:
+def fleet_options(
+    world: str, seed: int, method: str, *, edges: bool = True, closed_loop: bool = False
+) -> Any:
+    """The fleet's options for an arm: the paper's (b) or cleanfleet's (c), whose levers
+    ``edges`` (edge passes) and ``closed_loop`` (closed-loop Dirt Detect) the experiment can
+    turn on and off (the paper's arm has neither)."""
     from controller.fleet.options import FleetOptions
-    from controller.robot.dirtdetect import DirtDetectOptions
 
     # The paper's arm plans what the paper plans -- partition, tours and dwell over its grid
     # of whole cells -- on cleanfleet's controller, which drives each planned cell (hugging
@@ -97,9 +101,10 @@ def fleet_options(world: str, seed: int, method: str) -> Any:
         keepout=keepout_of(world),
         localization_workers=1,
         task_timeout_s=TASK_TIMEOUT_S,
-        # The paper dwells by a fixed table, with no feedback from the counts; (c) runs the
-        # fleet's default.
-        dirt_detect=DirtDetectOptions(enabled=False) if paper else FleetOptions.dirt_detect,
+        # The paper dwells by a fixed table, with no feedback from the counts, and drives no
+        # edge pass; (c) runs the fleet's rule with the levers asked for.
+        dirt_detect=replace(FleetOptions.dirt_detect, enabled=closed_loop and not paper),
+        edge_passes=edges and not paper,
     )
 
 
@@ -330,7 +335,9 @@ def _timed_clean(
     ledger = DirtLedger.start(sim, tracker.cleanable)
     bound = DirtBound.start(sim, tracker.cleanable, settings.pickup_tau_s)
     dirt0 = sim.dirt_grid()
-    options = fleet_options(spec.world, spec.seed, method)
+    options = fleet_options(
+        spec.world, spec.seed, method, edges=spec.edges, closed_loop=spec.closed_loop
+    )
     # The deposit is what gathers over the world's initial cycles: the fleet cleans that long
     # after its survey, so its dirt model predicts the dirt that is really there.
     start = float(survey["end_wall"]) + settings.initial_cycles * settings.cycle_s

@@ -63,6 +63,9 @@ class FleetOptions:
     #: (0.20 m the same: where the robot fits bounds it), in 371, 371 and 374 s and 336, 336
     #: and 338 mAh.  (With the cells at the map's corner, 0.15 m had cost 29 % more time.)
     hug_reach_m: float = 0.16
+    #: End each robot's tour with an edge pass past the walls its tour did not pass with the
+    #: wall on its right, where the side brush is (planner.edges; docs/physics.md §5).
+    edge_passes: bool = True
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.

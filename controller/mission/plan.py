@@ -81,6 +81,8 @@ async def plan_cells(
             speed_m_s=f.options.clean_speed_m_s,
             seed=f.options.seed,
             turn_s=m.turn_cost.seconds,
+            # Edge passes clean; a survey pass only reads the dirt.
+            edges=f.options.edge_passes and tag != "survey",
         )
     finally:
         await probe.stop()
