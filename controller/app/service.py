@@ -98,6 +98,7 @@ def _options_of(cfg: FleetConfig) -> FleetOptions:
         dock_below_frac=cfg.battery.dock_below_pct / 100.0,
         charged_frac=cfg.battery.resume_above_pct / 100.0,
         dwell_table=DwellTable(cfg.dwell.edges, cfg.dwell.seconds),
+        dirt_detect=cfg.dirt_detect,
         keepout=tuple(k.bounds() for k in cfg.keepout),
     )
 

@@ -105,7 +105,7 @@ class PurePursuit:
     """Pure pursuit on a polyline, with rotate-in-place for large heading errors."""
 
     def __init__(
-        self, lookahead_m: float = 0.15, rotate_above_rad: float = math.radians(60)
+        self, lookahead_m: float = 0.3, rotate_above_rad: float = math.radians(60)
     ) -> None:
         if not 0.02 <= lookahead_m <= 5.0:
             raise ValueError(f"lookahead_m must be in [0.02, 5] m, got {lookahead_m!r}")

@@ -8,6 +8,7 @@ the single source of the defaults it shows.
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import itertools
 import math
@@ -18,6 +19,8 @@ import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from controller.robot.dirtdetect import DEFAULT_DIRT_DETECT, DirtDetectOptions
 
 # cleanfleet's cleaning cell and tour speed (controller.fleet.options.FleetOptions takes them from here).
 # Lanes one cell apart under the 0.30 m head: at 0.4 m cells and 0.25 m/s a quarter of the
@@ -161,12 +164,13 @@ class FleetConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     battery: BatteryConfig = field(default_factory=BatteryConfig)
     dwell: DwellConfig = field(default_factory=DwellConfig)
+    dirt_detect: DirtDetectOptions = DEFAULT_DIRT_DETECT  # [dirt_detect], the closed loop
     keepout: tuple[Keepout, ...] = ()
     dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     source: str = "<memory>"
 
 
-_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell", "keepout", "dashboard"}
+_TOP_KEYS = {"fleet", "robots", "motion", "battery", "dwell", "dirt_detect", "keepout", "dashboard"}
 _DASHBOARD_KEYS = {"enabled", "host", "port", "token", "token_file"}
 _FLEET_KEYS = {
     "name",
@@ -540,6 +544,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
     if any(s < 0 or s > 60 for s in seconds):
         raise c.fail("dwell.seconds", f"each must be in 0..60 s, got {list(seconds)}")
 
+    dirt_detect = _dirt_detect(c, c.table(data, "dirt_detect"))
     keepout = _keepouts(c, data.get("keepout"))
     _path_problems(c, state_dir, control_socket, map_path)
     dashboard = _dashboard(c, c.table(data, "dashboard"))
@@ -556,10 +561,32 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         motion=MotionConfig(clean_speed, max_speed, accel),
         battery=BatteryConfig(dock_below, resume),
         dwell=DwellConfig(edges, seconds),
+        dirt_detect=dirt_detect,
         keepout=keepout,
         dashboard=dashboard,
         source=str(path),
     )
+
+
+def _dirt_detect(c: _Checker, raw: dict[str, Any]) -> DirtDetectOptions:
+    """``[dirt_detect]``: closed-loop Dirt Detect's rule (controller/robot/dirtdetect.py)."""
+    c.unknown(raw, {f.name for f in dataclasses.fields(DirtDetectOptions)}, "dirt_detect")
+    if "enabled" in raw and not isinstance(raw["enabled"], bool):
+        raise c.fail("dirt_detect.enabled", f"must be true or false, got {raw['enabled']!r}")
+    if "max_passes" in raw and (
+        isinstance(raw["max_passes"], bool) or not isinstance(raw["max_passes"], int)
+    ):
+        raise c.fail("dirt_detect.max_passes", f"must be a whole number, got {raw['max_passes']!r}")
+    for k, v in raw.items():
+        if k not in ("enabled", "max_passes") and (
+            isinstance(v, bool) or not isinstance(v, (int, float))
+        ):
+            raise c.fail(f"dirt_detect.{k}", f"must be a number, got {v!r}")
+    try:
+        return dataclasses.replace(DEFAULT_DIRT_DETECT, **raw)
+    except ValueError as exc:
+        key = next((k for k in raw if str(exc).startswith(k)), next(iter(raw)))
+        raise c.fail(f"dirt_detect.{key}", str(exc)) from exc
 
 
 def load_config(path: str | Path) -> FleetConfig:
