@@ -394,6 +394,7 @@ def _timed_clean(
         "seed": spec.seed,
         "n_robots": spec.robots,
         "method": method,
+        "levers": {"edges": options.edge_passes, "closed_loop": options.dirt_detect.enabled},
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
         "dirt": ledger.report(sim, tracker.unpassed),
