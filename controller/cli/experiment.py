@@ -53,9 +53,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="processes at a time (default: one per CPU this process may use)",
     )
     parser.add_argument(
-        "--no-edges",
+        "--edges",
         action="store_true",
-        help="arm (c) without its edge passes (planner.edges), to show what they buy",
+        help="arm (c) with edge passes along the walls (planner.edges)",
     )
     parser.add_argument(
         "--closed-loop",
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             spec = ArmSpec(args.arm, args.replay, args.robots, world, args.live_dirt,
                            survey_dir=str(survey_dir_of(out, args.arm)),
-                           explore=args.explore, edges=not args.no_edges,
+                           explore=args.explore, edges=args.edges,
                            closed_loop=args.closed_loop)  # fmt: skip
         except ValueError as exc:
             return _fail(str(exc))
@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
             jobs=args.jobs if args.jobs is not None else default_jobs(),
             live_dirt=args.live_dirt,
             explore=args.explore,
-            edges=not args.no_edges,
+            edges=args.edges,
             closed_loop=args.closed_loop,
         )
     except ValueError as exc:

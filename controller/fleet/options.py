@@ -64,8 +64,10 @@ class FleetOptions:
     #: and 338 mAh.  (With the cells at the map's corner, 0.15 m had cost 29 % more time.)
     hug_reach_m: float = 0.16
     #: End each robot's tour with an edge pass past the walls its tour did not pass with the
-    #: wall on its right, where the side brush is (planner.edges; docs/physics.md §5).
-    edge_passes: bool = True
+    #: wall on its right, where the side brush is (planner.edges; docs/physics.md §5).  Off by
+    #: default: on the calibrated head it took 0.7-1.4 points of dirt off (c) for 20-40 % more
+    #: time and a third more battery (docs/results.md §3-4).
+    edge_passes: bool = False
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.

@@ -15,19 +15,19 @@ WORLD = str(DEFAULT_WORLD)
 
 def test_fleet_options_follow_the_levers() -> None:
     c = fleet_options(WORLD, 1, "default")
-    assert c.edge_passes and not c.dirt_detect.enabled
-    c = fleet_options(WORLD, 1, "default", edges=False, closed_loop=True)
-    assert not c.edge_passes and c.dirt_detect.enabled
+    assert not c.edge_passes and not c.dirt_detect.enabled
+    c = fleet_options(WORLD, 1, "default", edges=True, closed_loop=True)
+    assert c.edge_passes and c.dirt_detect.enabled
     b = fleet_options(WORLD, 1, "paper", edges=True, closed_loop=True)
     assert not b.edge_passes and not b.dirt_detect.enabled
 
 
 def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
-    c = ArmSpec("c", 5, world=WORLD, edges=False, closed_loop=True)
+    c = ArmSpec("c", 5, world=WORLD, edges=True, closed_loop=True)
     argv = replay_argv(c, tmp_path)
-    assert "--no-edges" in argv and "--closed-loop" in argv
-    assert "--no-edges" not in replay_argv(c, tmp_path, survey_only=True)
+    assert "--edges" in argv and "--closed-loop" in argv
+    assert "--edges" not in replay_argv(c, tmp_path, survey_only=True)
     plain = replay_argv(ArmSpec("c", 5, world=WORLD), tmp_path)
-    assert "--no-edges" not in plain and "--closed-loop" not in plain
-    b = ArmSpec("b", 5, world=WORLD, edges=False, closed_loop=True)
-    assert "--no-edges" not in replay_argv(b, tmp_path)
+    assert "--edges" not in plain and "--closed-loop" not in plain
+    b = ArmSpec("b", 5, world=WORLD, edges=True, closed_loop=True)
+    assert "--edges" not in replay_argv(b, tmp_path)
