@@ -301,7 +301,8 @@ async def _control(
         from controller.runtime.config import DashboardConfig
         from controller.web.server import Dashboard
 
-        dash = Dashboard(fleet, DashboardConfig(port=args.dashboard_port))
+        # Its history lists the run directories beside this one (`runs/` by default).
+        dash = Dashboard(fleet, DashboardConfig(port=args.dashboard_port), runs_dir=out.parent)
         try:
             print(f"dashboard: {await dash.start()}")
         except BaseException:

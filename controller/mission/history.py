@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -108,4 +111,43 @@ def history_cells(grid: Grid, series: CellSeries) -> npt.NDArray[np.int64]:
         return cells
     out = cells.copy()
     out[has] = grid.cells_of(xy[has, 0], xy[has, 1])
+    return out
+
+
+@dataclass(frozen=True)
+class MissionCellDirt:
+    """What one mission read on one cell: the dirt (summed over its passes) and the passes."""
+
+    mission_id: int
+    started_t: float
+    dirt: float
+    passes: int
+
+
+def cell_dirt_by_mission(
+    grid: Grid,
+    series: CellSeries,
+    missions: Sequence[Mapping[str, Any]],
+    cell: tuple[int, int],
+    last: int = 10,
+) -> list[MissionCellDirt]:
+    """The dirt read on ``cell`` of today's grid in each of the ``last`` missions (the store's
+    rows ``{"id", "started_t", "ended_t"}``), oldest first: the readings filed on today's cells
+    as the planner sees them (:func:`history_events`), counted to the mission whose span holds
+    their time (a mission still running, ``ended_t`` None, spans up to now)."""
+    r, c = cell
+    if not (0 <= r < grid.rows and 0 <= c < grid.cols):
+        raise ValueError(f"cell {cell!r} is off the grid ({grid.rows} x {grid.cols})")
+    if last < 1:
+        raise ValueError(f"last must be >= 1, got {last!r}")
+    chosen = sorted(missions, key=lambda m: float(m["started_t"]))[-last:]
+    cells, times, values = history_events(grid, series)
+    here = (cells[:, 0] == r) & (cells[:, 1] == c) if len(cells) else np.zeros(0, np.bool_)
+    t, v = times[here], values[here]
+    out = []
+    for m in chosen:
+        t0 = float(m["started_t"])
+        t1 = math.inf if m.get("ended_t") is None else float(m["ended_t"])
+        inside = (t >= t0) & (t <= t1)
+        out.append(MissionCellDirt(int(m["id"]), t0, float(v[inside].sum()), int(inside.sum())))
     return out

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from controller.fleet.fleet import Fleet
+from controller.robot.dirtdetect import after_pass
+from controller.web.progress import PhaseMeter
 
 #: Events a client may have waiting before the oldest is dropped.
 QUEUE_LIMIT = 256
@@ -73,6 +75,7 @@ class Versions:
 
     map: int
     plan: int
+    dirt: int
 
 
 def versions(fleet: Fleet) -> Versions:
@@ -80,17 +83,24 @@ def versions(fleet: Fleet) -> Versions:
     grid = fleet.grid.grid
     occ = fleet.occupancy
     # Identities, not contents: a new map or plan is always a new object (set_map, plan_cells).
-    map_v = hash((id(occ), id(grid), len(fleet.grid.nogo))) & 0x7FFFFFFF
+    zones = (fleet.config_keepout, fleet.operator_keepout)
+    map_v = hash((id(occ), id(grid), len(fleet.grid.nogo), zones)) & 0x7FFFFFFF
     plan = None if m is None else getattr(m, "plan", None)
-    return Versions(map_v, 0 if plan is None else id(plan) & 0x7FFFFFFF)
+    expected = None if m is None else m.expected
+    # The dirt left changes with every cell done: the page pulls it at its own pace.
+    dirt_v = 0 if expected is None else hash((id(expected), len(m.done))) & 0x7FFFFFFF
+    return Versions(map_v, 0 if plan is None else id(plan) & 0x7FFFFFFF, dirt_v)
 
 
-def state(fleet: Fleet, loop_lag: dict[str, float] | None = None) -> dict[str, Any]:
+def state(
+    fleet: Fleet, loop_lag: dict[str, float] | None = None, meter: PhaseMeter | None = None
+) -> dict[str, Any]:
     """The live view: every robot, the mission's progress, the loop's health, the versions.
 
     ``loop_lag``: the lag probe's figures when the caller has them (they cost a percentile over
     the probe's window, most of a snapshot's time: the dashboard refreshes them now and then);
-    None reads them now."""
+    None reads them now.  ``meter``: the phase's own progress (the dashboard keeps one, since
+    it remembers where a phase began); None measures with a fresh one."""
     robots = []
     for u in fleet.units.values():
         latest = u.agent.supervisor.latest
@@ -141,8 +151,10 @@ def state(fleet: Fleet, loop_lag: dict[str, float] | None = None) -> dict[str, A
         "mission": mission,
         "running": fleet.mission_running(),
         "loop_lag": fleet.lag.stats() if loop_lag is None else loop_lag,
+        "phase_progress": (meter or PhaseMeter(fleet)).measure().as_dict(),
         "map_version": v.map,
         "plan_version": v.plan,
+        "dirt_version": v.dirt,
     }
 
 
@@ -153,7 +165,17 @@ def _b64(a: np.ndarray[Any, Any]) -> str:
 def map_view(fleet: Fleet) -> dict[str, Any]:
     """The occupancy map (row 0 at the bottom, as ROS keeps it) and the cleaning grid (row 0 at
     the top, as planner.grid keeps it), as base64 bytes for a canvas."""
-    out: dict[str, Any] = {"version": versions(fleet).map, "occupancy": None, "grid": None}
+    out: dict[str, Any] = {
+        "version": versions(fleet).map,
+        "occupancy": None,
+        "grid": None,
+        # The no-go zones as drawn (x0, y0, x1, y1 in map metres): the config's are the
+        # site's, the operator's are the ones the page may replace (the `keepout` command).
+        "keepout": {
+            "config": [list(z) for z in fleet.config_keepout],
+            "operator": [list(z) for z in fleet.operator_keepout],
+        },
+    }
     if fleet.occupancy is not None:
         occ, res, origin = fleet.occupancy
         # -1 (unknown) -> 255, 0 free, 100 occupied: one byte a pixel.
@@ -194,6 +216,60 @@ def plan_view(fleet: Fleet) -> dict[str, Any]:
             }
         )
     out["makespan_s"] = round(float(plan.makespan_s), 1)
+    return out
+
+
+def _cells_b64(values: np.ndarray[Any, Any], free: np.ndarray[Any, Any], top: float) -> str:
+    """Dirt per cell as one byte (0..254 of ``top``; 255: not floor), for a canvas."""
+    scaled = np.clip(np.nan_to_num(values, nan=0.0) / top * 254.0, 0.0, 254.0) if top > 0 else 0.0
+    out = np.where(free, np.rint(scaled), 255.0)
+    return _b64(out.astype(np.uint8))
+
+
+CountsBase = dict[str, dict[tuple[int, int], float]]
+
+
+def counts_now(fleet: Fleet) -> CountsBase:
+    """Each robot's dirt counts per cell so far (their lifetime sums): taken when a clean
+    begins, so the dirt left counts only that clean's passes."""
+    return {n: dict(u.agent.clean_counts) for n, u in fleet.units.items()}
+
+
+def dirt_view(fleet: Fleet, base: CountsBase | None = None) -> dict[str, Any]:
+    """The running mission's dirt map: ``expected`` (what the plan was made for, in the
+    Create's dirt units per cell) and ``left`` (the same after the passes so far: each cell
+    the mission has done is the dirt detect rule's belief after its passes,
+    controller/robot/dirtdetect.py, from the counts the robots read there since ``base``,
+    :func:`counts_now` when the clean began; the others as expected).  One byte a cell on a shared scale (``max``), row 0 at the top as the grid."""
+    m = fleet.mission
+    g = fleet.grid.grid
+    out: dict[str, Any] = {"version": versions(fleet).dirt, "expected": None, "left": None}
+    if m is None or m.expected is None or g is None or m.expected.shape != (g.rows, g.cols):
+        return out
+    expected = np.asarray(m.expected, dtype=np.float64)
+    left = expected.copy()
+    opts = fleet.options.dirt_detect
+    counts: dict[tuple[int, int], float] = {}
+    for name, u in fleet.units.items():
+        had = (base or {}).get(name, {})
+        for cell, n in u.agent.clean_counts.items():
+            counts[cell] = counts.get(cell, 0.0) + max(0.0, n - had.get(cell, 0.0))
+    for r, c in m.done:
+        if 0 <= r < g.rows and 0 <= c < g.cols:
+            before = float(expected[r, c])
+            if np.isfinite(before) and before >= 0:
+                left[r, c] = after_pass(before, counts.get((r, c), 0.0), opts)
+    free = g.free
+    top = float(np.nanmax(np.where(free, expected, 0.0))) if free.any() else 0.0
+    out.update(
+        rows=g.rows,
+        cols=g.cols,
+        max=round(top, 3),
+        total_expected=round(float(np.nansum(np.where(free, expected, 0.0))), 1),
+        total_left=round(float(np.nansum(np.where(free, left, 0.0))), 1),
+        expected=_cells_b64(expected, free, top),
+        left=_cells_b64(left, free, top),
+    )
     return out
 
 

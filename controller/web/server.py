@@ -27,6 +27,8 @@ import asyncio
 import contextlib
 import errno
 import hmac
+import json
+import re
 import socket
 import time
 from collections import deque
@@ -46,6 +48,7 @@ from controller.app.control import (
     ControlError,
 )
 from controller.fleet.fleet import Fleet
+from controller.mission.history import cell_dirt_by_mission
 from controller.runtime.config import (
     DEFAULT_DASHBOARD_PORT,
     DashboardConfig,
@@ -55,7 +58,10 @@ from controller.runtime.config import (
 from controller.web.feed import (
     QUEUE_LIMIT,
     ClientFeed,
+    CountsBase,
     cells_view,
+    counts_now,
+    dirt_view,
     dumps,
     event_message,
     map_view,
@@ -63,6 +69,7 @@ from controller.web.feed import (
     sse,
     state,
 )
+from controller.web.progress import PhaseMeter
 
 log = structlog.get_logger("dashboard")
 
@@ -111,12 +118,15 @@ class Dashboard:
         period_s: float = PERIOD_S,
         queue_limit: int = QUEUE_LIMIT,
         max_clients: int = MAX_CLIENTS,
+        runs_dir: Path | None = None,
     ) -> None:
         self.fleet = fleet
         self.cfg = cfg
         self.period_s = period_s
         self.queue_limit = queue_limit
         self.max_clients = max_clients
+        #: Where run directories are (each with report.json and pictures): the history.
+        self.runs_dir = runs_dir
         self.clients: set[ClientFeed] = set()
         self.port: int | None = None
         self.stats = {"clients": 0, "events_dropped": 0, "slow_closed": 0, "unauthorized": 0}
@@ -125,6 +135,9 @@ class Dashboard:
         self._closing = False
         #: Seconds each state snapshot took to build, encode and queue (``bench fleet``).
         self.tick_s: deque[float] = deque(maxlen=10_000)
+        self.meter = PhaseMeter(fleet)
+        #: The robots' dirt counts when the running clean began (the dirt left counts from it).
+        self.clean_base: CountsBase | None = None
 
     # -- life ---------------------------------------------------------------------------------
     @property
@@ -172,7 +185,11 @@ class Dashboard:
         app.router.add_get("/api/state", self._state)
         app.router.add_get("/api/map", self._map)
         app.router.add_get("/api/plan", self._plan)
+        app.router.add_get("/api/dirt", self._dirt)
         app.router.add_get("/api/cells/{robot}", self._cells)
+        app.router.add_get("/api/history", self._history)
+        app.router.add_get("/api/runs/{run}/{file}", self._run_file)
+        app.router.add_get("/api/cellhistory", self._cell_history)
         app.router.add_post("/api/command", self._command)
         sock = self._bind()
         self.port = int(sock.getsockname()[1])
@@ -199,6 +216,8 @@ class Dashboard:
     # -- the feed -----------------------------------------------------------------------------
     def publish(self, event: dict[str, Any]) -> None:
         """Queue a fleet event for every browser (never waits; a full queue drops its oldest)."""
+        if event.get("event") == "phase" and str(event.get("phase")) == "clean":
+            self.clean_base = counts_now(self.fleet)
         if not self.clients:
             return
         msg = event_message(event)
@@ -216,7 +235,7 @@ class Dashboard:
                 if n % LAG_EVERY == 0:
                     lag = self.fleet.lag.stats()
                 n += 1
-                msg = sse("state", dumps(state(self.fleet, lag)))
+                msg = sse("state", dumps(state(self.fleet, lag, self.meter)))
                 for c in self.clients:
                     c.push_state(msg)
                 self.tick_s.append(time.perf_counter() - t0)
@@ -252,7 +271,11 @@ class Dashboard:
 
     async def _state(self, request: web.Request) -> web.StreamResponse:
         self._authorize(request)
-        return _json(state(self.fleet))
+        return _json(state(self.fleet, meter=self.meter))
+
+    async def _dirt(self, request: web.Request) -> web.StreamResponse:
+        self._authorize(request)
+        return _json(dirt_view(self.fleet, self.clean_base))
 
     async def _map(self, request: web.Request) -> web.StreamResponse:
         self._authorize(request)
@@ -272,6 +295,63 @@ class Dashboard:
             return _error(INVALID_PARAMS, "from must be an integer")
         except KeyError as e:
             return _error(INVALID_PARAMS, str(e.args[0]), 404)
+
+    async def _history(self, request: web.Request) -> web.StreamResponse:
+        """The store's missions and the run directories' reports (newest first)."""
+        self._authorize(request)
+        missions = await self.fleet.store.missions()
+        runs = await asyncio.to_thread(list_runs, self.runs_dir) if self.runs_dir else []
+        return _json(
+            {
+                "missions": [
+                    {k: m[k] for k in ("id", "started_t", "ended_t", "status")} for m in missions
+                ],
+                "runs": runs,
+                "runs_dir": None if self.runs_dir is None else str(self.runs_dir),
+            }
+        )
+
+    async def _run_file(self, request: web.Request) -> web.StreamResponse:
+        self._authorize(request)
+        path = run_file(self.runs_dir, request.match_info["run"], request.match_info["file"])
+        if path is None:
+            raise web.HTTPNotFound(text="no such run file")
+        return web.FileResponse(path)
+
+    async def _cell_history(self, request: web.Request) -> web.StreamResponse:
+        """Per mission, the dirt read on one cell of today's grid (``?row=R&col=C&last=N``)."""
+        self._authorize(request)
+        grid = self.fleet.grid.grid
+        if grid is None:
+            return _error(INVALID_REQUEST, "no map yet: no cells", 409)
+        try:
+            row, col = int(request.query["row"]), int(request.query["col"])
+            last = int(request.query.get("last", "10"))
+        except (KeyError, ValueError):
+            return _error(INVALID_PARAMS, "need integer row and col (and last)")
+        missions = await self.fleet.store.missions()
+        series = await self.fleet.store.dirt_history()
+        try:
+            # Off the loop: re-filing the store's readings is ~3 us each (docs/design.md §6).
+            got = await asyncio.to_thread(
+                cell_dirt_by_mission, grid, series, missions, (row, col), last
+            )
+        except ValueError as e:
+            return _error(INVALID_PARAMS, str(e))
+        return _json(
+            {
+                "cell": [row, col],
+                "missions": [
+                    {
+                        "id": h.mission_id,
+                        "started_t": h.started_t,
+                        "dirt": round(h.dirt, 3),
+                        "passes": h.passes,
+                    }
+                    for h in got
+                ],
+            }
+        )
 
     async def _command(self, request: web.Request) -> web.StreamResponse:
         self._authorize(request)
@@ -322,7 +402,7 @@ class Dashboard:
             "token": self.cfg.token is not None,
         }
         feed.push_event(sse("hello", dumps(hello)))
-        feed.push_state(sse("state", dumps(state(self.fleet))))
+        feed.push_state(sse("state", dumps(state(self.fleet, meter=self.meter))))
         self.clients.add(feed)
         self.stats["clients"] += 1
         reported = 0
@@ -347,6 +427,62 @@ class Dashboard:
         finally:
             self.clients.discard(feed)
         return resp
+
+
+#: A run directory's name and the files of it the page may fetch: no path, no dot-file.
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
+_RUN_FILES = (".png", ".json", ".csv", ".mcap")
+#: Run directories listed, newest first.
+MAX_RUNS = 50
+
+
+def list_runs(root: Path) -> list[dict[str, Any]]:
+    """The run directories under ``root`` that hold a report.json, newest first, with the
+    report's headline figures and their pictures (a report that does not parse is listed
+    with its error, not hidden)."""
+    if not root.is_dir():
+        return []
+    dirs = [
+        d
+        for d in root.iterdir()
+        if d.is_dir() and _NAME.match(d.name) and (d / "report.json").is_file()
+    ]
+    dirs.sort(key=lambda d: (d / "report.json").stat().st_mtime, reverse=True)
+    out = []
+    for d in dirs[:MAX_RUNS]:
+        entry: dict[str, Any] = {
+            "id": d.name,
+            "pictures": sorted(p.name for p in d.glob("*.png") if _NAME.match(p.name)),
+            "files": sorted(
+                p.name for p in d.iterdir() if p.suffix in _RUN_FILES and _NAME.match(p.name)
+            ),
+        }
+        try:
+            rep = json.loads((d / "report.json").read_text())
+            for k in ("status", "duration_s", "coverage", "dirt_remaining_frac", "wall_s"):
+                entry[k] = rep.get(k) if isinstance(rep, dict) else None
+        except (OSError, ValueError) as e:
+            entry["error"] = f"{d / 'report.json'}: {e}"
+        out.append(entry)
+    return out
+
+
+def run_file(root: Path | None, run: str, name: str) -> Path | None:
+    """The file ``name`` of run directory ``run`` under ``root``, if the page may have it."""
+    if root is None or not (_NAME.match(run) and _NAME.match(name)):
+        return None
+    if not name.endswith(_RUN_FILES):
+        return None
+    path = root / run / name
+    try:
+        if (
+            path.resolve().parent != (root / run).resolve()
+            or (root / run).resolve().parent != root.resolve()
+        ):
+            return None
+    except OSError:
+        return None
+    return path if path.is_file() else None
 
 
 async def start_dashboard(fleet: Fleet, cfg: FleetConfig) -> Dashboard | None:

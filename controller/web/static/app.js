@@ -23,7 +23,18 @@ const view = {
   planVersion: null,
   colors: {},
   offset: null, // wall - t: event clock seconds to calendar time
+  T: null, // the map's last transform (metres <-> pixels), for the mouse
+  layers: { regions: true, tours: true, done: true, nogo: true },
+  dirtLayer: "", // "", "expected" or "left"
+  dirt: null, // {version, rows, cols, max, expected, left} with the bytes decoded
+  dirtVersion: null,
+  dirtFetched: 0, // performance.now() of the last fetch: the dirt left changes every cell
+  drawing: false, // the no-go tool is armed
+  drag: null, // [x, y] in pixels where the drag began
+  runs: {}, // run directory name -> its listing (status, pictures)
 };
+// The dirt left changes with every cell done: fetched at most this often (ms) while shown.
+const DIRT_EVERY_MS = 2000;
 
 function $(sel) { return document.querySelector(sel); }
 
@@ -56,8 +67,8 @@ async function getJSON(path) {
 }
 
 // -- commands --------------------------------------------------------------------------------
-async function send(method, robot) {
-  const params = robot ? { robot } : {};
+async function send(method, robot, extra) {
+  const params = Object.assign(robot ? { robot } : {}, extra || {});
   const reply = $("#reply");
   reply.className = "";
   reply.dataset.method = method;
@@ -74,6 +85,7 @@ async function send(method, robot) {
       reply.textContent = method + (robot ? " " + robot : "") + ": " + JSON.stringify(body.result);
     }
     reply.dataset.done = "1";
+    return body;
   } catch (e) {
     reply.className = "error";
     reply.textContent = method + ": " + e.message;
@@ -95,6 +107,259 @@ function wireButtons() {
     connect();
   });
   window.addEventListener("resize", draw);
+  for (const box of document.querySelectorAll("#tools input[data-layer]")) {
+    box.addEventListener("change", () => { view.layers[box.dataset.layer] = box.checked; draw(); });
+  }
+  $("#dirt-layer").addEventListener("change", (ev) => {
+    view.dirtLayer = ev.target.value;
+    view.dirtFetched = 0;
+    if (view.dirtLayer && view.state) loadDirt(view.state.dirt_version);
+    draw();
+  });
+  $("#nogo-draw").addEventListener("click", () => setDrawing(!view.drawing));
+  $("#nogo-clear").addEventListener("click", () => sendZones([]));
+  const svg = $("#overlay");
+  svg.addEventListener("pointerdown", onPointerDown);
+  svg.addEventListener("pointermove", onPointerMove);
+  svg.addEventListener("pointerup", onPointerUp);
+  $("#history-load").addEventListener("click", loadHistory);
+  $("#runs").addEventListener("click", (ev) => {
+    const a = ev.target.closest("a[data-run]");
+    if (a) showRun(a.dataset.run);
+  });
+}
+
+// -- no-go zones -----------------------------------------------------------------------------
+function setDrawing(on) {
+  view.drawing = on;
+  $("#nogo-draw").classList.toggle("on", on);
+  $("#overlay").classList.toggle("drawing", on);
+}
+
+function svgPoint(ev) {
+  const r = $("#overlay").getBoundingClientRect();
+  return [ev.clientX - r.left, ev.clientY - r.top];
+}
+
+// Pixels to map metres: the inverse of transform().
+function toMetres(T, px, py) {
+  return [T.x0 + (px - T.ox) / T.s, T.y0 + (T.H - T.oy - py) / T.s];
+}
+
+function onPointerDown(ev) {
+  if (!view.T) return;
+  if (!view.drawing) { cellHistoryAt(svgPoint(ev)); return; }
+  view.drag = svgPoint(ev);
+  $("#overlay").setPointerCapture(ev.pointerId);
+  ev.preventDefault();
+}
+
+function draftBox(a, b) {
+  return [Math.min(a[0], b[0]), Math.min(a[1], b[1]), Math.abs(a[0] - b[0]), Math.abs(a[1] - b[1])];
+}
+
+function onPointerMove(ev) {
+  if (!view.drag) return;
+  const [x, y, w, h] = draftBox(view.drag, svgPoint(ev));
+  const d = $("#draft");
+  d.setAttribute("x", x); d.setAttribute("y", y); d.setAttribute("width", w); d.setAttribute("height", h);
+  d.setAttribute("visibility", "visible");
+}
+
+async function onPointerUp(ev) {
+  if (!view.drag) return;
+  const a = view.drag, b = svgPoint(ev);
+  view.drag = null;
+  $("#draft").setAttribute("visibility", "hidden");
+  setDrawing(false);
+  if (Math.abs(a[0] - b[0]) < 4 || Math.abs(a[1] - b[1]) < 4) return; // a click, not a zone
+  const p = toMetres(view.T, a[0], a[1]), q = toMetres(view.T, b[0], b[1]);
+  const round = (v) => Math.round(v * 1000) / 1000;
+  const zone = [Math.min(p[0], q[0]), Math.min(p[1], q[1]), Math.max(p[0], q[0]), Math.max(p[1], q[1])].map(round);
+  const mine = (view.map && view.map.keepout) ? view.map.keepout.operator : [];
+  await sendZones(mine.concat([zone]));
+}
+
+async function sendZones(zones) {
+  const body = await send("keepout", null, { set: zones });
+  if (body && body.result) {
+    // The map's version moves with the zones: the next state fetches them; show them now.
+    if (view.map) view.map.keepout = { config: body.result.config, operator: body.result.operator };
+    draw();
+  }
+}
+
+function drawZones(T) {
+  const g = $("#zones");
+  g.replaceChildren();
+  const k = view.map && view.map.keepout;
+  if (!k || !view.layers.nogo) return;
+  for (const [kind, zones] of [["config", k.config], ["operator", k.operator]]) {
+    for (const z of zones) {
+      const r = document.createElementNS(SVGNS, "rect");
+      r.setAttribute("class", kind);
+      r.setAttribute("x", T.x(z[0])); r.setAttribute("y", T.y(z[3]));
+      r.setAttribute("width", (z[2] - z[0]) * T.s); r.setAttribute("height", (z[3] - z[1]) * T.s);
+      r.dataset.zone = z.join(",");
+      const t = document.createElementNS(SVGNS, "title");
+      t.textContent = (kind === "config" ? "the config's no-go zone " : "a no-go zone drawn here ") + z.join(", ");
+      r.appendChild(t);
+      g.appendChild(r);
+    }
+  }
+}
+
+// -- dirt ------------------------------------------------------------------------------------
+async function loadDirt(version) {
+  if (view.fetching.has("dirt")) return;
+  view.fetching.add("dirt");
+  view.dirtFetched = performance.now();
+  try {
+    const d = await getJSON("/api/dirt");
+    if (d.expected) { d.expected = b64bytes(d.expected); d.left = b64bytes(d.left); }
+    view.dirt = d;
+    view.dirtVersion = version;
+    renderDirtScale();
+    draw();
+  } catch (e) { /* the next state retries */ } finally { view.fetching.delete("dirt"); }
+}
+
+function renderDirtScale() {
+  const d = view.dirt, el = $("#dirt-scale");
+  if (!view.dirtLayer) { el.textContent = ""; return; }
+  if (!d || !d.expected) { el.textContent = "no dirt map yet (made at the plan)"; return; }
+  el.textContent = "darkest " + d.max.toFixed(1) + " per cell; total " +
+    (view.dirtLayer === "left" ? d.total_left + " left of " + d.total_expected : d.total_expected);
+}
+
+function drawDirt(ctx, T, g) {
+  const d = view.dirt;
+  if (!view.dirtLayer || !d || !d[view.dirtLayer] || d.rows !== g.rows || d.cols !== g.cols) return;
+  const v = d[view.dirtLayer];
+  const w = g.cell_size * T.s;
+  ctx.fillStyle = "#8b4513";
+  for (let r = 0; r < g.rows; r++) {
+    for (let c = 0; c < g.cols; c++) {
+      const b = v[r * g.cols + c];
+      if (b === 255 || b === 0) continue; // not floor, or clean
+      ctx.globalAlpha = 0.08 + 0.8 * b / 254;
+      const [x, y] = cellCenter(g, r, c);
+      ctx.fillRect(T.x(x) - w / 2, T.y(y) - w / 2, w, w);
+    }
+  }
+  ctx.globalAlpha = 1;
+}
+
+// -- history ---------------------------------------------------------------------------------
+async function cellHistoryAt(px) {
+  const g = view.map && view.map.grid;
+  if (!g) return;
+  const [x, y] = toMetres(view.T, px[0], px[1]);
+  const col = Math.floor((x - g.origin[0]) / g.cell_size);
+  const row = g.rows - 1 - Math.floor((y - g.origin[1]) / g.cell_size);
+  if (row < 0 || row >= g.rows || col < 0 || col >= g.cols) return;
+  const box = $("#cell-history");
+  try {
+    const h = await getJSON("/api/cellhistory?row=" + row + "&col=" + col);
+    box.hidden = false;
+    box.dataset.row = row; box.dataset.col = col;
+    box.replaceChildren();
+    const head = document.createElement("div");
+    head.textContent = "cell (" + row + ", " + col + ") at " + x.toFixed(2) + ", " + y.toFixed(2) +
+      " m: dirt read per mission, last " + h.missions.length;
+    box.appendChild(head);
+    box.appendChild(historyBars(h.missions));
+  } catch (e) { box.hidden = false; box.textContent = "cell history: " + e.message; }
+}
+
+function historyBars(ms) {
+  const W = 300, H = 70, n = Math.max(ms.length, 1), bw = W / n;
+  const top = Math.max(1e-9, ...ms.map((m) => m.dirt));
+  const svg = document.createElementNS(SVGNS, "svg");
+  svg.setAttribute("width", W); svg.setAttribute("height", H + 14);
+  ms.forEach((m, i) => {
+    const h = m.passes ? Math.max(1, H * m.dirt / top) : 0;
+    const r = document.createElementNS(SVGNS, "rect");
+    r.setAttribute("x", i * bw + 2); r.setAttribute("width", Math.max(1, bw - 4));
+    r.setAttribute("y", H - h); r.setAttribute("height", h);
+    r.setAttribute("fill", m.passes ? "#8b4513" : "#ccc");
+    const t = document.createElementNS(SVGNS, "title");
+    t.textContent = "mission " + m.id + ": " + m.dirt.toFixed(2) + " in " + m.passes + " passes";
+    r.appendChild(t);
+    const lab = document.createElementNS(SVGNS, "text");
+    lab.setAttribute("x", i * bw + bw / 2); lab.setAttribute("y", H + 12);
+    lab.setAttribute("text-anchor", "middle"); lab.setAttribute("font-size", 10);
+    lab.textContent = m.passes ? String(m.id) : m.id + "·";
+    svg.append(r, lab);
+  });
+  return svg;
+}
+
+async function loadHistory() {
+  try {
+    const h = await getJSON("/api/history");
+    const body = $("#missions tbody");
+    body.replaceChildren();
+    for (const m of h.missions.slice().reverse()) {
+      const tr = document.createElement("tr");
+      tr.dataset.mission = m.id;
+      cell(tr, "", String(m.id));
+      cell(tr, "", m.started_t ? new Date(m.started_t * 1000).toLocaleString() : "");
+      cell(tr, "", m.status);
+      cell(tr, "num", m.ended_t ? ((m.ended_t - m.started_t) / 60).toFixed(1) : "");
+      body.appendChild(tr);
+    }
+    const list = $("#runs");
+    list.replaceChildren();
+    view.runs = {};
+    for (const r of h.runs) {
+      view.runs[r.id] = r;
+      const li = document.createElement("li");
+      const a = document.createElement("a");
+      a.dataset.run = r.id;
+      a.textContent = r.id;
+      li.appendChild(a);
+      li.appendChild(document.createTextNode(" " + (r.status || "?") +
+        (r.coverage != null ? ", coverage " + (100 * r.coverage).toFixed(1) + " %" : "") +
+        (r.dirt_remaining_frac != null ? ", dirt left " + (100 * r.dirt_remaining_frac).toFixed(1) + " %" : "")));
+      list.appendChild(li);
+    }
+    if (!h.runs.length) list.textContent = h.runs_dir ? "no run reports in " + h.runs_dir : "no run directory for this fleet";
+  } catch (e) { $("#runs").textContent = "history: " + e.message; }
+}
+
+function withToken(path) {
+  return view.token ? path + "?token=" + encodeURIComponent(view.token) : path;
+}
+
+async function showRun(id) {
+  const box = $("#run-view");
+  try {
+    const rep = await getJSON("/api/runs/" + encodeURIComponent(id) + "/report.json");
+    box.hidden = false;
+    box.dataset.run = id;
+    box.replaceChildren();
+    const h = document.createElement("h3");
+    h.textContent = id;
+    const dl = document.createElement("dl");
+    for (const k of ["status", "duration_s", "coverage", "dirt_remaining_frac", "wall_s", "seed"]) {
+      if (rep[k] == null) continue;
+      const dt = document.createElement("dt"); dt.textContent = k;
+      const dd = document.createElement("dd"); dd.textContent = typeof rep[k] === "number" ? String(Math.round(rep[k] * 1000) / 1000) : String(rep[k]);
+      dl.append(dt, dd);
+    }
+    const raw = document.createElement("a");
+    raw.href = withToken("/api/runs/" + encodeURIComponent(id) + "/report.json");
+    raw.textContent = "report.json";
+    raw.target = "_blank";
+    box.append(h, dl, raw);
+    for (const pic of (view.runs[id] || {}).pictures || []) {
+      const img = document.createElement("img");
+      img.alt = pic;
+      img.src = withToken("/api/runs/" + encodeURIComponent(id) + "/" + encodeURIComponent(pic));
+      box.appendChild(img);
+    }
+  } catch (e) { box.hidden = false; box.textContent = "report " + id + ": " + e.message; }
 }
 
 // -- the stream ------------------------------------------------------------------------------
@@ -132,6 +397,8 @@ function onState(s) {
   view.offset = s.wall - s.t;
   if (s.map_version !== view.mapVersion) loadMap(s.map_version);
   if (s.plan_version !== view.planVersion) loadPlan(s.plan_version);
+  if (view.dirtLayer && s.dirt_version !== view.dirtVersion &&
+      performance.now() - view.dirtFetched > DIRT_EVERY_MS) loadDirt(s.dirt_version);
   for (const r of s.robots) {
     if (!(r.name in view.colors)) view.colors[r.name] = COLORS[Object.keys(view.colors).length % COLORS.length];
     const have = (view.done[r.name] || []).length;
@@ -186,13 +453,18 @@ function localTime(t) {
   return new Date((t + view.offset) * 1000).toLocaleTimeString();
 }
 
+// One phase's progress: done of total (or a count when the total is not known ahead, as the
+// frontiers of a mapping run), and its ETA (a bound for a time-boxed phase).
 function renderMission(s) {
   const m = s.mission;
+  const p = s.phase_progress || {};
   $("#phase").textContent = m ? m.name + ": " + m.phase + (s.running ? "" : " (" + m.status + ")") : "no mission";
   $("#phase").dataset.phase = m ? m.phase : "";
-  $("#progress").value = m ? m.fraction : 0;
-  $("#cells").textContent = m ? m.cells_done + "/" + m.cells_total + " cells" : "";
-  $("#eta").textContent = m && s.running ? fmtSeconds(m.eta_s) : "";
+  const bar = $("#progress");
+  if (p.fraction != null) bar.value = p.fraction; else if (m && s.running && p.unit) bar.removeAttribute("value"); else bar.value = 0;
+  $("#cells").textContent = !p.unit ? "" : p.total ? p.done + "/" + p.total + " " + p.unit : p.done + " " + p.unit;
+  $("#eta").textContent = m && s.running && p.eta_s != null
+    ? (p.eta_is_bound ? "at most " + fmtSeconds(p.eta_s).slice(1) : fmtSeconds(p.eta_s)) : "";
   const lag = s.loop_lag || {};
   $("#clock").textContent = new Date(s.wall * 1000).toLocaleString() +
     (lag.p99_ms != null ? "  loop lag p99 " + Number(lag.p99_ms).toFixed(1) + " ms" : "");
@@ -341,7 +613,7 @@ function transform(W, H) {
   const pad = 10;
   const s = Math.min((W - 2 * pad) / Math.max(x1 - x0, 1e-6), (H - 2 * pad) / Math.max(y1 - y0, 1e-6));
   const ox = (W - s * (x1 - x0)) / 2, oy = (H - s * (y1 - y0)) / 2;
-  return { s, x: (x) => ox + (x - x0) * s, y: (y) => H - oy - (y - y0) * s, x0, y0, x1, y1, ox, oy };
+  return { s, x: (x) => ox + (x - x0) * s, y: (y) => H - oy - (y - y0) * s, x0, y0, x1, y1, ox, oy, H };
 }
 
 function cellCenter(g, r, c) {
@@ -370,6 +642,7 @@ function draw() {
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
   ctx.clearRect(0, 0, W, H);
   const T = transform(W, H);
+  view.T = T;
   const mb = mapBox();
   if (view.mapImage && mb) {
     ctx.imageSmoothingEnabled = false;
@@ -377,12 +650,15 @@ function draw() {
   }
   const g = view.map && view.map.grid;
   if (g) {
-    if (view.plan) {
+    drawDirt(ctx, T, g);
+    if (view.plan && view.layers.regions) {
       for (const rp of view.plan.robots) fillCells(ctx, T, g, rp.region, view.colors[rp.name] || "#888", 0.13);
     }
-    for (const [name, cells] of Object.entries(view.done)) fillCells(ctx, T, g, cells, view.colors[name] || "#888", 0.45);
-    fillCells(ctx, T, g, g.nogo, "#c62828", 0.35);
-    if (view.plan) {
+    if (view.layers.done) {
+      for (const [name, cells] of Object.entries(view.done)) fillCells(ctx, T, g, cells, view.colors[name] || "#888", 0.45);
+    }
+    if (view.layers.nogo) fillCells(ctx, T, g, g.nogo, "#c62828", 0.35);
+    if (view.plan && view.layers.tours) {
       ctx.lineWidth = 1;
       for (const rp of view.plan.robots) {
         ctx.strokeStyle = view.colors[rp.name] || "#888";
@@ -397,6 +673,7 @@ function draw() {
       }
     }
   }
+  drawZones(T);
   drawRobots(T, W, H);
 }
 
@@ -448,3 +725,4 @@ function drawRobots(T, W, H) {
 initToken();
 wireButtons();
 connect();
+loadHistory();

@@ -1,7 +1,8 @@
 """The dashboard in a real browser (headless Chromium, driven by Playwright) against the real
 service (`cleanfleet run --speed`, sim-world behind sockets, scaled time): the page loads with
-no console errors, the robots move on the map as they clean, a click on a robot's "dock" docks
-it, and the E-STOP button stops every robot.
+no console errors, a no-go zone dragged on the map reaches the control socket and the store,
+the robots move on the map as they clean, the dirt layers show, the history lists the
+mission, a click on a robot's "dock" docks it, and the E-STOP button stops every robot.
 
 Skipped only off CI when Chromium is absent; under CI=true a missing browser fails the test
 (``.ci/run`` installs Debian's ``chromium``).  ``CLEANFLEET_SCREENSHOT=docs/dashboard.png``
@@ -10,10 +11,12 @@ keeps the page's picture mid-clean there (docs/dashboard.md).
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -24,6 +27,8 @@ from typing import Any
 
 import pytest
 
+from controller.fleet.keepout import KEEPOUT_KEY
+from controller.runtime.store import DB_NAME
 from controller.sim.worldfile import DEFAULT_WORLD, keepout_of
 from tests.support.service import start_world, write_config
 
@@ -131,6 +136,22 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
             assert page.locator("#link").inner_text() == "live"
             start = _wait("both robots drawn on the map", lambda: len(poses()) == 2 and poses(), 30)
 
+            # A no-go zone dragged on the map, before the clean: the control socket lists it
+            # and the store keeps it.
+            zone_m = _drag_zone(page, (2.0, 2.0), (3.0, 2.6))
+            _wait("the zone drawn", lambda: page.locator("#zones rect.operator").count() == 1, 10)
+            listed = subprocess.run(
+                [sys.executable, "-m", "controller", "keepout", "--socket", str(tmp / "run" / "control.sock")],
+                capture_output=True, text=True, timeout=60, check=True,
+            )  # fmt: skip
+            (got,) = json.loads(listed.stdout)["operator"]
+            assert all(abs(a - b) < 0.05 for a, b in zip(got, zone_m, strict=True)), (got, zone_m)
+            with sqlite3.connect(tmp / "state" / DB_NAME) as db:
+                (stored,) = db.execute(
+                    "SELECT value FROM meta WHERE key = ?", (KEEPOUT_KEY,)
+                ).fetchone()
+            assert json.loads(stored) == [got]
+
             page.click("#fleet-buttons button[data-method=clean]")
             _wait(
                 "the mission cleans",
@@ -146,13 +167,28 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
                 )
 
             _wait("every robot moves on the map", moved, 90)
+            # The expected dirt, then what the passes left, drawn from the dirt map it serves.
+            page.select_option("#dirt-layer", "expected")
+            _wait(
+                "the dirt map fetched",
+                lambda: page.evaluate("!!(view.dirt && view.dirt.expected)"),
+                20,
+            )
+            assert "darkest" in page.inner_text("#dirt-scale")
+            # The phase's own progress: the clean's cells and an ETA.
+            assert " cells" in page.inner_text("#cells") and "to go" in page.inner_text("#eta")
             _wait(
                 "cells done drawn",
                 lambda: page.evaluate("Object.values(view.done).flat().length") >= cells_for_shot,
                 600 if for_docs else 180,
             )
+            page.select_option("#dirt-layer", "left")
+            _wait("the dirt left shown", lambda: "left of" in page.inner_text("#dirt-scale"), 20)
             shot = os.environ.get("CLEANFLEET_SCREENSHOT") or str(tmp / "dashboard.png")
             page.screenshot(path=shot)
+            # The history lists the store's missions (this one, running).
+            page.click("#history-load")
+            _wait("the mission listed", lambda: page.locator("#missions tbody tr").count() >= 1, 10)
 
             # One robot home by its row's button; the other goes on cleaning.
             page.click('#robots tr[data-robot="r1"] button[data-method=dock]')
@@ -185,6 +221,20 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
         world_proc.wait(10)
         shutil.rmtree(tmp, ignore_errors=True)
     assert service.returncode == 0
+
+
+def _drag_zone(page: Any, a: tuple[float, float], b: tuple[float, float]) -> list[float]:
+    """Drag a no-go zone from map point ``a`` to ``b`` (metres) with the mouse; the zone in
+    metres as the page computed it from the pixels."""
+    page.click("#nogo-draw")
+    box = page.locator("#overlay").bounding_box()
+    pa, pb = (page.evaluate(f"[view.T.x({x}), view.T.y({y})]") for x, y in (a, b))
+    page.mouse.move(box["x"] + pa[0], box["y"] + pa[1])
+    page.mouse.down()
+    page.mouse.move(box["x"] + (pa[0] + pb[0]) / 2, box["y"] + (pa[1] + pb[1]) / 2)
+    page.mouse.move(box["x"] + pb[0], box["y"] + pb[1])
+    page.mouse.up()
+    return [min(a[0], b[0]), min(a[1], b[1]), max(a[0], b[0]), max(a[1], b[1])]
 
 
 def _answers(page: Any, url: str) -> bool:
