@@ -97,6 +97,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the dashboard's port (default 8780, or a free one when that is taken)",
     )
     parser.add_argument(
+        "--record-scan-hz",
+        type=float,
+        default=2.0,
+        help="laser scans per robot per second kept in the run's recording.mcap (0: every "
+        "scan; odometry and poses are kept at every scan)",
+    )
+    parser.add_argument(
         "--socket",
         type=Path,
         default=None,
@@ -130,6 +137,8 @@ def _check(args: argparse.Namespace) -> None:
         raise SystemExit(f"--night must be in [0, 86400] s, got {args.night}")
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise SystemExit(f"--timeout must be > 0 s, got {args.timeout}")
+    if not (math.isfinite(args.record_scan_hz) and 0 <= args.record_scan_hz <= 100):
+        raise SystemExit(f"--record-scan-hz must be in [0, 100], got {args.record_scan_hz}")
     if args.dashboard_port is not None and not 0 <= args.dashboard_port <= 65535:
         raise SystemExit(f"--dashboard-port must be in 0..65535, got {args.dashboard_port}")
 
@@ -288,6 +297,12 @@ async def _control(
             dashboard.publish(event)
 
     fleet = Fleet(specs, store, clock=clock, options=options, publish=publish)
+    from controller.eval.recording import FILE_NAME, Recording
+
+    # Beside truth.jsonl: the mission's scans, odometry and poses as they come (an MCAP file
+    # that Foxglove opens); the truth, dirt, map and plan are added at the end.
+    recording = Recording(out / FILE_NAME, fleet, scan_hz=args.record_scan_hz)
+    recording.attach()
 
     async def handler(method: str, params: dict[str, Any]) -> Any:
         return await command(fleet, method, params)
@@ -345,6 +360,10 @@ async def _control(
         progress.draw(time.perf_counter(), force=True)
         with contextlib.suppress(asyncio.CancelledError):
             summary = await mission_task
+    except BaseException:
+        # No report follows: close the recording with what it has, a valid file.
+        await recording.finish(None)
+        raise
     finally:
         # Safe exit first: Drive 0, Start (Passive), Stop on every robot, store flushed.
         await fleet.shutdown()
@@ -356,6 +375,13 @@ async def _control(
         await control.close()
     wall = time.perf_counter() - wall0
     truth = read_truth(truth_path) if truth_path.exists() else []
+    since = recording.wall_of(mission.started_t)
+    rec = await recording.finish(
+        mission,
+        truth=truth,
+        clock_offset=offset,
+        dirt=await store.dirt_history(since=since),
+    )
     report = write_run_dir(
         out,
         fleet,
@@ -372,6 +398,8 @@ async def _control(
             "summary": summary,
         },
     )
+    report["recording"] = rec.as_dict()
+    report["files"].append(FILE_NAME)
     if fleet.occupancy is not None:
         from controller.eval.truthscore import map_error
         from controller.sim.worldfile import load_world

@@ -10,8 +10,11 @@ import select
 import subprocess
 import sys
 import tempfile
+import time
 import urllib.request
 from pathlib import Path
+
+from mcap.reader import make_reader
 
 from controller.app.control import ControlClient
 
@@ -44,6 +47,14 @@ def test_sim_prints_a_control_socket_and_a_dashboard_that_answer() -> None:
         assert url.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(url + "api/state", timeout=10) as r:
             assert [x["name"] for x in json.load(r)["robots"]] == ["r1"]
+        # The robot connected and scanning for a few seconds: something to record.
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            with urllib.request.urlopen(url + "api/state", timeout=10) as r:
+                if json.load(r)["robots"][0]["state"] != "connecting":
+                    break
+            time.sleep(0.5)
+        time.sleep(3.0)
 
         async def steer() -> dict[str, object]:
             c = await ControlClient.connect(sock)
@@ -60,6 +71,16 @@ def test_sim_prints_a_control_socket_and_a_dashboard_that_answer() -> None:
         assert proc.wait(60) == 1
         report = json.loads((out / "report.json").read_text())
         assert report["robots"][0]["final_state"] == "estop"
+        # The recording beside truth.jsonl, as the run report counts it.
+        with (out / "recording.mcap").open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        counts = {
+            summary.channels[k].topic: n
+            for k, n in summary.statistics.channel_message_counts.items()
+        }
+        assert counts == report["recording"]["messages"] and report["recording"]["dropped"] == 0
+        assert counts["/r1/odom"] > 0 and counts["/r1/truth"] > 0, counts
         assert not Path(sock).exists()
     finally:
         if proc.poll() is None:
