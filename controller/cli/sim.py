@@ -188,7 +188,10 @@ class Progress:
     lines every few seconds otherwise."""
 
     def __init__(self, fleet: Fleet, stream: IO[str]) -> None:
+        from controller.web.progress import PhaseMeter
+
         self.fleet = fleet
+        self.meter = PhaseMeter(fleet)  # each phase's own work: frontiers, survey cells, ...
         self.stream = stream
         self.tty = stream.isatty()
         self._drawn = 0
@@ -197,21 +200,14 @@ class Progress:
 
     def lines(self) -> list[str]:
         f = self.fleet
-        m = f.mission
-        prog: dict[str, Any] = (
-            m.progress()
-            if m is not None
-            else {"phase": "starting", "fraction": 0.0, "cells_done": 0, "cells_total": 0}
-        )
-        frac = float(prog["fraction"])
-        filled = round(frac * _BAR)
-        bar = "#" * filled + "-" * (_BAR - filled)
-        eta = prog.get("eta_s")
-        out = [
-            f"t={f.clock.now():7.1f} s  phase {prog['phase']:<12} [{bar}] "
-            f"{prog['cells_done']}/{prog['cells_total']} cells"
-            + ("" if eta is None else f", ~{eta:.0f} s to go")
-        ]
+        p = self.meter.measure()
+        phase = "starting" if f.mission is None else p.phase
+        if p.fraction is not None:
+            filled = round(p.fraction * _BAR)
+            bar = "#" * filled + "-" * (_BAR - filled)
+        else:  # no total known ahead (a frontier search), or a phase with no work to count
+            bar = "?" * _BAR if p.unit else "-" * _BAR
+        out = [f"t={f.clock.now():7.1f} s  phase {phase:<12} [{bar}] {p.text()}".rstrip()]
         for u in f.units.values():
             latest = u.agent.supervisor.latest
             batt = (
