@@ -29,19 +29,24 @@ def test_the_dashboard_phase_streams_to_two_readers_and_reports_both_sides(tmp_p
         ]
         fleet = Fleet(specs, Store(tmp_path / "state"), clock=LoopClock())
         try:
-            return await dashboard_cost(fleet, 1.5, _probe)
+            return await dashboard_cost(fleet, 1.5, _probe, rounds=2)
         finally:
             await fleet.store.aclose()
 
     out = asyncio.run(main())
     assert out["clients_connected"] == CLIENTS
     per_client = out["per_client"]
-    assert isinstance(per_client, list) and len(per_client) == CLIENTS
+    assert isinstance(per_client, list) and len(per_client) == 2 * CLIENTS
     # 1.5 s at one state message per 0.25 s, plus the hello: several messages each.
     assert all(c["messages"] >= 4 and c["bytes"] > 0 for c in per_client), per_client
     ticks = out["state_tick_ms"]
     assert isinstance(ticks, dict) and ticks["n"] >= 4
-    lag = out["loop_lag_ms_with_clients"]
-    assert isinstance(lag, dict)
-    base = out["loop_lag_ms_without_before"], out["loop_lag_ms_without_after"]
-    assert out["extra_p99_ms"] == lag["p99_ms"] - max(b["p99_ms"] for b in base)  # type: ignore[index]
+    withs, withouts = out["loop_lag_ms_with_clients"], out["loop_lag_ms_without"]
+    assert isinstance(withs, list) and isinstance(withouts, list)
+    assert len(withs) == 2 and len(withouts) == 3  # none, two, none, two, none
+    extras = [
+        w["p99_ms"] - max(withouts[i]["p99_ms"], withouts[i + 1]["p99_ms"])
+        for i, w in enumerate(withs)
+    ]
+    assert out["extra_p99_ms_per_round"] == extras
+    assert out["extra_p99_ms"] == sum(extras) / 2  # the median of two
