@@ -240,7 +240,8 @@ def dirt_view(fleet: Fleet, base: CountsBase | None = None) -> dict[str, Any]:
     Create's dirt units per cell) and ``left`` (the same after the passes so far: each cell
     the mission has done is the dirt detect rule's belief after its passes,
     controller/robot/dirtdetect.py, from the counts the robots read there since ``base``,
-    :func:`counts_now` when the clean began; the others as expected).  One byte a cell on a shared scale (``max``), row 0 at the top as the grid."""
+    :func:`counts_now` when the clean began; the others as expected).  One byte a cell on a scale shared by both (``max``), row 0 at the top as the
+    grid."""
     m = fleet.mission
     g = fleet.grid.grid
     out: dict[str, Any] = {"version": versions(fleet).dirt, "expected": None, "left": None}
@@ -260,7 +261,9 @@ def dirt_view(fleet: Fleet, base: CountsBase | None = None) -> dict[str, Any]:
             if np.isfinite(before) and before >= 0:
                 left[r, c] = after_pass(before, counts.get((r, c), 0.0), opts)
     free = g.free
-    top = float(np.nanmax(np.where(free, expected, 0.0))) if free.any() else 0.0
+    # One scale for both layers: a pass that read more than the model expected leaves a
+    # belief above the expectation (a model with no readings yet expects nothing).
+    top = float(np.nanmax(np.where(free, np.fmax(expected, left), 0.0))) if free.any() else 0.0
     out.update(
         rows=g.rows,
         cols=g.cols,

@@ -228,8 +228,8 @@ function renderDirtScale() {
   const d = view.dirt, el = $("#dirt-scale");
   if (!view.dirtLayer) { el.textContent = ""; return; }
   if (!d || !d.expected) { el.textContent = "no dirt map yet (made at the plan)"; return; }
-  el.textContent = "darkest " + d.max.toFixed(1) + " per cell; total " +
-    (view.dirtLayer === "left" ? d.total_left + " left of " + d.total_expected : d.total_expected);
+  el.textContent = "darkest " + d.max.toFixed(1) + " per cell; in all " +
+    (view.dirtLayer === "left" ? d.total_left + " left (" + d.total_expected + " expected)" : d.total_expected + " expected");
 }
 
 function drawDirt(ctx, T, g) {

@@ -183,7 +183,7 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
                 600 if for_docs else 180,
             )
             page.select_option("#dirt-layer", "left")
-            _wait("the dirt left shown", lambda: "left of" in page.inner_text("#dirt-scale"), 20)
+            _wait("the dirt left shown", lambda: " left (" in page.inner_text("#dirt-scale"), 20)
             shot = os.environ.get("CLEANFLEET_SCREENSHOT") or str(tmp / "dashboard.png")
             page.screenshot(path=shot)
             # The history lists the store's missions (this one, running).

@@ -201,13 +201,14 @@ def test_the_dirt_left_is_the_rules_belief_after_the_passes_and_phases_have_prog
         n = grid.rows * grid.cols
         exp = np.frombuffer(base64.b64decode(v["expected"]), np.uint8).reshape(grid.rows, grid.cols)
         left = np.frombuffer(base64.b64decode(v["left"]), np.uint8).reshape(grid.rows, grid.cols)
-        assert exp.size == n and v["max"] == 4.0
-        assert (exp[~grid.free] == 255).all() and (exp[grid.free] == 254).all()
         opts = fleet.options.dirt_detect
+        top = max(4.0, after_pass(4.0, 1.0, opts), after_pass(4.0, 3.0, opts))
+        assert exp.size == n and v["max"] == round(top, 3)  # one scale for both layers
+        assert (exp[~grid.free] == 255).all() and (exp[grid.free] == round(4.0 / top * 254)).all()
         for cell, read in ((free[0], 1.0), (free[1], 3.0)):
-            want = after_pass(4.0, read, opts) / 4.0 * 254
+            want = after_pass(4.0, read, opts) / top * 254
             assert abs(int(left[cell]) - want) <= 0.5, (cell, left[cell], want)
-        assert left[free[2]] == 254  # not done: as expected
+        assert left[free[2]] == exp[free[2]]  # not done: as expected
         want_total = 4.0 * grid.free.sum() - 8.0 + sum(after_pass(4.0, x, opts) for x in (1.0, 3.0))
         assert abs(v["total_left"] - want_total) < 0.1
 
