@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from controller.app.control import ControlSocketError
     from controller.app.service import serve
+    from controller.eval.recording import start_recorder
     from controller.runtime.logsetup import configure_logging
     from controller.web.server import DashboardError, start_dashboard
 
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
                 cfg,
                 connect_timeout_s=args.connect_timeout,
                 speed=args.speed,
-                extensions=(start_dashboard,),
+                extensions=(start_dashboard, start_recorder),
             )
         )
     except ConfigError as e:  # e.g. the configured map cannot be read: robots were never moved

@@ -44,6 +44,7 @@ if TYPE_CHECKING:
     from controller.fleet.fleet import Fleet
     from controller.fleet.unit import RobotUnit
     from controller.mission.context import MissionContext
+    from controller.runtime.config import FleetConfig
     from controller.runtime.store import CellSeries
 
 #: Live messages waiting for the writer before new ones are dropped (and counted).
@@ -227,6 +228,13 @@ class Recording:
             u.scan_listeners.append(self._on_scan)
             self._attached.append(u)
 
+    def detach(self) -> None:
+        """No more live messages (the mission ended; :meth:`finish` writes the rest)."""
+        for u in self._attached:
+            if self._on_scan in u.scan_listeners:
+                u.scan_listeners.remove(self._on_scan)
+        self._attached.clear()
+
     def _wall_offset(self) -> float:
         clock = self.fleet.clock
         now = clock.now()
@@ -312,9 +320,7 @@ class Recording:
         ``truth``: the simulator's lines (world time; ``clock_offset`` = world - controller
         time, as the run report takes it); ``dirt``: the store's readings (calendar time).
         The writing is done on a thread: the loop reads only the clock."""
-        for u in self._attached:
-            if self._on_scan in u.scan_listeners:
-                u.scan_listeners.remove(self._on_scan)
+        self.detach()
         self._wall_offset()  # the clock's offset now, for times past the last scan
         end = self.fleet.clock.wall()
         await asyncio.to_thread(self._finish, mission, truth, clock_offset, dirt, end)
@@ -377,3 +383,74 @@ class Recording:
                 "x": None if xy is None else num(xy[i, 0]), "y": None if xy is None else num(xy[i, 1]),
                 "cell_m": None if size is None else num(size[i]), "counts": float(s.values[i]),
             })  # fmt: skip
+
+
+#: Recordings a service keeps in its state directory; older ones are deleted as new ones start.
+KEEP_RECORDINGS = 50
+
+
+class MissionRecorder:
+    """Records every mission of a running service (``cleanfleet run``), one MCAP file each in
+    ``directory`` (``STATE_DIR/recordings/``), named by the mission's calendar start: a
+    service extension (controller.app.service's ``extensions``), started by a mission's first
+    ``phase`` event and finished by its ``mission_end``.  Keeps the newest ``keep`` files."""
+
+    def __init__(
+        self, fleet: Fleet, directory: Path, *, scan_hz: float = 2.0, keep: int = KEEP_RECORDINGS
+    ) -> None:
+        self.fleet = fleet
+        self.directory = directory
+        self.scan_hz = scan_hz
+        self.keep = keep
+        self.current: tuple[str, Recording, float] | None = None  # mission, file, start (wall)
+        self.finished: list[RecordingStats] = []
+        self._pending: set[asyncio.Task[None]] = set()
+
+    def publish(self, event: dict[str, Any]) -> None:
+        kind, name = str(event.get("event")), event.get("mission")
+        if name is None:
+            return
+        if kind == "phase" and (self.current is None or self.current[0] != name):
+            self._end()  # a mission that never said it ended: close its file first
+            self._start(str(name))
+        elif kind == "mission_end" and self.current is not None and self.current[0] == name:
+            self._end()
+
+    def _start(self, name: str) -> None:
+        import datetime as dt
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        old = sorted(self.directory.glob("*.mcap"))
+        for p in old[: max(0, len(old) - self.keep + 1)]:
+            p.unlink(missing_ok=True)
+        wall = self.fleet.clock.wall()
+        stamp = dt.datetime.fromtimestamp(wall, dt.UTC).strftime("%Y%m%d-%H%M%S")
+        rec = Recording(self.directory / f"{stamp}-{name}.mcap", self.fleet, scan_hz=self.scan_hz)
+        rec.attach()
+        self.current = (name, rec, wall)
+
+    def _end(self) -> None:
+        if self.current is None:
+            return
+        _, rec, since = self.current
+        self.current = None
+        rec.detach()
+        mission = self.fleet.mission
+
+        async def finish() -> None:
+            dirt = await self.fleet.store.dirt_history(since=since)
+            self.finished.append(await rec.finish(mission, dirt=dirt))
+
+        task = asyncio.ensure_future(finish())
+        self._pending.add(task)
+        task.add_done_callback(self._pending.discard)
+
+    async def close(self) -> None:
+        self._end()
+        if self._pending:
+            await asyncio.gather(*self._pending, return_exceptions=True)
+
+
+async def start_recorder(fleet: Fleet, cfg: FleetConfig) -> MissionRecorder:
+    """The service's recorder of every mission (``cfg``: the fleet config, its ``state_dir``)."""
+    return MissionRecorder(fleet, cfg.state_dir / "recordings")

@@ -150,3 +150,37 @@ def test_a_bad_scan_rate_is_refused(tmp_path: Path) -> None:
         await fleet.store.aclose()
 
     asyncio.run(main())
+
+
+def test_the_service_records_each_mission_in_its_own_file_and_keeps_the_newest(
+    tmp_path: Path,
+) -> None:
+    from controller.eval.recording import MissionRecorder
+
+    async def main() -> tuple[list[Path], str]:
+        spec = RobotSpec("r1", "socket://127.0.0.1:9", None, (0.0, 0.0, 0.0))
+        fleet = Fleet([spec], Store(tmp_path / "state"), clock=LoopClock())
+        rec = MissionRecorder(fleet, tmp_path / "recordings", keep=2)
+        fleet._publish = rec.publish  # what the service's fan-out does
+        u = fleet.units["r1"]
+        angles = np.linspace(-2.0, 2.0, 11)
+        for k in range(3):
+            m = MissionContext(fleet, ("dock",))
+            fleet.mission = m
+            m.enter(Phase.DOCK)  # its first phase: a file opens
+            assert rec.current is not None and rec.current[0] == m.name
+            for j in range(k + 1):
+                for listener in u.scan_listeners:
+                    listener(u, Scan(fleet.clock.now() + j, angles, np.ones(11)), Pose2D())
+            fleet.publish({"event": "mission_end", "mission": m.name, "status": "done"})
+            assert rec.current is None and not u.scan_listeners
+            await asyncio.sleep(1.1)  # file names carry the start's second
+        await rec.close()
+        await fleet.store.aclose()
+        assert [s.messages["/r1/odom"] for s in rec.finished] == [1, 2, 3]
+        return sorted((tmp_path / "recordings").glob("*.mcap")), m.name
+
+    files, last = asyncio.run(main())
+    assert len(files) == 2  # the oldest deleted as the third began
+    _, msgs = _read(files[-1])
+    assert len(msgs["/r1/odom"]) == 3 and files[-1].name.endswith(f"-{last}.mcap")
