@@ -219,6 +219,10 @@ def plan_view(fleet: Fleet) -> dict[str, Any]:
     return out
 
 
+#: The dirt layers' darkest shade: this percentile of the dirty floor's cells, and above.
+TOP_PERCENTILE = 98.0
+
+
 def _cells_b64(values: np.ndarray[Any, Any], free: np.ndarray[Any, Any], top: float) -> str:
     """Dirt per cell as one byte (0..254 of ``top``; 255: not floor), for a canvas."""
     scaled = np.clip(np.nan_to_num(values, nan=0.0) / top * 254.0, 0.0, 254.0) if top > 0 else 0.0
@@ -240,8 +244,8 @@ def dirt_view(fleet: Fleet, base: CountsBase | None = None) -> dict[str, Any]:
     Create's dirt units per cell) and ``left`` (the same after the passes so far: each cell
     the mission has done is the dirt detect rule's belief after its passes,
     controller/robot/dirtdetect.py, from the counts the robots read there since ``base``,
-    :func:`counts_now` when the clean began; the others as expected).  One byte a cell on a scale shared by both (``max``), row 0 at the top as the
-    grid."""
+    :func:`counts_now` when the clean began; the others as expected).  One byte a cell on a scale shared by both (254 at ``max`` and above), row 0
+    at the top as the grid."""
     m = fleet.mission
     g = fleet.grid.grid
     out: dict[str, Any] = {"version": versions(fleet).dirt, "expected": None, "left": None}
@@ -261,9 +265,12 @@ def dirt_view(fleet: Fleet, base: CountsBase | None = None) -> dict[str, Any]:
             if np.isfinite(before) and before >= 0:
                 left[r, c] = after_pass(before, counts.get((r, c), 0.0), opts)
     free = g.free
-    # One scale for both layers: a pass that read more than the model expected leaves a
-    # belief above the expectation (a model with no readings yet expects nothing).
-    top = float(np.nanmax(np.where(free, np.fmax(expected, left), 0.0))) if free.any() else 0.0
+    # One scale for both layers (a pass that read more than the model expected leaves a
+    # belief above the expectation), topped at the 98th percentile of the dirty floor: one
+    # cell of 30 would leave the rest of the floor white.
+    both = np.fmax(expected, left)[free]
+    both = both[np.isfinite(both) & (both > 0)]
+    top = float(np.percentile(both, TOP_PERCENTILE)) if both.size else 0.0
     out.update(
         rows=g.rows,
         cols=g.cols,

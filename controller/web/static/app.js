@@ -228,7 +228,7 @@ function renderDirtScale() {
   const d = view.dirt, el = $("#dirt-scale");
   if (!view.dirtLayer) { el.textContent = ""; return; }
   if (!d || !d.expected) { el.textContent = "no dirt map yet (made at the plan)"; return; }
-  el.textContent = "darkest " + d.max.toFixed(1) + " per cell; in all " +
+  el.textContent = "darkest " + d.max.toFixed(1) + " or more per cell; in all " +
     (view.dirtLayer === "left" ? d.total_left + " left (" + d.total_expected + " expected)" : d.total_expected + " expected");
 }
 

@@ -211,6 +211,11 @@ def test_the_dirt_left_is_the_rules_belief_after_the_passes_and_phases_have_prog
         assert left[free[2]] == exp[free[2]]  # not done: as expected
         want_total = 4.0 * grid.free.sum() - 8.0 + sum(after_pass(4.0, x, opts) for x in (1.0, 3.0))
         assert abs(v["total_left"] - want_total) < 0.1
+        # One cell far dirtier than the rest tops the scale, not the whole floor's shade.
+        m.expected[free[2]] = 100.0
+        v = dirt_view(fleet, base)
+        exp = np.frombuffer(base64.b64decode(v["expected"]), np.uint8).reshape(grid.rows, grid.cols)
+        assert v["max"] == round(top, 3) and exp[free[2]] == 254
 
         # The clean's own progress; the dock's robots home (none is, here).
         m.target = set(free)
