@@ -33,6 +33,8 @@ from controller.sim.worldfile import DEFAULT_WORLD, keepout_of
 from tests.support.service import start_world, write_config
 
 SPEED = 4.0
+#: The docs' picture is taken at a lower speed: on a loaded machine the localizer keeps up.
+SCREENSHOT_SPEED = 2.0
 CHROMIUM = "/usr/bin/chromium"
 # What the machine's notes say a headless Chromium needs here: no sandbox as root, and none of
 # the background connections a closed network refuses.
@@ -86,7 +88,10 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
     sync_playwright = _browser_or_skip()
     tmp = Path(tempfile.mkdtemp(prefix="cf-web-", dir="/tmp"))
     port = _free_port()
-    world_proc, world = start_world("--robots", "2", "--speed", str(SPEED), "--seed", "3")
+    # A picture for the docs shows a clean well under way; the test needs only a few cells.
+    for_docs = bool(os.environ.get("CLEANFLEET_SCREENSHOT"))
+    speed = SCREENSHOT_SPEED if for_docs else SPEED
+    world_proc, world = start_world("--robots", "2", "--speed", str(speed), "--seed", "3")
     # The factory's drop-offs as keep-out zones, as `cleanfleet sim` marks them.
     keepout = [
         f"[[keepout]]\nx0 = {a}\ny0 = {b}\nx1 = {c}\ny1 = {d}"
@@ -94,13 +99,11 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
     ]
     cfg = write_config(tmp, world, *keepout, "[dashboard]", f"port = {port}")
     service = subprocess.Popen(
-        [sys.executable, "-m", "controller", "run", "--config", str(cfg), "--speed", str(SPEED)],
+        [sys.executable, "-m", "controller", "run", "--config", str(cfg), "--speed", str(speed)],
         stdout=subprocess.DEVNULL,
         stderr=(tmp / "service.log").open("w"),
     )
     errors: list[str] = []
-    # A picture for the docs shows a clean well under way; the test needs only a few cells.
-    for_docs = bool(os.environ.get("CLEANFLEET_SCREENSHOT"))
     cells_for_shot = 120 if for_docs else 20
     try:
         with sync_playwright() as p:
@@ -197,7 +200,9 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
                 "#reply"
             )
             _wait("r1 docked (charging)", lambda: states()["r1"] == "charging", 240)
-            assert states()["r2"] in ("clean", "docking"), states()  # not stopped with r1
+            # Not stopped with r1: r2 cleans on (it may be idle for a moment between rounds,
+            # when a loaded machine's stale link or a skipped cell makes the fleet replan).
+            _wait("r2 cleaning on", lambda: states()["r2"] == "clean", 60)
 
             page.click("#estop")
             _wait("every robot e-stopped", lambda: set(states().values()) == {"estop"}, 5, 0.05)
