@@ -83,7 +83,7 @@ def _wait(what: str, cond: Callable[[], Any], timeout_s: float, step_s: float = 
 
 # Its waits add up to more than the suite's 300 s per test; it takes about a minute on a
 # quiet 2-core machine.
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1500)  # the docs picture waits longer at half the speed
 def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
     sync_playwright = _browser_or_skip()
     tmp = Path(tempfile.mkdtemp(prefix="cf-web-", dir="/tmp"))
@@ -183,7 +183,7 @@ def test_dashboard_in_chromium_shows_the_fleet_and_steers_it() -> None:
             _wait(
                 "cells done drawn",
                 lambda: page.evaluate("Object.values(view.done).flat().length") >= cells_for_shot,
-                600 if for_docs else 180,
+                900 if for_docs else 180,
             )
             page.select_option("#dirt-layer", "left")
             _wait("the dirt left shown", lambda: " left (" in page.inner_text("#dirt-scale"), 20)
