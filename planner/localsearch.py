@@ -1,13 +1,21 @@
 """Shortens a coverage walk by local search on its visit order, using 2-opt with neighbour
 lists at jumps, then Or-opt (runs of up to three visits moved to where they fit, either way
-round), both on geodesic costs over the padded lattice of :mod:`planner.lattice`.
+round), both on geodesic costs over the padded lattice of :mod:`planner.lattice`; and, for
+regions small enough to hold their geodesic distance matrix, full 2-opt and Or-opt over every
+pair of positions (:func:`_dense_polish`), which repairs what the neighbour-list moves cannot
+see: a walk that left a one-cell strip or a ragged edge behind and comes back for it later.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
+import numpy.typing as npt
+
 from planner.lattice import _expand, _Lattice
+
+IntArray = npt.NDArray[np.int64]
 
 LOCAL_RADIUS = 40
 """2-opt only reconnects cells this close (Manhattan), each try a bounded search: on ragged
@@ -253,3 +261,92 @@ def _reverse(order: list[int], cost: list[int], pos: dict[int, int], lo: int, hi
     cost[lo:hi] = cost[lo:hi][::-1]
     for k in range(lo, hi + 1):
         pos[order[k]] = k
+
+
+DENSE_PASSES = 12
+"""Sweeps of full 2-opt + Or-opt at most (each sweep is O(k^2) in vectorised numpy)."""
+
+
+def _dense_polish(d: IntArray, order: list[int]) -> list[int]:
+    """Full 2-opt then Or-opt (runs of 1..OR_OPT_SEGMENT, either way round) on an open path
+    over the matrix ``d`` (geodesic steps between the k points), position 0 pinned (the start),
+    the far end free. Every applied move shortens the path, best move per position first, so
+    the result is deterministic and the search ends; returns the new order of point indices."""
+    o = np.asarray(order, dtype=np.int64)
+    k = len(o)
+    if k < 4:
+        return list(order)
+    for _ in range(DENSE_PASSES):
+        changed = _two_opt_sweep(d, o)
+        changed = _or_opt_sweep(d, o) or changed
+        if not changed:
+            break
+    out: list[int] = o.tolist()
+    return out
+
+
+def _two_opt_sweep(d: IntArray, o: IntArray) -> bool:
+    """One sweep of 2-opt, in place: reverse o[i+1..j] when it shortens the path."""
+    k = len(o)
+    changed = False
+    for i in range(k - 2):
+        a, b = o[i], o[i + 1]
+        js = np.arange(i + 2, k)
+        x = o[js]
+        y_next = np.append(o[i + 3 :], -1)  # o[j + 1], -1 past the end
+        old = d[a, b] + np.where(y_next >= 0, d[x, np.maximum(y_next, 0)], 0)
+        new = d[a, x] + np.where(y_next >= 0, d[b, np.maximum(y_next, 0)], 0)
+        gain = old - new
+        best = int(np.argmax(gain))
+        if gain[best] > 0:
+            j = int(js[best])
+            o[i + 1 : j + 1] = o[i + 1 : j + 1][::-1].copy()
+            changed = True
+    return changed
+
+
+def _or_opt_sweep(d: IntArray, o: IntArray) -> bool:
+    """One sweep of Or-opt, in place: move a run o[s..s+L-1] (never the start) between two
+    other consecutive points, or to the end, either way round, when that shortens the path."""
+    changed = False
+    s = 1
+    while s < len(o):
+        k = len(o)
+        moved = False
+        for length in range(1, OR_OPT_SEGMENT + 1):
+            e = s + length - 1
+            if e >= k:
+                break
+            p, h, t = o[s - 1], o[s], o[e]
+            inner = o[s : e + 1]
+            rest = np.concatenate([o[:s], o[e + 1 :]])
+            if e + 1 < k:
+                q = o[e + 1]
+                removal = d[p, h] + d[t, q] - d[p, q]
+            else:
+                removal = d[p, h]
+            u, v = rest[:-1], rest[1:]
+            base = d[u, v]
+            fwd = d[u, h] + d[t, v] - base
+            rev = d[u, t] + d[h, v] - base
+            cand = np.minimum(fwd, rev)
+            end_f = d[rest[-1], h]
+            end_r = d[rest[-1], t]
+            j = int(np.argmin(cand)) if len(cand) else 0
+            best = int(cand[j]) if len(cand) else 1 << 30
+            at_end = min(end_f, end_r) < best
+            if at_end:
+                best = int(min(end_f, end_r))
+            if best >= removal:
+                continue
+            if at_end:
+                seg = inner if end_f <= end_r else inner[::-1]
+                o[:] = np.concatenate([rest, seg])
+            else:
+                seg = inner if fwd[j] <= rev[j] else inner[::-1]
+                o[:] = np.concatenate([rest[: j + 1], seg, rest[j + 1 :]])
+            moved = changed = True
+            break
+        if not moved:
+            s += 1
+    return changed

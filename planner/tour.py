@@ -36,7 +36,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from planner.grid import Grid
 from planner.lattice import _check_reachable, _check_start, _expand, _Lattice, _region_mask
-from planner.localsearch import _first_visits, _or_opt, _two_opt
+from planner.localsearch import _dense_polish, _first_visits, _or_opt, _two_opt
 from planner.tsp import PAPER_START_CITIES, tsp_order
 
 Cell = tuple[int, int]
@@ -44,6 +44,10 @@ Method = Literal["default", "paper"]
 
 SUBSET_TSP_MAX_CELLS = 1500
 """Largest disconnected region solved as a TSP over a dense geodesic matrix."""
+
+DENSE_MAX_CELLS = 800
+"""Largest region whose walk is also polished on its dense geodesic matrix (k^2 memory and
+O(k^2) numpy per sweep; bigger regions keep the neighbour-list search)."""
 
 DEFAULT_TURN_WEIGHT = 0.1
 """A 90° turn counts as a tenth of a cell move: enough to break ties, never to add moves."""
@@ -135,8 +139,28 @@ def tour(
         ]
         improved = _two_opt(lat, min(walks, key=score), region, s)
         candidates.append(_expand(lat, _or_opt(lat, _first_visits(improved, region, s))))
+        walk = min(candidates, key=score)
+        # N-1 moves from a start inside the region (or the walk in plus N-1) cannot be beaten
+        floor_moves = k - 1 + (0 if mask[start] else _steps_to(grid, mask, start))
+        if k <= DENSE_MAX_CELLS and len(walk) - 1 > floor_moves:
+            candidates.append(_dense(grid, lat, walk, region, s))
     best = min(candidates, key=score)
     return [lat.cell(i) for i in best]
+
+
+def _steps_to(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> int:
+    """Geodesic steps from ``start`` to the nearest cell of ``mask``."""
+    d = grid.bfs(start)
+    return int(d[mask & (d >= 0)].min())
+
+
+def _dense(grid: Grid, lat: _Lattice, path: list[int], region: list[bool], s: int) -> list[int]:
+    """``path`` polished by full 2-opt and Or-opt on the geodesic matrix of its first visits."""
+    order = _first_visits(path, region, s)
+    cells = np.array([lat.cell(i) for i in order], dtype=np.int64)
+    d = grid.distance_matrix(cells)
+    polished = _dense_polish(d, list(range(len(order))))
+    return _expand(lat, [order[i] for i in polished])
 
 
 _FOUR = ndimage.generate_binary_structure(2, 1)
