@@ -56,7 +56,7 @@ import numpy.typing as npt
 from planner.grid import Grid
 from planner.refine import _refine
 from planner.seeds import pair_robots, spread_seeds
-from planner.shape import region_returns, smooth
+from planner.shape import region_returns
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -71,8 +71,6 @@ OFFSETS: tuple[Cell, ...] = ((1, 0), (-1, 0), (0, 1), (0, -1))
 _TOLERANCE = 1e-3
 # Work in 2x2 blocks only when each robot gets at least this many of them.
 _BLOCKS_PER_ROBOT = 8
-# Smoothing passes (each followed by a refinement) per starting partition.
-_SMOOTH_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -473,23 +471,6 @@ def _grow_and_refine(
             _refine(
                 grid, ids, cand_load, cand_owner, cand_entry, w, nbr, target, dist, step_s, extra
             )
-            # 4. tendrils to the region they poke into, then rebalance (module docstring)
-            for _ in range(_SMOOTH_ROUNDS):
-                if not smooth(nbr, cand_owner, cand_entry, members, w, cand_load, step_s):
-                    break
-                _refine(
-                    grid,
-                    ids,
-                    cand_load,
-                    cand_owner,
-                    cand_entry,
-                    w,
-                    nbr,
-                    target,
-                    dist,
-                    step_s,
-                    extra,
-                )
         # scored as the tours will walk: the returns the regions' dangling trees force
         walked = cand_load[ids] + step_s * region_returns(nbr, cand_owner, cand_entry, ids)[ids]
         score = float(walked.max())

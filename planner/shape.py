@@ -1,6 +1,5 @@
 """Region shapes the coverage tour pays for: the moves a region's dangling trees force its
-tour to walk twice, and a smoothing pass that hands one-cell tendrils to the neighbour they
-poke into (used by :mod:`planner.partition` after refinement).
+tour to walk twice (:mod:`planner.partition` scores its refined starting partitions by them).
 
 The partition's time model assumes a tour of N-1 moves (one per new cell). A region whose
 graph has *dangling trees* — one-cell-wide stubs, tendrils, a half corridor whose far end is
@@ -63,54 +62,3 @@ def region_returns(
         if e >= 0:
             out[i] = returns(nbr, owner == i, e)
     return out
-
-
-def smooth(
-    nbr: IntArray,
-    owner: IntArray,
-    entry_nodes: IntArray,
-    members: IntArray,
-    w: npt.NDArray[np.float64],
-    load: npt.NDArray[np.float64],
-    step_s: float,
-) -> int:
-    """Hand one-cell tendrils to the region they poke into, in place, among the ``members``
-    (one free component); returns cells moved.
-
-    A leaf of region A (one A-neighbour, not A's entry) that has at least two neighbours in a
-    region B goes to B: A keeps its connectivity (a leaf is no cut cell), B gains a cell that
-    is no leaf of B, and A's tour no longer walks in and back out for it (one return saved, see
-    :func:`returns`). The move is made only when B's load after it stays below the larger of
-    the pair's loads before it plus that saved return, so the balance the refinement reached
-    is kept. Tendrils peel from the tip inwards; every move lowers the count of (region, leaf)
-    pairs, so it ends."""
-    entries = set(int(e) for e in entry_nodes.tolist() if e >= 0)
-    valid = nbr >= 0
-    moved = 0
-    for _ in range(len(owner)):
-        lab_nb = np.where(valid, owner[np.maximum(nbr, 0)], -2)
-        own = (lab_nb == owner[:, None]).sum(axis=1)
-        leaves = members[(owner[members] >= 0) & (own[members] == 1)]
-        changed = False
-        for c in leaves.tolist():
-            a = int(owner[c])
-            if c in entries:
-                continue
-            # the labels as they are now: earlier moves of this sweep may have changed them
-            labs = owner[nbr[c][nbr[c] >= 0]]
-            if int((labs == a).sum()) != 1:
-                continue
-            counts = np.bincount(labs[labs != a], minlength=0) if np.any(labs != a) else None
-            if counts is None or counts.max() < 2:
-                continue
-            b = int(counts.argmax())
-            if load[b] + w[c] > max(load[a], load[b]) + step_s:
-                continue
-            owner[c] = b
-            load[a] -= w[c]
-            load[b] += w[c]
-            moved += 1
-            changed = True
-        if not changed:
-            break
-    return moved

@@ -82,3 +82,25 @@ def test_warehouse_docks_along_one_wall_leave_no_robot_boxed_in() -> None:
     part = partition(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
     assert part.times_s.min() >= 0.9 * part.times_s.mean()
     assert part.makespan_s <= 1.10 * part.lower_bound_s
+
+
+PLAN_CORPUS = sorted((Path(__file__).parent / "corpus" / "plan").glob("*.json"))
+# The whole plan (partition + tours, turns free so the bound is true) against its bound.
+PLAN_OVER_BOUND = 1.10
+BALANCE = (0.5, 1.10)
+
+
+@pytest.mark.parametrize("path", PLAN_CORPUS, ids=[p.stem for p in PLAN_CORPUS])
+def test_whole_plan_on_corpus_floors_is_near_its_bound(path: Path) -> None:
+    # Floors the random property found with tours 10-14 % over the bound (one-cell tendrils
+    # and stubs the N-1 estimate ignored, walks left long by neighbour-list local search).
+    f = Floor.load(path)
+    p = plan(f.grid, f.dirt(), list(f.starts), turn_s=0.0)
+    times = np.array([r.time_s for r in p.robots])
+    assert p.makespan_s <= PLAN_OVER_BOUND * p.lower_bound_s, (f.name, times, p.lower_bound_s)
+    assert BALANCE[0] * times.mean() <= times.min()
+    assert times.max() <= BALANCE[1] * times.mean()
+
+
+def test_plan_corpus_is_present() -> None:
+    assert len(PLAN_CORPUS) >= 4
