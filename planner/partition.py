@@ -40,7 +40,10 @@ Default method, per component:
    every robot a share and charge it the commute to it, across other regions;
 3. refinement by subtree moves between neighbouring regions (transfer, keep, chain,
    relocate; see :mod:`planner.refine`) until the makespan is within 1.001 x the bound or no
-   move lowers the largest load it touches.
+   move lowers the largest load it touches. The refined starting partitions are compared as
+   the tours will walk them: each robot's T_i plus ``step_s`` times the returns its region's
+   dangling trees force (one-cell stubs and tendrils a tour walks in and back out of, see
+   :mod:`planner.shape`), which the N-1 estimate does not see; ``times_s`` stay T_i.
 """
 
 from __future__ import annotations
