@@ -40,7 +40,10 @@ Default method, per component:
    every robot a share and charge it the commute to it, across other regions;
 3. refinement by subtree moves between neighbouring regions (transfer, keep, chain,
    relocate; see :mod:`planner.refine`) until the makespan is within 1.001 x the bound or no
-   move lowers the largest load it touches.
+   move lowers the largest load it touches. The refined starting partitions are compared as
+   the tours will walk them: each robot's T_i plus ``step_s`` times the returns its region's
+   dangling trees force (one-cell stubs and tendrils a tour walks in and back out of, see
+   :mod:`planner.shape`), which the N-1 estimate does not see; ``times_s`` stay T_i.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ import numpy.typing as npt
 from planner.grid import Grid
 from planner.refine import _refine
 from planner.seeds import pair_robots, spread_seeds
+from planner.shape import region_returns
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -470,7 +474,9 @@ def _grow_and_refine(
             _refine(
                 grid, ids, cand_load, cand_owner, cand_entry, w, nbr, target, dist, step_s, extra
             )
-        score = float(cand_load[ids].max())
+        # scored as the tours will walk: the returns the regions' dangling trees force
+        walked = cand_load[ids] + step_s * region_returns(nbr, cand_owner, cand_entry, ids)[ids]
+        score = float(walked.max())
         if best is None or score < best[0]:
             best = (score, cand_owner, cand_load, cand_entry)
         if score <= target:
