@@ -22,7 +22,7 @@ import structlog
 from controller.app.commands import command
 from controller.app.control import ControlServer
 from controller.fleet.fleet import Fleet
-from controller.fleet.keepout import set_operator_zones, stored_zones
+from controller.fleet.keepout import config_zones, set_operator_zones, stored_zones
 from controller.fleet.options import FleetOptions
 from controller.robot.linkconfig import STREAM_PERIOD_S
 from controller.runtime.clock import Clock, LoopClock, ScaledClock
@@ -100,7 +100,7 @@ def _options_of(cfg: FleetConfig) -> FleetOptions:
         charged_frac=cfg.battery.resume_above_pct / 100.0,
         dwell_table=DwellTable(cfg.dwell.edges, cfg.dwell.seconds),
         dirt_detect=cfg.dirt_detect,
-        keepout=tuple(k.bounds() for k in cfg.keepout),
+        keepout=config_zones(cfg.keepout),
     )
 
 

@@ -13,13 +13,20 @@ import dataclasses
 import math
 from typing import Any, Protocol
 
+import numpy as np
+
 from controller.fleet.options import FleetOptions
+from controller.runtime.config import Keepout, KeepoutPolygon
 from controller.runtime.store import Store
 
 #: Where the operator's zones are kept in the store.
 KEEPOUT_KEY = "keepout:operator"
 #: More zones than this is a mistake (a script gone wrong), not a floor.
 MAX_ZONES = 256
+#: A config polygon is kept out of as rectangles this tall (rows of the map's own 5 cm cells):
+#: the fleet's grids take rectangles, and a polygon's bounding box would also close the floor
+#: beside a slanted or L-shaped zone.
+POLYGON_STEP_M = 0.05
 
 Zone = tuple[float, float, float, float]  # x0, y0, x1, y1 in map metres
 
@@ -78,3 +85,52 @@ def set_operator_zones(host: KeepoutHost, zones: tuple[Zone, ...]) -> None:
 
 def as_json(zones: tuple[Zone, ...]) -> list[list[float]]:
     return [list(z) for z in zones]
+
+
+def config_zones(keepouts: tuple[Keepout, ...], step: float = POLYGON_STEP_M) -> tuple[Zone, ...]:
+    """The config's ``[[keepout]]`` as rectangles: each rectangle itself, each polygon as
+    :func:`polygon_rectangles`."""
+    out: list[Zone] = []
+    for k in keepouts:
+        if isinstance(k, KeepoutPolygon):
+            out.extend(polygon_rectangles(k.points, step))
+        else:
+            out.append(k.bounds())
+    return tuple(out)
+
+
+def polygon_rectangles(points: tuple[tuple[float, float], ...], step: float) -> list[Zone]:
+    """Rectangles, one per run of ``step`` squares in a row, that together cover the polygon:
+    every square whose centre lies inside it (even-odd rule) or that one of its edges crosses.
+    All of the polygon is covered, and at most a square's width beyond its outline."""
+    if len(points) < 3 or not step > 0:
+        raise ValueError(f"a polygon needs 3 or more points and step > 0, got {points!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    x0, y0 = pts.min(axis=0)
+    cols = max(1, math.ceil((pts[:, 0].max() - x0) / step))
+    rows = max(1, math.ceil((pts[:, 1].max() - y0) / step))
+    cx = x0 + (np.arange(cols) + 0.5) * step
+    cy = y0 + (np.arange(rows) + 0.5) * step
+    gx, gy = np.meshgrid(cx, cy)  # [row, col], row 0 at the bottom
+    inside = np.zeros(gx.shape, dtype=bool)
+    on_edge = np.zeros(gx.shape, dtype=bool)
+    for (ax, ay), (bx, by) in zip(pts, np.roll(pts, -1, axis=0), strict=True):
+        crosses = (ay > gy) != (by > gy)  # the edge spans this row's height (half-open)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            at_x = ax + (gy - ay) * (bx - ax) / (by - ay)
+        inside ^= crosses & (gx < at_x)
+        # The edge's own squares, so a sliver thinner than a square is never missed.
+        n = max(2, math.ceil(math.hypot(bx - ax, by - ay) / (step / 4)) + 1)
+        ex, ey = np.linspace(ax, bx, n), np.linspace(ay, by, n)
+        c = np.clip(((ex - x0) / step).astype(np.int64), 0, cols - 1)
+        r = np.clip(((ey - y0) / step).astype(np.int64), 0, rows - 1)
+        on_edge[r, c] = True
+    inside |= on_edge
+    out: list[Zone] = []
+    for r in range(rows):
+        row = np.concatenate(([False], inside[r], [False]))
+        edges = np.flatnonzero(row[1:] != row[:-1])
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            lo_x, hi_x = float(x0 + a * step), float(x0 + b * step)
+            out.append((lo_x, float(y0 + r * step), hi_x, float(y0 + (r + 1) * step)))
+    return out

@@ -273,7 +273,14 @@ def test_keepouts_are_typed_and_reach_the_fleet() -> None:
         KeepoutRect(4.0, 2.0, 5.5, 3.0, "loading pit"),
         KeepoutPolygon(((8.0, 1.0), (9.5, 1.0), (9.5, 2.5)), "stairwell"),
     )
-    assert options_of(cfg).keepout == ((4.0, 2.0, 5.5, 3.0), (8.0, 1.0, 9.5, 2.5))
+    zones = options_of(cfg).keepout
+    assert zones[0] == (4.0, 2.0, 5.5, 3.0)
+    # The stairwell's triangle as rows of rectangles inside its bounding box, not the box.
+    stairs = zones[1:]
+    assert len(stairs) == 30 and all(
+        8.0 <= x0 < x1 <= 9.5 and 1.0 <= y0 < y1 <= 2.5 + 1e-9 for x0, y0, x1, y1 in stairs
+    )
+    assert sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in stairs) < 0.7 * 1.5 * 1.5
     assert options_of(parse_config(copy.deepcopy(GOOD))).keepout == ()
 
 
