@@ -236,12 +236,8 @@ class Localizer:
         found = self.relocalize_candidates(scan, near)
         if not found:
             return self.pose.copy(), 0.0
-        m = found[0]
-        self.pose = m.pose.copy()
-        self.covariance = m.covariance
-        self.confidence = m.score
-        self._low = 0 if m.score >= self.config.lost_threshold else self._low
-        return self.pose.copy(), m.score
+        self._adopt(found[0])
+        return self.pose.copy(), self.confidence
 
     def settle(self, scan: Scan) -> tuple[F64, float]:
         """Refine the current pose on ``scan`` with no odometry prior, and adopt the result if
@@ -253,12 +249,16 @@ class Localizer:
         m = refine(self.field, pts, self.pose)
         moved = float(np.hypot(*(m.pose[:2] - self.pose[:2])))
         if m.score >= self.confidence and moved <= 2.0 * self.resolution:
-            self.pose = m.pose.copy()
-            self.pose[2] = float(wrap(self.pose[2]))
-            self.covariance = m.covariance
-            self.confidence = m.score
-            self._low = 0 if m.score >= self.config.lost_threshold else self._low
+            self._adopt(m)
         return self.pose.copy(), self.confidence
+
+    def _adopt(self, m: Match) -> None:
+        """Take a search's or a refinement's answer as the pose (heading wrapped)."""
+        self.pose = m.pose.copy()
+        self.pose[2] = float(wrap(self.pose[2]))
+        self.covariance = m.covariance
+        self.confidence = m.score
+        self._low = 0 if m.score >= self.config.lost_threshold else self._low
 
     def relocalize_candidates(
         self, scan: Scan, near: tuple[float, float, float] | None = None
