@@ -13,7 +13,13 @@ unswept, keeps each contour's stretch from its first to its last such side (the 
 along other robots' cells, not walls) and joins the stretches by shortest paths, nearest
 first.  A wall side is a cell's edge towards a cell that is not free (a wall, a machine, a
 no-go zone, the map's edge); edges towards free cells of other regions are not walls.
-planner.plan appends the walk to each robot's tour, so its time counts in the robot's.
+
+:func:`walk_first` is how planner.plan uses it: the walk from the robot's start first, then
+a tour of only the region's cells the walk did not pass, so its time counts in the robot's.
+A walk appended after a full tour drives every wall cell twice (once in its lane, once along
+its wall); walked first, the wall cells are done and the tour leaves them out.  On the
+factory's arm (c) (docs/results.md §3) the appended walk cost 86 s of 411 for the same dirt
+the walk first leaves in 343 s.
 """
 
 from __future__ import annotations
@@ -193,3 +199,20 @@ def edge_walk(
             if c != walk[-1]:
                 walk.append(c)
     return walk
+
+
+def walk_first(
+    grid: Grid, region: npt.NDArray[np.bool_], start: Cell
+) -> tuple[list[Cell], npt.NDArray[np.bool_]]:
+    """The region's edge walk from ``start`` (:func:`edge_walk`) and the region's cells it
+    does not pass, for a tour from the walk's last cell (module docstring).
+
+    Every cell the walk drives through is passed under the head, its joins' cells too, so
+    none of them needs the tour; a cell the walk passes with no wall beside it is one the
+    tour would only have driven through again.
+    """
+    walk = edge_walk(grid, region, start)
+    rest = np.asarray(region, dtype=bool) & grid.free
+    for c in walk:
+        rest[c] = False
+    return walk, rest

@@ -45,9 +45,10 @@ import numpy as np
 import numpy.typing as npt
 
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL, DwellTable
-from planner.edges import brushed_sides, edge_walk
+from planner.edges import walk_first
 from planner.grid import Grid
 from planner.partition import METHODS, IntArray, Partition, neighbour_table, partition
+from planner.tour import Method as TourMethod
 from planner.tour import path_turns, tour
 
 Cell = tuple[int, int]
@@ -262,9 +263,9 @@ def plan_remaining(
     Robots may cross cells already done; those cost nothing in the partition, so the regions
     balance the remaining work, and each path visits only its region's remaining cells.
 
-    ``edges`` ends each robot's path
-    with an edge pass (planner.edges): past every wall side of its region that its tour does
-    not already pass with the wall on the robot's right, where the side brush is.  Its moves
+    ``edges`` starts each robot's path with an edge pass (planner.edges.walk_first): past
+    every wall side of its region with the wall on the robot's right, where the side brush
+    is, and then tours only the cells the pass did not drive through.  Its moves
     and turns count in the robot's time, and so in the overhead fed back to the partition
     (module docstring), which balances the regions with it.  (Weighing the wall cells more in
     the partition's cost instead starved robots on random floors: the partition's block pass
@@ -368,12 +369,15 @@ def _robot_plan(
     start = (int(start[0]), int(start[1]))
     mine = (part.labels == i) & must
     region_cells = np.argwhere(mine)
-    path = tour(
-        grid, region_cells, start, method="paper" if method == "paper" else "default", seed=seed
-    )
-    if edges and len(region_cells) and path:
-        walk = edge_walk(grid, mine, path[-1], skip=brushed_sides(grid, path))
-        path = [*path, *walk[1:]]
+    how: TourMethod = "paper" if method == "paper" else "default"
+    if edges and len(region_cells):
+        # The walls first, then the rest (planner.edges.walk_first).
+        walk, rest = walk_first(grid, mine, start)
+        path = (
+            [*walk, *tour(grid, rest, walk[-1], method=how, seed=seed)[1:]] if rest.any() else walk
+        )
+    else:
+        path = tour(grid, region_cells, start, method=how, seed=seed)
     seen: set[Cell] = set()
     dwells = []
     for c in path:

@@ -54,8 +54,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--edges",
-        action="store_true",
-        help="arm (c) with edge passes along the walls (planner.edges)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="arm (c) with edge passes along the walls, the fleet's default (planner.edges)",
     )
     parser.add_argument(
         "--closed-loop",

@@ -27,7 +27,7 @@ class ArmSpec:
     survey_dir: str | None = None  # where this fleet arm's survey of this run is kept
     explore: bool = False  # the fleet maps the world itself instead of being given the plan
     # The levers of arm (c) (docs/results.md): edge passes, closed-loop Dirt Detect.
-    edges: bool = False
+    edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False
 
     def __post_init__(self) -> None:

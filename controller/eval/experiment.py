@@ -114,7 +114,7 @@ class ExperimentConfig:
     jobs: int = field(default_factory=default_jobs)
     live_dirt: bool = False
     explore: bool = False
-    edges: bool = False  # arm (c)'s edge passes
+    edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False  # arm (c)'s closed-loop Dirt Detect
 
     def __post_init__(self) -> None:
@@ -152,7 +152,7 @@ def replay_argv(spec: ArmSpec, out_dir: Path, survey_only: bool = False) -> list
     if spec.explore:
         argv.append("--explore")
     if spec.arm == "c" and not survey_only:
-        argv += (["--edges"] if spec.edges else []) + (
+        argv += (["--edges"] if spec.edges else ["--no-edges"]) + (
             ["--closed-loop"] if spec.closed_loop else []
         )
     return argv

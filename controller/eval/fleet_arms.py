@@ -72,7 +72,7 @@ def survey_seed(seed: int) -> int:
 
 
 def fleet_options(
-    world: str, seed: int, method: str, *, edges: bool = False, closed_loop: bool = False
+    world: str, seed: int, method: str, *, edges: bool = True, closed_loop: bool = False
 ) -> Any:
     """The fleet's options for an arm: the paper's (b) or cleanfleet's (c), whose levers
     ``edges`` (edge passes) and ``closed_loop`` (closed-loop Dirt Detect) the experiment can

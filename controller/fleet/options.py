@@ -64,11 +64,12 @@ class FleetOptions:
     #: (0.20 m the same: where the robot fits bounds it), in 371, 371 and 374 s and 336, 336
     #: and 338 mAh.  (With the cells at the map's corner, 0.15 m had cost 29 % more time.)
     hug_reach_m: float = 0.16
-    #: End each robot's tour with an edge pass past the walls its tour did not pass with the
-    #: wall on its right, where the side brush is (planner.edges; docs/physics.md §5).  Off by
-    #: default: on the calibrated head it took 0.7-1.4 points of dirt off (c) for 20-40 % more
-    #: time and a third more battery (docs/results.md §3-4).
-    edge_passes: bool = False
+    #: Start each robot's clean with an edge pass along every wall of its region with the wall
+    #: on its right, where the side brush is, and tour only the cells the pass did not drive
+    #: (planner.edges.walk_first; docs/physics.md §5).  Arm (c) of the experiment, runs 0-1
+    #: of the factory and run 0 of the workshop (docs/results.md §3): 0.7-1.5 points less
+    #: dirt left, -66..+37 s and -28..+37 mAh.
+    edge_passes: bool = True
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.

@@ -1,6 +1,7 @@
 """Tests the edge passes: the walk passes every wall side of a region with the wall on its
 right (but a dead end's far face), steps between 4-neighbours, and skips what the tour
-already swept; planner.plan appends it and counts it in the robot's time."""
+already swept; planner.plan drives it first, tours only what it left, and counts both in the
+robot's time."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.edges import DIRS, brushable_sides, brushed_sides, edge_walk, right_of, wall_sides
+from planner.edges import (
+    DIRS,
+    brushable_sides,
+    brushed_sides,
+    edge_walk,
+    right_of,
+    walk_first,
+    wall_sides,
+)
 from planner.grid import Grid
 from planner.plan import plan
 from planner.tour import path_turns
@@ -114,7 +123,24 @@ def test_walls_next_to_another_robots_cells_are_not_walls() -> None:
     assert {c for c in walk} <= {(r, c) for r in range(2) for c in range(3)}
 
 
-def test_plan_with_edges_appends_the_walk_and_counts_its_time() -> None:
+@settings(max_examples=80, deadline=None)
+@given(floors())
+def test_walking_the_walls_first_leaves_the_tour_only_what_it_did_not_pass(
+    f: tuple[Grid, np.ndarray, Cell],
+) -> None:
+    grid, region, start = f
+    walk, rest = walk_first(grid, region, start)
+    assert walk[0] == start and _adjacent(walk)
+    passed = np.zeros_like(region)
+    for c in walk:
+        passed[c] = True
+    # Every region cell is either passed by the walk or left for the tour, never both.
+    assert not (rest & passed).any()
+    assert ((rest | passed) >= region).all()
+    assert not (rest & ~region).any()
+
+
+def test_plan_with_edges_walks_the_walls_first_and_counts_its_time() -> None:
     grid = Grid.from_strings(
         ["..........", "..##......", "..##...#..", "..........", ".........."],
         cell_size=0.3,
@@ -133,6 +159,11 @@ def test_plan_with_edges_appends_the_walk_and_counts_its_time() -> None:
         assert not missed, (r.name, missed)
         expect = r.moves * step_s + path_turns(list(r.path)) * 1.0 + sum(r.dwell_s)
         assert abs(r.time_s - expect) < 1e-9
-        # Dwell is spent once per region cell, on the tour, never on the edge pass.
+        # Every region cell is driven, and its dwell spent once, on its first visit.
+        assert set(r.region) <= set(r.path)
         assert sum(d > 0 for d in r.dwell_s) <= len(r.region)
-    assert sum(len(r.path) for r in edged.robots) > sum(len(r.path) for r in bare.robots)
+        assert r.path[0] == r.start
+    # The walk drives the wall cells once: the plan is longer than the bare tours by its joins
+    # and its turns round corners, not by a second lap of the walls.
+    bare_moves = sum(r.moves for r in bare.robots)
+    assert bare_moves < sum(r.moves for r in edged.robots) < 1.6 * bare_moves

@@ -15,7 +15,9 @@ WORLD = str(DEFAULT_WORLD)
 
 def test_fleet_options_follow_the_levers() -> None:
     c = fleet_options(WORLD, 1, "default")
-    assert not c.edge_passes and not c.dirt_detect.enabled
+    assert c.edge_passes and not c.dirt_detect.enabled  # the fleet's defaults
+    c = fleet_options(WORLD, 1, "default", edges=False)
+    assert not c.edge_passes
     c = fleet_options(WORLD, 1, "default", edges=True, closed_loop=True)
     assert c.edge_passes and c.dirt_detect.enabled
     b = fleet_options(WORLD, 1, "paper", edges=True, closed_loop=True)
@@ -28,6 +30,8 @@ def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
     assert "--edges" in argv and "--closed-loop" in argv
     assert "--edges" not in replay_argv(c, tmp_path, survey_only=True)
     plain = replay_argv(ArmSpec("c", 5, world=WORLD), tmp_path)
-    assert "--edges" not in plain and "--closed-loop" not in plain
+    assert "--edges" in plain and "--closed-loop" not in plain  # the fleet's defaults
+    bare = replay_argv(ArmSpec("c", 5, world=WORLD, edges=False), tmp_path)
+    assert "--no-edges" in bare
     b = ArmSpec("b", 5, world=WORLD, edges=True, closed_loop=True)
     assert "--edges" not in replay_argv(b, tmp_path)
