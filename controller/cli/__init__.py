@@ -50,6 +50,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("map-save", "oneshot", "write the fleet's map (ROS map_server YAML + PGM)"),
     ("keepout", "oneshot", "list the no-go zones, or set the operator's own (kept in the store)"),
     ("plan", "plan", "offline planner: map + dirt -> regions, tours, dwell (JSON + PNG)"),
+    ("replay", "replay", "a recording.mcap's truth-scored exports: localization CSV, pictures"),
     ("sim-world", "sim_world", "serve a simulated world's robots and lasers on sockets or ptys"),
     ("fake-robot", "fake_robot", "serve one virtual Create 2 on TCP (like a ser2net raw bridge)"),
     ("slam", "slam", "offline SLAM on a CARMEN log"),

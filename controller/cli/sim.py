@@ -6,9 +6,12 @@ controller, two processes.
 This process is the controller: one :class:`~controller.fleet.fleet.Fleet` against those URLs on a
 clock scaled by ``--speed``, through survey → plan → clean → dock, with live progress on the
 terminal.  At the end (or on Ctrl-C or an error) every robot gets Drive 0, Start and Stop, the
-world is stopped, and the run directory is written: map, dirt map, partition, tours, dwell
-map, timelines and ``report.json`` (localization and dirt scored against the world's ground
-truth side file, which only this report reads).
+world is stopped, and the run directory is written: ``recording.mcap``, map, dirt map,
+partition, tours, dwell map, timelines and ``report.json``.  The world's ground truth comes to
+this process through its side file (``truth.jsonl``, the live transport: read at start for the
+clock offset and at the end); it goes into the recording, and the localization and dirt
+scores, ``localization.csv`` and the truth pictures are made from the recording as read back
+(:mod:`controller.eval.replay`).  The side file is deleted once the recording holds it.
 """
 
 from __future__ import annotations
@@ -261,6 +264,7 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
 async def _control(
     args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
 ) -> dict[str, Any]:
+    from controller.eval.replay import TRUTH_TOPIC, read_recording
     from controller.eval.runreport import write_run_dir
     from controller.eval.truthscore import read_truth
     from controller.sim.worldfile import keepout_of
@@ -295,8 +299,8 @@ async def _control(
     fleet = Fleet(specs, store, clock=clock, options=options, publish=publish)
     from controller.eval.recording import FILE_NAME, Recording
 
-    # Beside truth.jsonl: the mission's scans, odometry and poses as they come (an MCAP file
-    # that Foxglove opens); the truth, dirt, map and plan are added at the end.
+    # The mission's scans, odometry and poses as they come (an MCAP file that Foxglove
+    # opens); the matched poses, truth, dirt, map and plan are added at the end.
     recording = Recording(out / FILE_NAME, fleet, scan_hz=args.record_scan_hz)
     recording.attach()
 
@@ -357,8 +361,10 @@ async def _control(
         with contextlib.suppress(asyncio.CancelledError):
             summary = await mission_task
     except BaseException:
-        # No report follows: close the recording with what it has, a valid file.
-        await recording.finish(None)
+        # No report follows: close the recording with what it has, a valid file (the truth
+        # file stays beside it).
+        truth = read_truth(truth_path) if truth_path.exists() else []
+        await recording.finish(None, truth=truth, clock_offset=offset)
         raise
     finally:
         # Safe exit first: Drive 0, Start (Passive), Stop on every robot, store flushed.
@@ -378,12 +384,16 @@ async def _control(
         clock_offset=offset,
         dirt=await store.dirt_history(since=since),
     )
+    # The report's truth is the recording's: read back, it is what the pictures, the CSV
+    # and the scores are made from; the side file was only the way here.
+    record = await asyncio.to_thread(read_recording, out / FILE_NAME)
+    if record.messages.get(TRUTH_TOPIC, 0) == len(truth):
+        truth_path.unlink(missing_ok=True)
     report = write_run_dir(
         out,
         fleet,
         mission,
-        truth=truth,
-        clock_offset=offset,
+        record=record,
         wall_s=wall,
         extra={
             "speed": args.speed,

@@ -3,7 +3,9 @@
 Starts :class:`controller.sim.inprocess.SimWorld` on a (scaled) real-time clock and serves
 each robot's Create 2 OI and URG-04LX laser as its own ``socket://`` endpoint (like ser2net
 on a real robot) or pty, prints one JSON line describing them, and serves until SIGTERM or
-SIGINT.  Ground truth goes to a JSON-lines side file for evaluation only.
+SIGINT.  Ground truth goes to a JSON-lines side file, for evaluation only: the live transport
+to ``cleanfleet sim``, which records it into the run's MCAP file (what the run's scores and
+pictures are then made from) and deletes the side file.
 
 With ``--control-stdin`` it also reads JSON-line commands on stdin and answers each with one
 JSON line on stdout (after the first line); end of stdin stops the world, so a world whose

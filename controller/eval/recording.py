@@ -1,6 +1,10 @@
 """Records one mission as an MCAP file that Foxglove opens: each robot's scans, odometry and
-estimated pose as it runs, then its true poses (in simulation), the dirt readings, the map,
-the dirt map and the plan.
+estimated pose as it runs, then its matched poses, the simulator's truth (in simulation), the
+dirt readings, the map, the dirt map and the plan.
+
+The file is the run's source of truth after the fact: the run directory's localization and
+dirt-left pictures, ``localization.csv`` and the truth-scored figures of ``report.json`` are
+made from it as read back (:mod:`controller.eval.replay`), not from the simulator's side file.
 
 Every message is JSON with a JSON schema, the Foxglove ones where one fits
 (``foxglove.LaserScan``, ``foxglove.PoseInFrame``, ``foxglove.FrameTransform``,
@@ -11,8 +15,12 @@ keeps), so the dirt readings of the store and the scans of the run share one tim
 Topics: ``/ROBOT/scan`` (frame ``ROBOT/base_link``), ``/ROBOT/odom`` (the wheels' pose,
 frame ``ROBOT/odom``), ``/ROBOT/pose`` (the localizer's, frame ``map``), ``/tf``
 (``map`` -> ``ROBOT/base_link`` at each estimated pose, so the 3D panel draws the scans on the
-map), ``/ROBOT/truth`` (the simulator's pose, frame ``map``), ``/ROBOT/dirt``, ``/map``,
-``/dirt/expected`` and ``/plan/ROBOT`` (the tour's cell centres).
+map), ``/ROBOT/match`` (each pose the localizer matched, with its controller time and the
+scan's laser stamp), ``/ROBOT/truth`` (the simulator's pose, frame ``map``), ``/sim/truth``
+(the simulator's whole truth record: poses, laser clock origins, batteries, dirt totals),
+``/dirt/truth`` (the simulator's dirt per cell, when it gave one), ``/ROBOT/dirt``, ``/map``,
+``/dirt/expected`` and ``/plan/ROBOT`` (the tour's cell centres).  The metadata record
+``cleanfleet.clocks`` keeps the offset from the controller's clock to the world's.
 
 The event loop only queues: the live messages go through a bounded queue (drop-newest,
 counted) to a writer thread that encodes and writes them, so the loop never touches the disk
@@ -145,6 +153,61 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
     },
 }
+_NUM_OR_NULL = {"type": ["number", "null"]}
+SCHEMAS["cleanfleet.MatchedPose"] = {
+    "title": "cleanfleet.MatchedPose",
+    "description": "a pose the localizer matched: foxglove.PoseInFrame's fields, the "
+    "controller's time of the scan, the heading as matched (rad) and the scan's own laser "
+    "time stamp (null if none)",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": _POSE,
+        "t_controller_s": {"type": "number"},
+        "theta_rad": {"type": "number"},
+        "laser_stamp_s": _NUM_OR_NULL,
+    },
+}
+_TRUE_ROBOT = {
+    "type": "object",
+    "properties": {
+        "name": {"type": "string"},
+        "pose": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+        "laser_timer_origin_s": _NUM_OR_NULL,
+        "battery_mah": _NUM_OR_NULL,
+        "odometer_m": _NUM_OR_NULL,
+        "dirt_picked": _NUM_OR_NULL,
+    },
+    "required": ["name", "pose"],
+}
+SCHEMAS["cleanfleet.SimTruth"] = {
+    "title": "cleanfleet.SimTruth",
+    "description": "the simulator's ground truth at one world time t (s), as cleanfleet "
+    "sim-world reports it: what the run's scores and pictures are made from",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "t": {"type": "number"},
+        "robots": {"type": "array", "items": _TRUE_ROBOT},
+        "dirt": {"type": "object"},
+        "cleanable": {"type": "object"},
+        "where": {"type": "object"},
+        "dirt_grid": {
+            "type": "object",
+            "properties": {
+                "cell_m": {"type": "number"},
+                "origin": {"type": "array", "items": {"type": "number"}},
+                "rows_from_bottom": {"type": "array", "items": {"type": "array"}},
+            },
+        },
+    },
+    "required": ["t", "robots"],
+}
+#: The metadata record that keeps the clocks: ``clock_offset_s`` (world - controller time,
+#: JSON, "null" when unknown) and ``wall_offsets`` (JSON pairs: controller t, calendar - t).
+CLOCKS_METADATA = "cleanfleet.clocks"
+
 #: foxglove.NumericType
 INT8, FLOAT32 = 2, 7
 
@@ -203,6 +266,7 @@ class Recording:
         self.fleet = fleet
         self.scan_every_s = 0.0 if scan_hz == 0 else 1.0 / scan_hz
         self.stats = RecordingStats(path)
+        self._t0 = fleet.clock.now()  # matched poses from here on are this recording's
         self._last_scan: dict[str, float] = {}
         #: (controller t, wall - t) whenever that offset moved: the controller's times of the
         #: truth and the plan go onto the calendar through it (a night moves it on).
@@ -319,11 +383,16 @@ class Recording:
 
         ``truth``: the simulator's lines (world time; ``clock_offset`` = world - controller
         time, as the run report takes it); ``dirt``: the store's readings (calendar time).
-        The writing is done on a thread: the loop reads only the clock."""
+        The writing is done on a thread: the loop reads only the clock and copies each
+        robot's matched poses (those since the recording began)."""
         self.detach()
         self._wall_offset()  # the clock's offset now, for times past the last scan
         end = self.fleet.clock.wall()
-        await asyncio.to_thread(self._finish, mission, truth, clock_offset, dirt, end)
+        traces = {
+            u.name: [row for row in u.tracker.trace if row[0] >= self._t0]
+            for u in self.fleet.units.values()
+        }
+        await asyncio.to_thread(self._finish, mission, truth, clock_offset, dirt, end, traces)
         return self.stats
 
     def _finish(
@@ -333,16 +402,23 @@ class Recording:
         clock_offset: float | None,
         dirt: CellSeries | None,
         end: float,
+        traces: Mapping[str, Sequence[tuple[float, float, float, float, float]]],
     ) -> None:
         self._queue.put(None)  # after every live message: the thread writes them all first
         self._thread.join()
-        if clock_offset is not None:
-            for line in truth:
-                tw = self.wall_of(float(line["t"]) - clock_offset)
-                for r in line.get("robots", []):
-                    x, y, th = (float(v) for v in r["pose"])
-                    self._write(f"foxglove.PoseInFrame|/{r['name']}/truth", tw,
-                                {"timestamp": _stamp(tw), "frame_id": "map", "pose": _pose(x, y, th)})  # fmt: skip
+        for name, rows in traces.items():
+            for t, x, y, th, stamp in rows:
+                tw = self.wall_of(t)
+                self._write(f"cleanfleet.MatchedPose|/{name}/match", tw, {
+                    "timestamp": _stamp(tw), "frame_id": "map", "pose": _pose(x, y, th),
+                    "t_controller_s": t, "theta_rad": th, "laser_stamp_s": stamp if math.isfinite(stamp) else None,
+                })  # fmt: skip
+        if truth:
+            self._truth(truth, clock_offset, end)
+        self._writer.add_metadata(CLOCKS_METADATA, {
+            "clock_offset_s": json.dumps(clock_offset),
+            "wall_offsets": json.dumps(self._offsets),
+        })  # fmt: skip
         if dirt is not None:
             self._dirt(dirt)
         f = self.fleet
@@ -365,6 +441,27 @@ class Recording:
                                 {"timestamp": _stamp(tp), "frame_id": "map", "poses": poses})  # fmt: skip
         self._writer.finish()  # type: ignore[no-untyped-call]
         self._file.close()
+
+    def _truth(
+        self, truth: Sequence[Mapping[str, Any]], clock_offset: float | None, end: float
+    ) -> None:
+        """The simulator's lines, whole (``/sim/truth``), and as standard messages: each
+        robot's true pose and the true dirt per cell.  On the calendar through the clock
+        offset; without one (the world never answered) they are stamped at the end."""
+        for line in truth:
+            t_world = float(line["t"])
+            tw = end if clock_offset is None else self.wall_of(t_world - clock_offset)
+            self._write("cleanfleet.SimTruth|/sim/truth", tw, {"timestamp": _stamp(tw), **line})
+            for r in line.get("robots", []):
+                x, y, th = (float(v) for v in r["pose"])
+                self._write(f"foxglove.PoseInFrame|/{r['name']}/truth", tw,
+                            {"timestamp": _stamp(tw), "frame_id": "map", "pose": _pose(x, y, th)})  # fmt: skip
+            g = line.get("dirt_grid")
+            if g is not None and len(g["rows_from_bottom"]):
+                cells = np.asarray(g["rows_from_bottom"], dtype=np.float64)
+                ox, oy = (float(v) for v in g["origin"])
+                self._write("foxglove.Grid|/dirt/truth", tw,
+                            _grid(tw, cells, float(g["cell_m"]), (ox, oy, 0.0), FLOAT32))  # fmt: skip
 
     def _dirt(self, s: CellSeries) -> None:
         cells = np.asarray(s.cells).reshape(-1, 2)

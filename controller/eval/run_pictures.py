@@ -2,7 +2,9 @@
 localization error and the dirt left.
 
 PNGs for a person to look at, written into the run directory by
-:func:`controller.eval.runreport.write_run_dir`.
+:func:`controller.eval.runreport.write_run_dir`.  The localization error, its CSV and the dirt
+left are drawn from the run's recording as read back (:class:`controller.eval.replay.RunRecord`),
+not from the simulator's side file.
 """
 
 from __future__ import annotations
@@ -17,11 +19,12 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 
-from controller.eval.truthscore import _traces, _truth_tracks, laser_origins, world_times
+from controller.eval.truthscore import _truth_tracks, laser_origins, world_times
 from planner.grid import Grid
 from planner.plan import Plan
 
 if TYPE_CHECKING:
+    from controller.eval.replay import RunRecord
     from controller.fleet.fleet import Fleet
 
 F64 = npt.NDArray[np.float64]
@@ -170,18 +173,14 @@ def write_timelines(out: Path, fleet: Fleet, t0: float, t1: float) -> str:
     return "timelines.png"
 
 
-def write_localization(
-    out: Path,
-    fleet: Fleet,
-    truth: Sequence[Mapping[str, Any]],
-    clock_offset: float | None = None,
-) -> list[str]:
+def write_localization(out: Path, record: RunRecord) -> list[str]:
     """``localization.csv`` (every matched pose on both clocks, its truth and its error by
     the laser's stamps) and ``localization.png`` (each robot's error over world time): what
-    a lost robot looks like, told apart from a clock that slipped."""
+    a lost robot looks like, told apart from a clock that slipped.  All from the recording:
+    its matched poses, the simulator's truth and the clock offset it keeps."""
+    truth, traces, clock_offset = record.truth, record.traces, record.clock_offset
     tracks = _truth_tracks(truth)
     origins = laser_origins(truth)
-    traces = _traces(fleet)
     if not tracks or not origins or not any(len(t) for t in traces.values()):
         return []
     lines = ["robot,t_controller_s,t_world_s,x_m,y_m,theta_rad,truth_x_m,truth_y_m,error_m"]

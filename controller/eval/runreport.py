@@ -6,6 +6,8 @@ the tours and the dwell-time map as separate PNGs, per-robot timelines (state an
 over time; the pictures are :mod:`controller.eval.run_pictures`), and ``report.json``.
 Ground truth from the simulator (poses, dirt) is read here, after the fact, to score
 localization (:mod:`controller.eval.truthscore`) and cleaning; the controller never sees it.
+Truth, matched poses and the clock offset come from the run's recording as read back
+(:class:`controller.eval.replay.RunRecord`): the MCAP file is what the scores are made from.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ from controller.eval.run_pictures import (
 )
 from controller.eval.truthscore import (
     _rmse,
-    _traces,
     _truth_at,
     _truth_tracks,
     laser_origins,
@@ -34,6 +35,7 @@ from controller.eval.truthscore import (
 )
 
 if TYPE_CHECKING:
+    from controller.eval.replay import RunRecord
     from controller.fleet.fleet import Fleet
     from controller.mission.mission import Mission
 
@@ -44,16 +46,18 @@ def build_report(
     fleet: Fleet,
     mission: Mission,
     *,
-    truth: Sequence[Mapping[str, Any]] = (),
-    clock_offset: float | None = None,
+    record: RunRecord | None = None,
     wall_s: float | None = None,
 ) -> dict[str, Any]:
-    """``report.json``: the mission's figures, scored against ground truth when given."""
+    """``report.json``: the mission's figures, scored against the recording's ground truth
+    (its matched poses against its truth) when it has one."""
     summary = mission.summary()
     t_start = mission.started_t
     t_end = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
+    truth: Sequence[Mapping[str, Any]] = () if record is None else record.truth
+    clock_offset = None if record is None else record.clock_offset
     tracks = _truth_tracks(truth)
-    traces = _traces(fleet)
+    traces = {} if record is None else record.traces
     laser_err: dict[str, F64] = {}
     host_err: dict[str, F64] = {}
     offset = None
@@ -211,12 +215,12 @@ def write_run_dir(
     fleet: Fleet,
     mission: Mission,
     *,
-    truth: Sequence[Mapping[str, Any]] = (),
-    clock_offset: float | None = None,
+    record: RunRecord | None = None,
     wall_s: float | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write everything into ``out`` and return the report."""
+    """Write everything into ``out`` and return the report: the truth-scored parts from
+    ``record`` (the run's recording read back), the rest from the fleet and the mission."""
     from controller.mapping.mapfiles import save_ros_map
 
     out.mkdir(parents=True, exist_ok=True)
@@ -231,9 +235,10 @@ def write_run_dir(
         files += write_plan_pictures(out, mission.plan, mission.expected)
     t1 = mission.ended_t if mission.ended_t is not None else fleet.clock.now()
     files.append(write_timelines(out, fleet, mission.started_t, t1))
-    files += write_localization(out, fleet, truth, clock_offset)
-    files += write_dirt_left(out, truth)
-    report = build_report(fleet, mission, truth=truth, clock_offset=clock_offset, wall_s=wall_s)
+    if record is not None:
+        files += write_localization(out, record)
+        files += write_dirt_left(out, record.truth)
+    report = build_report(fleet, mission, record=record, wall_s=wall_s)
     if extra:
         report.update(extra)
     report["files"] = [*files, "report.json"]

@@ -112,6 +112,7 @@ def test_a_recording_holds_every_channel_as_foxglove_json(tmp_path: Path) -> Non
         "/r1/dirt": "cleanfleet.DirtReading", "/r2/dirt": "cleanfleet.DirtReading",
         "/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid", "/dirt/expected": "foxglove.Grid",
         "/plan/r1": "foxglove.PosesInFrame", "/plan/r2": "foxglove.PosesInFrame",
+        "/sim/truth": "cleanfleet.SimTruth",
     }  # fmt: skip
     assert {t: c[0] for t, c in channels.items()} == want
     assert all(c[1:] == ("jsonschema", "json") for c in channels.values())

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -13,6 +12,7 @@ import numpy.typing as npt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from controller.eval.replay import RunRecord
 from controller.eval.run_pictures import write_localization
 from controller.eval.truthscore import laser_origins, localization_scores, map_error
 
@@ -132,9 +132,7 @@ def test_a_laser_reset_mid_run_moves_the_origin() -> None:
 def test_write_localization_writes_the_csv_and_the_picture(tmp_path: Path) -> None:
     laser_t = np.arange(1.0, 95.0, 0.5)
     tr = _trace(laser_t, laser_t + 7.0, bias_m=0.05)
-    unit = SimpleNamespace(name="r1", tracker=SimpleNamespace(trace=[tuple(r) for r in tr]))
-    fleet: Any = SimpleNamespace(units={"r1": unit})
-    files = write_localization(tmp_path, fleet, _truth())
+    files = write_localization(tmp_path, RunRecord(tmp_path / "x.mcap", _truth(), {"r1": tr}))
     assert files == ["localization.csv", "localization.png"]
     assert (tmp_path / "localization.png").stat().st_size > 1000
     rows = list(csv.DictReader((tmp_path / "localization.csv").open()))
@@ -142,7 +140,7 @@ def test_write_localization_writes_the_csv_and_the_picture(tmp_path: Path) -> No
     assert {r["robot"] for r in rows} == {"r1"}
     assert all(abs(float(r["error_m"]) - 0.05) < 1e-3 for r in rows)
     # Without truth there is nothing to score and nothing is written.
-    assert write_localization(tmp_path / "none", fleet, []) == []
+    assert write_localization(tmp_path / "none", RunRecord(tmp_path, [], {"r1": tr})) == []
 
 
 def test_map_error_is_zero_for_the_world_itself_and_shows_a_shifted_map() -> None:

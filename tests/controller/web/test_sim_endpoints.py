@@ -17,6 +17,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from controller.app.control import ControlClient
+from controller.cli import main as cli_main
+from controller.eval.replay import read_recording
 
 
 def _line_with(proc: subprocess.Popen[str], prefix: str, timeout_s: float = 60.0) -> str:
@@ -71,7 +73,18 @@ def test_sim_prints_a_control_socket_and_a_dashboard_that_answer() -> None:
         assert proc.wait(60) == 1
         report = json.loads((out / "report.json").read_text())
         assert report["robots"][0]["final_state"] == "estop"
-        # The recording beside truth.jsonl, as the run report counts it.
+        # The recording, as the run report counts it: the truth is in it, and the side file
+        # the world wrote it through is gone; the CSV is what the file gives on its own.
+        assert not (out / "truth.jsonl").exists()
+        record = read_recording(out / "recording.mcap")
+        assert record.truth and record.messages["/sim/truth"] == len(record.truth)
+        if (out / "localization.csv").exists():
+            assert "localization.csv" in report["files"]
+            again = out / "again"
+            assert cli_main(["replay", str(out / "recording.mcap"), "--out", str(again)]) == 0
+            assert (again / "localization.csv").read_text() == (
+                out / "localization.csv"
+            ).read_text()
         with (out / "recording.mcap").open("rb") as f:
             summary = make_reader(f).get_summary()
         assert summary is not None and summary.statistics is not None
