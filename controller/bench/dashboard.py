@@ -10,10 +10,11 @@ fleet events queued per client and the writes.  Part of ``cleanfleet bench fleet
 from __future__ import annotations
 
 import asyncio
+import os
 import subprocess
 import sys
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,8 +27,8 @@ from controller.web.server import Dashboard
 #: browsers).
 TARGET_EXTRA_P99_MS = 0.5
 CLIENTS = 2
-#: Runs with clients, each between two without.
-ROUNDS = 3
+#: Runs with clients, each between two without: enough for a median and a spread.
+ROUNDS = 5
 
 # A reader that counts what it gets for a while, then says so on stdout.
 _READER = """
@@ -48,6 +49,11 @@ print(n, msgs)
 Probe = Callable[[float], Awaitable[dict[str, float]]]
 
 
+def _spent(samples: Sequence[float], since: int) -> list[float]:
+    """The entries of a dashboard's timing deque from index ``since`` on (ms)."""
+    return [1000.0 * v for v in list(samples)[since:]]
+
+
 async def _with_clients(dash: Dashboard, seconds: float, probe: Probe) -> dict[str, Any]:
     """Probe the loop while ``CLIENTS`` reader processes take the event stream."""
     readers = [
@@ -65,9 +71,12 @@ async def _with_clients(dash: Dashboard, seconds: float, probe: Probe) -> dict[s
                 break
             await asyncio.sleep(0.05)
         connected = len(dash.clients)
+        ticks0, writes0 = len(dash.tick_s), len(dash.write_s)
         cpu0, wall0 = time.thread_time(), time.perf_counter()
         lag = await probe(seconds)
-        cpu = 100.0 * (time.thread_time() - cpu0) / (time.perf_counter() - wall0)
+        wall = time.perf_counter() - wall0
+        cpu = 100.0 * (time.thread_time() - cpu0) / wall
+        ticks, writes = _spent(dash.tick_s, ticks0), _spent(dash.write_s, writes0)
         got = []
         for r in readers:
             out, _ = await asyncio.to_thread(r.communicate, timeout=30)
@@ -81,7 +90,15 @@ async def _with_clients(dash: Dashboard, seconds: float, probe: Probe) -> dict[s
         if not dash.clients:
             break
         await asyncio.sleep(0.05)
-    return {"lag": lag, "cpu": cpu, "connected": connected, "per_client": got}
+    return {
+        "lag": lag,
+        "cpu": cpu,
+        "connected": connected,
+        "per_client": got,
+        "ticks_ms": ticks,
+        "writes_ms": writes,
+        "dashboard_ms_per_s": (sum(ticks) + sum(writes)) / wall,
+    }
 
 
 async def _without(seconds: float, probe: Probe) -> tuple[dict[str, float], float]:
@@ -90,17 +107,41 @@ async def _without(seconds: float, probe: Probe) -> tuple[dict[str, float], floa
     return lag, 100.0 * (time.thread_time() - cpu0) / (time.perf_counter() - wall0)
 
 
+def _spread(values: Sequence[float]) -> dict[str, float | None]:
+    """Median, extremes and quartiles of a few repetitions' figures."""
+    a = np.asarray(values, dtype=np.float64)
+    if not a.size:
+        return {"median": None, "min": None, "max": None, "q1": None, "q3": None}
+    q1, med, q3 = np.percentile(a, [25, 50, 75])
+    return {
+        "median": float(med),
+        "min": float(a.min()),
+        "max": float(a.max()),
+        "q1": float(q1),
+        "q3": float(q3),
+    }
+
+
+def _pct(values: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
 async def dashboard_cost(
     fleet: Fleet, seconds: float, probe: Probe, rounds: int = ROUNDS
 ) -> dict[str, Any]:
     """Loop lag with no dashboard client and with ``CLIENTS`` of them, alternated ``rounds``
-    times in the same run (none, two, none, two, ..., none): each round's extra p99 is its
-    run with clients against the worse of the runs without on either side, so a machine whose
-    load drifts during the bench is not charged to the dashboard; the figure is their median.
-    The server listens throughout (a deployment serves it whether or not anyone looks): what
-    is compared is browsers connected or not."""
+    times in the same run (none, two, none, two, ..., none).  Each round's extra p99 is its
+    run with clients against the mean of the runs without on either side (and, as a second
+    view, against the worse of them), and its ratio to that mean, so a machine whose load
+    drifts during the bench is not charged to the dashboard; reported as the rounds' median
+    with their spread.  Beside it, what the dashboard itself spent on the loop while the
+    clients were connected (state messages built, encoded and queued; writes to the
+    browsers), the firmer figure on a loaded machine.  The server listens throughout (a
+    deployment serves it whether or not anyone looks): what is compared is browsers
+    connected or not."""
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds!r}")
+    load0 = os.getloadavg()
     dash = Dashboard(fleet, DashboardConfig(port=0))
     await dash.start()
     withouts: list[dict[str, float]] = []
@@ -117,31 +158,51 @@ async def dashboard_cost(
         cpu_without.append(cpu)
     finally:
         await dash.close()
-    extras = [
-        w["lag"]["p99_ms"] - max(withouts[i]["p99_ms"], withouts[i + 1]["p99_ms"])
-        for i, w in enumerate(withs)
+    load1 = os.getloadavg()
+    around = [(withouts[i]["p99_ms"], withouts[i + 1]["p99_ms"]) for i in range(rounds)]
+    extras = [w["lag"]["p99_ms"] - (a + b) / 2 for w, (a, b) in zip(withs, around, strict=True)]
+    extras_worse = [w["lag"]["p99_ms"] - max(a, b) for w, (a, b) in zip(withs, around, strict=True)]
+    ratios = [
+        w["lag"]["p99_ms"] / ((a + b) / 2) if a + b > 0 else None
+        for w, (a, b) in zip(withs, around, strict=True)
     ]
-    ticks = np.array(dash.tick_s, dtype=np.float64) * 1000.0
+    ticks = [v for w in withs for v in w["ticks_ms"]]
+    writes = [v for w in withs for v in w["writes_ms"]]
     extra = float(np.median(extras))
     return {
         "rounds": rounds,
+        "seconds_per_run": seconds,
+        "load_average_1min": [round(load0[0], 2), round(load1[0], 2)],
         "clients_connected": min(w["connected"] for w in withs),
         "stream_period_s": dash.period_s,
         "per_client": [c for w in withs for c in w["per_client"]],
         "events_dropped": dash.stats["events_dropped"],
-        # What one state message costs the loop (build, encode, queue for both clients): a
-        # bound on what it can add to any one lag sample, whatever else the machine does.
+        # What one state message costs the loop (build, encode, queue for both clients) and
+        # one write to one browser: bounds on what each can add to any one lag sample.
         "state_tick_ms": {
-            "p50": float(np.percentile(ticks, 50)) if len(ticks) else None,
-            "p99": float(np.percentile(ticks, 99)) if len(ticks) else None,
-            "max": float(ticks.max()) if len(ticks) else None,
+            "p50": _pct(ticks, 50),
+            "p99": _pct(ticks, 99),
+            "max": max(ticks, default=None),
             "n": len(ticks),
         },
+        "write_ms": {
+            "p50": _pct(writes, 50),
+            "p99": _pct(writes, 99),
+            "max": max(writes, default=None),
+            "n": len(writes),
+        },
+        "dashboard_loop_ms_per_s": _spread([w["dashboard_ms_per_s"] for w in withs]),
         "loop_cpu_pct_of_core_without": float(np.mean(cpu_without)),
         "loop_cpu_pct_of_core_with_clients": float(np.mean([w["cpu"] for w in withs])),
         "loop_lag_ms_without": withouts,
         "loop_lag_ms_with_clients": [w["lag"] for w in withs],
+        "p99_ms_without": _spread([x["p99_ms"] for x in withouts]),
+        "p99_ms_with_clients": _spread([w["lag"]["p99_ms"] for w in withs]),
         "extra_p99_ms_per_round": extras,
+        "extra_p99_ms_vs_worse_neighbour_per_round": extras_worse,
+        "p99_ratio_per_round": ratios,
+        "extra_p99_ms_spread": _spread(extras),
+        "p99_ratio_spread": _spread([r for r in ratios if r is not None]),
         "extra_p99_ms": extra,
         "target_extra_p99_ms": TARGET_EXTRA_P99_MS,
         "target_met": extra <= TARGET_EXTRA_P99_MS,

@@ -59,6 +59,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="revolutions the lasers skip after each one sent (default: the fleet's, 1 = 5 Hz)",
     )
     parser.add_argument(
+        "--dashboard-rounds",
+        type=int,
+        default=None,
+        help="runs with two dashboard clients, each between two without, on the first size "
+        "(default 5; 0: no dashboard phase)",
+    )
+    parser.add_argument(
         "--processes",
         type=int,
         default=None,
@@ -86,7 +93,7 @@ async def _fleet_phase(
     world: Path,
     laser_skip: int,
     processes: int,
-    dashboard: bool = False,
+    dashboard_rounds: int = 0,
 ) -> dict[str, Any]:
     from controller.fleet.fleet import Fleet
     from controller.fleet.matchpool import shared_pool
@@ -123,10 +130,10 @@ async def _fleet_phase(
             stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
             cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
             dash_cost = None
-            if dashboard:
+            if dashboard_rounds:
                 from controller.bench.dashboard import dashboard_cost
 
-                dash_cost = await dashboard_cost(fleet, seconds, _probe)
+                dash_cost = await dashboard_cost(fleet, seconds, _probe, dashboard_rounds)
 
             # Localization at its worst: every scan of every robot matched, off the loop:
             # on the fleet's threads (the baseline) and in the worker processes.
@@ -318,11 +325,16 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     procs = FleetOptions.localization_processes if args.processes is None else args.processes
     if not 1 <= procs <= 16:
         raise SystemExit(f"--processes must be in 1..16, got {args.processes!r}")
+    from controller.bench.dashboard import ROUNDS
+
+    rounds = ROUNDS if args.dashboard_rounds is None else int(args.dashboard_rounds)
+    if not 0 <= rounds <= 50:
+        raise SystemExit(f"--dashboard-rounds must be in 0..50, got {args.dashboard_rounds!r}")
     idle = await _probe(min(args.seconds, 3.0))
     fleets = []
     for n in sizes:
         # The dashboard's cost on the first (smallest) fleet: three robots by default.
-        first = n == sizes[0]
+        first = rounds if n == sizes[0] else 0
         fleets.append(await _fleet_phase(n, args.seconds, Path(DEFAULT_WORLD), skip, procs, first))
         # Each phase on a clean heap: the cyclic GC's pass over a 32-robot fleet's leftovers
         # stalled the next phase's loop by 28-54 ms, which was charged to planning.

@@ -11,7 +11,7 @@ twice a second, the dashboard four times), it misses at most a poll's worth of c
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 from controller.fleet.fleet import Fleet
@@ -35,7 +35,18 @@ class PhaseProgress:
     eta_is_bound: bool = False
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # By hand: dataclasses.asdict deep-copies field by field, and took half of a state
+        # message's build time (four a second).
+        return {
+            "mission": self.mission,
+            "phase": self.phase,
+            "done": self.done,
+            "total": self.total,
+            "unit": self.unit,
+            "fraction": self.fraction,
+            "eta_s": self.eta_s,
+            "eta_is_bound": self.eta_is_bound,
+        }
 
     def text(self) -> str:
         """``12/340 cells``, ``3 frontiers``, with the ETA: for a person."""

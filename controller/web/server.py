@@ -64,6 +64,7 @@ from controller.web.feed import (
     dirt_view,
     dumps,
     event_message,
+    lag_figures,
     map_view,
     plan_view,
     sse,
@@ -135,6 +136,9 @@ class Dashboard:
         self._closing = False
         #: Seconds each state snapshot took to build, encode and queue (``bench fleet``).
         self.tick_s: deque[float] = deque(maxlen=10_000)
+        #: Seconds each write to a browser took on the loop (taking its queue, writing it;
+        #: one that had to wait for the socket counts its wait too).
+        self.write_s: deque[float] = deque(maxlen=10_000)
         self.meter = PhaseMeter(fleet)
         #: The robots' dirt counts when the running clean began (the dirt left counts from it).
         self.clean_base: CountsBase | None = None
@@ -233,7 +237,7 @@ class Dashboard:
             if self.clients:
                 t0 = time.perf_counter()  # the machine's own cost, on the real clock
                 if n % LAG_EVERY == 0:
-                    lag = self.fleet.lag.stats()
+                    lag = lag_figures(self.fleet.lag)
                 n += 1
                 msg = sse("state", dumps(state(self.fleet, lag, self.meter)))
                 for c in self.clients:
@@ -415,9 +419,13 @@ class Dashboard:
                     self.stats["events_dropped"] += feed.dropped - reported
                     reported = feed.dropped
                     feed.push_event(sse("dropped", dumps({"events": feed.dropped})))
+                t0 = time.perf_counter()
                 data = feed.take()
                 try:
-                    await asyncio.wait_for(resp.write(data), WRITE_TIMEOUT_S)
+                    # A timeout scope, not wait_for: that made a task for every write.
+                    async with asyncio.timeout(WRITE_TIMEOUT_S):
+                        await resp.write(data)
+                    self.write_s.append(time.perf_counter() - t0)
                 except TimeoutError:
                     self.stats["slow_closed"] += 1
                     log.warning("dashboard_client_too_slow", peer=request.remote)

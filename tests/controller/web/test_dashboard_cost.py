@@ -44,9 +44,18 @@ def test_the_dashboard_phase_streams_to_two_readers_and_reports_both_sides(tmp_p
     withs, withouts = out["loop_lag_ms_with_clients"], out["loop_lag_ms_without"]
     assert isinstance(withs, list) and isinstance(withouts, list)
     assert len(withs) == 2 and len(withouts) == 3  # none, two, none, two, none
-    extras = [
-        w["p99_ms"] - max(withouts[i]["p99_ms"], withouts[i + 1]["p99_ms"])
-        for i, w in enumerate(withs)
-    ]
+    around = [(withouts[i]["p99_ms"], withouts[i + 1]["p99_ms"]) for i in range(2)]
+    extras = [w["p99_ms"] - (a + b) / 2 for w, (a, b) in zip(withs, around, strict=True)]
     assert out["extra_p99_ms_per_round"] == extras
+    assert out["extra_p99_ms_vs_worse_neighbour_per_round"] == [
+        w["p99_ms"] - max(a, b) for w, (a, b) in zip(withs, around, strict=True)
+    ]
     assert out["extra_p99_ms"] == sum(extras) / 2  # the median of two
+    spread = out["extra_p99_ms_spread"]
+    assert isinstance(spread, dict)
+    assert spread["min"] == min(extras) and spread["max"] == max(extras)
+    # The dashboard's own time on the loop: its state messages and its writes to both readers.
+    writes = out["write_ms"]
+    assert isinstance(writes, dict) and writes["n"] >= 2 * ticks["n"] - 4
+    per_s = out["dashboard_loop_ms_per_s"]
+    assert isinstance(per_s, dict) and per_s["median"] is not None and 0 < per_s["median"] < 1000
