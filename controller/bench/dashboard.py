@@ -10,6 +10,7 @@ fleet events queued per client and the writes.  Part of ``cleanfleet bench fleet
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import subprocess
 import sys
@@ -46,7 +47,11 @@ while time.monotonic() < end:
 print(n, msgs)
 """
 
-Probe = Callable[[float], Awaitable[dict[str, float]]]
+#: Runs the loop-lag probe for so many seconds: p50_ms, p99_ms, max_ms, n and, when it
+#: keeps them, ``tail_ms`` at :data:`TAIL_LEVELS`.
+Probe = Callable[[float], Awaitable[dict[str, Any]]]
+#: The percentiles of a probe's ``tail_ms`` (controller.bench.fleet's probe).
+TAIL_LEVELS = (99.0, 99.1, 99.2, 99.3, 99.4, 99.5, 99.6, 99.7, 99.8, 99.9)
 
 
 def _spent(samples: Sequence[float], since: int) -> list[float]:
@@ -72,11 +77,13 @@ async def _with_clients(dash: Dashboard, seconds: float, probe: Probe) -> dict[s
             await asyncio.sleep(0.05)
         connected = len(dash.clients)
         ticks0, writes0 = len(dash.tick_s), len(dash.write_s)
+        cpu_ticks0, cpu_writes0 = len(dash.tick_cpu_s), len(dash.write_cpu_s)
         cpu0, wall0 = time.thread_time(), time.perf_counter()
         lag = await probe(seconds)
         wall = time.perf_counter() - wall0
         cpu = 100.0 * (time.thread_time() - cpu0) / wall
         ticks, writes = _spent(dash.tick_s, ticks0), _spent(dash.write_s, writes0)
+        cpu_blocks = _spent(dash.tick_cpu_s, cpu_ticks0) + _spent(dash.write_cpu_s, cpu_writes0)
         got = []
         for r in readers:
             out, _ = await asyncio.to_thread(r.communicate, timeout=30)
@@ -98,10 +105,12 @@ async def _with_clients(dash: Dashboard, seconds: float, probe: Probe) -> dict[s
         "ticks_ms": ticks,
         "writes_ms": writes,
         "dashboard_ms_per_s": (sum(ticks) + sum(writes)) / wall,
+        "cpu_blocks_ms": cpu_blocks,
+        "dashboard_cpu_ms_per_s": sum(cpu_blocks) / wall,
     }
 
 
-async def _without(seconds: float, probe: Probe) -> tuple[dict[str, float], float]:
+async def _without(seconds: float, probe: Probe) -> tuple[dict[str, Any], float]:
     cpu0, wall0 = time.thread_time(), time.perf_counter()
     lag = await probe(seconds)
     return lag, 100.0 * (time.thread_time() - cpu0) / (time.perf_counter() - wall0)
@@ -120,6 +129,23 @@ def _spread(values: Sequence[float]) -> dict[str, float | None]:
         "q1": float(q1),
         "q3": float(q3),
     }
+
+
+def _duty_bound(
+    duty: float, a: dict[str, Any], b: dict[str, Any], block_ms: float = math.inf
+) -> float | None:
+    """How far a cost that holds the loop a share ``duty`` of the time, in blocks of at most
+    ``block_ms``, can move p99, read off the lag's tail in the runs without it on either
+    side.  It can delay only the probe's wake-ups that fall inside it (one in ``1/duty``), so
+    at most that share of the samples moves past the old p99, which becomes at worst the
+    p(99 + 100 duty) of before; and no sample is delayed by more than one block.  None
+    without the tail, or for a duty past its last level."""
+    q = 99.0 + 100.0 * duty
+    if "tail_ms" not in a or "tail_ms" not in b or q > TAIL_LEVELS[-1]:
+        return None
+    at = [float(np.interp(q, TAIL_LEVELS, x["tail_ms"])) for x in (a, b)]
+    by_tail = (at[0] + at[1]) / 2 - (float(a["p99_ms"]) + float(b["p99_ms"])) / 2
+    return min(by_tail, block_ms)
 
 
 def _pct(values: Sequence[float], q: float) -> float | None:
@@ -144,7 +170,7 @@ async def dashboard_cost(
     load0 = os.getloadavg()
     dash = Dashboard(fleet, DashboardConfig(port=0))
     await dash.start()
-    withouts: list[dict[str, float]] = []
+    withouts: list[dict[str, Any]] = []
     withs: list[dict[str, Any]] = []
     cpu_without: list[float] = []
     try:
@@ -166,6 +192,18 @@ async def dashboard_cost(
         w["lag"]["p99_ms"] / ((a + b) / 2) if a + b > 0 else None
         for w, (a, b) in zip(withs, around, strict=True)
     ]
+    # The loop thread's CPU, not the wall clock, measures the dashboard's share: another
+    # process that takes the core during a write delays the probe just as much without one.
+    bounds = [
+        _duty_bound(
+            w["dashboard_cpu_ms_per_s"] / 1000.0,
+            withouts[i],
+            withouts[i + 1],
+            max(w["cpu_blocks_ms"], default=0.0),
+        )
+        for i, w in enumerate(withs)
+    ]
+    cpu_blocks = [v for w in withs for v in w["cpu_blocks_ms"]]
     ticks = [v for w in withs for v in w["ticks_ms"]]
     writes = [v for w in withs for v in w["writes_ms"]]
     extra = float(np.median(extras))
@@ -192,6 +230,13 @@ async def dashboard_cost(
             "n": len(writes),
         },
         "dashboard_loop_ms_per_s": _spread([w["dashboard_ms_per_s"] for w in withs]),
+        "dashboard_cpu_ms_per_s": _spread([w["dashboard_cpu_ms_per_s"] for w in withs]),
+        "cpu_block_ms": {
+            "p50": _pct(cpu_blocks, 50),
+            "p99": _pct(cpu_blocks, 99),
+            "max": max(cpu_blocks, default=None),
+            "n": len(cpu_blocks),
+        },
         "loop_cpu_pct_of_core_without": float(np.mean(cpu_without)),
         "loop_cpu_pct_of_core_with_clients": float(np.mean([w["cpu"] for w in withs])),
         "loop_lag_ms_without": withouts,
@@ -203,6 +248,10 @@ async def dashboard_cost(
         "p99_ratio_per_round": ratios,
         "extra_p99_ms_spread": _spread(extras),
         "p99_ratio_spread": _spread([r for r in ratios if r is not None]),
+        # The firmer figure on a loaded machine: the bound the dashboard's own loop time puts
+        # on its extra p99 (see _duty_bound), per round and its median.
+        "extra_p99_ms_bound_from_duty_per_round": bounds,
+        "extra_p99_ms_bound_from_duty": _spread([b for b in bounds if b is not None]),
         "extra_p99_ms": extra,
         "target_extra_p99_ms": TARGET_EXTRA_P99_MS,
         "target_met": extra <= TARGET_EXTRA_P99_MS,

@@ -73,12 +73,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
-async def _probe(seconds: float) -> dict[str, float]:
+#: The lag's tail percentiles kept beside p50/p99/max: what the dashboard phase reads its
+#: bound from (a cost that takes a share f of the loop can move p99 at most to p(99 + 100 f)).
+TAIL_PERCENTILES = (99.0, 99.1, 99.2, 99.3, 99.4, 99.5, 99.6, 99.7, 99.8, 99.9)
+
+
+async def _probe(seconds: float) -> dict[str, Any]:
     probe = LagProbe(interval=0.005, window=100_000)
     probe.start()
     await asyncio.sleep(seconds)  # wall time: this is the benchmark's own stopwatch
     await probe.stop()
-    return probe.stats()
+    out: dict[str, Any] = dict(probe.stats())
+    if probe.samples:
+        a = np.fromiter(probe.samples, float) * 1000.0
+        out["tail_ms"] = [float(v) for v in np.percentile(a, TAIL_PERCENTILES)]
+    return out
 
 
 def _dock_pose(dock: Any) -> tuple[float, float, float]:

@@ -139,6 +139,10 @@ class Dashboard:
         #: Seconds each write to a browser took on the loop (taking its queue, writing it;
         #: one that had to wait for the socket counts its wait too).
         self.write_s: deque[float] = deque(maxlen=10_000)
+        #: The same, as the loop thread's CPU time: what the work itself took, without the
+        #: moments the machine gave the core to another process meanwhile.
+        self.tick_cpu_s: deque[float] = deque(maxlen=10_000)
+        self.write_cpu_s: deque[float] = deque(maxlen=10_000)
         self.meter = PhaseMeter(fleet)
         #: The robots' dirt counts when the running clean began (the dirt left counts from it).
         self.clean_base: CountsBase | None = None
@@ -235,7 +239,7 @@ class Dashboard:
         n = 0
         while True:
             if self.clients:
-                t0 = time.perf_counter()  # the machine's own cost, on the real clock
+                t0, c0 = time.perf_counter(), time.thread_time()  # on the real clock
                 if n % LAG_EVERY == 0:
                     lag = lag_figures(self.fleet.lag)
                 n += 1
@@ -243,6 +247,7 @@ class Dashboard:
                 for c in self.clients:
                     c.push_state(msg)
                 self.tick_s.append(time.perf_counter() - t0)
+                self.tick_cpu_s.append(time.thread_time() - c0)
             await asyncio.sleep(self.period_s)
 
     # -- security -----------------------------------------------------------------------------
@@ -419,13 +424,14 @@ class Dashboard:
                     self.stats["events_dropped"] += feed.dropped - reported
                     reported = feed.dropped
                     feed.push_event(sse("dropped", dumps({"events": feed.dropped})))
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 data = feed.take()
                 try:
                     # A timeout scope, not wait_for: that made a task for every write.
                     async with asyncio.timeout(WRITE_TIMEOUT_S):
                         await resp.write(data)
                     self.write_s.append(time.perf_counter() - t0)
+                    self.write_cpu_s.append(time.thread_time() - c0)
                 except TimeoutError:
                     self.stats["slow_closed"] += 1
                     log.warning("dashboard_client_too_slow", peer=request.remote)

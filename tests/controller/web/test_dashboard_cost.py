@@ -6,20 +6,12 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
-from controller.bench.dashboard import CLIENTS, dashboard_cost
+from controller.bench.dashboard import CLIENTS, TAIL_LEVELS, _duty_bound, dashboard_cost
+from controller.bench.fleet import _probe
 from controller.fleet.fleet import Fleet
 from controller.fleet.options import RobotSpec
 from controller.runtime.clock import LoopClock
-from controller.runtime.lagprobe import LagProbe
 from controller.runtime.store import Store
-
-
-async def _probe(seconds: float) -> dict[str, float]:
-    probe = LagProbe(interval=0.005)
-    probe.start()
-    await asyncio.sleep(seconds)
-    await probe.stop()
-    return probe.stats()
 
 
 def test_the_dashboard_phase_streams_to_two_readers_and_reports_both_sides(tmp_path: Path) -> None:
@@ -59,3 +51,20 @@ def test_the_dashboard_phase_streams_to_two_readers_and_reports_both_sides(tmp_p
     assert isinstance(writes, dict) and writes["n"] >= 2 * ticks["n"] - 4
     per_s = out["dashboard_loop_ms_per_s"]
     assert isinstance(per_s, dict) and per_s["median"] is not None and 0 < per_s["median"] < 1000
+    # The bound from the dashboard's share of the loop: read off the tails of the runs
+    # without it, never below their p99.
+    bounds = out["extra_p99_ms_bound_from_duty_per_round"]
+    assert isinstance(bounds, list) and len(bounds) == 2
+    assert all(b is None or b >= 0.0 for b in bounds), bounds
+
+
+def test_the_duty_bound_reads_the_tail_at_99_plus_the_share() -> None:
+    # Tails rising 1 ms per 0.1 percentile from a 5 ms (a) and a 7 ms (b) p99.
+    a = {"p99_ms": 5.0, "tail_ms": [5.0 + 10.0 * (q - 99.0) for q in TAIL_LEVELS]}
+    b = {"p99_ms": 7.0, "tail_ms": [7.0 + 10.0 * (q - 99.0) for q in TAIL_LEVELS]}
+    assert _duty_bound(0.0, a, b) == 0.0
+    assert abs((_duty_bound(0.0025, a, b) or 0.0) - 2.5) < 1e-9  # p99.25: 2.5 ms above p99
+    assert _duty_bound(0.02, a, b) is None  # past the last level kept
+    assert _duty_bound(0.001, {"p99_ms": 5.0}, b) is None  # a probe that kept no tail
+    # No sample waits longer than one block: 0.5 ms blocks move p99 by 0.5 ms at most.
+    assert _duty_bound(0.0025, a, b, block_ms=0.5) == 0.5
