@@ -25,6 +25,10 @@ clean there (D_k their total dwell, S_k the distinct start cells among them), th
 * ``max_c min_i (step_s * d(start_i, c) + dwell_c)``: someone walks to the cell farthest from
   every start and cleans it.
 
+* the commute bound of :mod:`planner.bounds` (release times and a flow test), which counts
+  that robots crowded together must walk before they can take cells no nearer robot takes;
+  computed on floors whose flow network is small enough (``planner.bounds.MAX_ARCS``).
+
 Each holds for every assignment of cells to robots and every walk, connected or not (a test
 checks it against the exhaustive optimum on small maps), so makespan / lower bound is an
 honest distance from optimal. Beyond the bridges it still assumes every cell can be reached
@@ -44,6 +48,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from planner.bounds import release_lower_bound
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL, DwellTable
 from planner.edges import brushed_sides, edge_walk
 from planner.grid import Grid
@@ -342,7 +347,9 @@ def plan_remaining(
         grid=grid,
         speed_m_s=float(speed_m_s),
         robots=robots,
-        lower_bound_s=plan_lower_bound(grid, starts, must, dwell, step_s),
+        lower_bound_s=release_lower_bound(
+            grid, starts, must, dwell, step_s, plan_lower_bound(grid, starts, must, dwell, step_s)
+        ),
         method=method,
         seed=seed,
         dwell_table=table,
