@@ -44,6 +44,9 @@ Default method, per component:
    the tours will walk them: each robot's T_i plus ``step_s`` times the returns its region's
    dangling trees force (one-cell stubs and tendrils a tour walks in and back out of, see
    :mod:`planner.shape`), which the N-1 estimate does not see; ``times_s`` stay T_i.
+   On whole blocks the refinement may also peel single blocks (any connected union of blocks
+   keeps its N-1 tour). Where the best stays above the target it is evened globally
+   (:mod:`planner.diffuse`) and refined again, kept only if its walked score is lower.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from planner.diffuse import diffuse
 from planner.grid import Grid
 from planner.refine import _refine
 from planner.seeds import pair_robots, spread_seeds
@@ -231,6 +235,7 @@ def _partition(
     extra: FloatArray,
     *,
     allow_blocks: bool,
+    whole_blocks: bool = False,
 ) -> Partition:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -304,6 +309,7 @@ def _partition(
                 entry_nodes,
                 target,
                 extra,
+                whole_blocks,
             )
 
     labels = np.full((grid.rows, grid.cols), -1, dtype=np.int64)
@@ -381,6 +387,7 @@ def _partition_blocks(
         speed_m_s,
         extra,
         allow_blocks=False,
+        whole_blocks=True,
     )
     fine = np.kron(part.labels, np.ones((2, 2), dtype=np.int64))[: grid.rows, : grid.cols]
     labels: IntArray = np.where(grid.free, fine, -1).astype(np.int64)
@@ -427,6 +434,7 @@ def _grow_and_refine(
     entry_nodes: IntArray,
     target: float,
     extra: FloatArray,
+    whole_blocks: bool = False,
 ) -> None:
     # 1. seeds: distinct cells, a robot whose dock cell is taken walks to the nearest free one
     taken: set[int] = set()
@@ -474,6 +482,22 @@ def _grow_and_refine(
             _refine(
                 grid, ids, cand_load, cand_owner, cand_entry, w, nbr, target, dist, step_s, extra
             )
+            if whole_blocks:
+                # where subtree moves stall, single blocks can still go (see _polish)
+                _refine(
+                    grid,
+                    ids,
+                    cand_load,
+                    cand_owner,
+                    cand_entry,
+                    w,
+                    nbr,
+                    target,
+                    dist,
+                    step_s,
+                    extra,
+                    peel=True,
+                )
         # scored as the tours will walk: the returns the regions' dangling trees force
         walked = cand_load[ids] + step_s * region_returns(nbr, cand_owner, cand_entry, ids)[ids]
         score = float(walked.max())
@@ -482,8 +506,39 @@ def _grow_and_refine(
         if score <= target:
             break  # already at the bound: the others cannot do better
     assert best is not None
+    if best[0] > target and len(ids) > 2:
+        best = _polish(grid, ids, best, w, nbr, target, dist, step_s, extra, whole_blocks)
     owner[members] = best[1][members]
     entry_nodes[ids] = best[3][ids]
+
+
+def _polish(
+    grid: Grid,
+    ids: IntArray,
+    best: tuple[float, IntArray, FloatArray, IntArray],
+    w: FloatArray,
+    nbr: IntArray,
+    target: float,
+    dist: FloatArray,
+    step_s: float,
+    extra: FloatArray,
+    whole_blocks: bool,
+) -> tuple[float, IntArray, FloatArray, IntArray]:
+    """Where pairwise moves stalled above the target: the best refined partition evened
+    globally by diffusion (:mod:`planner.diffuse`: one part of the floor holding more work per
+    robot than another) and refined again — and, on whole blocks, refined with single-block
+    peel moves too, with and without the diffusion. The best walked score wins, the given
+    partition included (so this never makes it worse)."""
+    tries = ([(False, True)] if whole_blocks else []) + [(True, whole_blocks)]
+    for spread, peel in tries:
+        owner, load, entry = best[1].copy(), best[2].copy(), best[3].copy()
+        if spread:
+            diffuse(ids, load, owner, entry, w, nbr)
+        _refine(grid, ids, load, owner, entry, w, nbr, target, dist, step_s, extra, peel=peel)
+        walked = load[ids] + step_s * region_returns(nbr, owner, entry, ids)[ids]
+        if float(walked.max()) < best[0]:
+            best = (float(walked.max()), owner, load, entry)
+    return best
 
 
 def _spread_start(

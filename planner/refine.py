@@ -11,6 +11,10 @@ smaller region), and only the receiver's is rebuilt. Moves, the
 heaviest region first:
 
 * transfer: a boundary subtree to a lighter neighbour, the one that best halves the gap;
+* peel: one boundary cell that is not the entry and whose removal keeps the region
+  connected (its in-region neighbours meet around it) to the lightest neighbour it touches:
+  where every boundary subtree of the BFS tree is too heavy (a neighbour touching the
+  region only near its entry, where the subtrees hold everything beyond);
 * keep: for a room entered by its door (neighbours touch it only near the root): keep a
   subtree, hand the rest, root included, to a neighbour, and commute to what is kept;
 * chain: when no pair can trade, pass load from the heaviest region to one of the lightest
@@ -76,9 +80,7 @@ class _Tree:
         loc = np.sort(np.where(nb >= 0, pos[np.maximum(nb, 0)], -1), axis=1)
         inside = loc >= 0
         indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
-        sub_adj = sp.csr_matrix(
-            (np.ones(int(indptr[-1]), dtype=np.int8), loc[inside], indptr), shape=(m, m)
-        )
+        sub_adj = sp.csr_matrix((np.ones(int(indptr[-1])), loc[inside], indptr), shape=(m, m))
         root_local = int(pos[root])
         order, pred = csgraph.breadth_first_order(
             sub_adj, root_local, directed=True, return_predecessors=True
@@ -90,9 +92,7 @@ class _Tree:
         # The BFS tree's child lists as CSR (children grouped by parent), then its preorder.
         by_parent = children[np.argsort(parents, kind="stable")]
         child_ptr = np.concatenate([[0], np.cumsum(np.bincount(parents, minlength=m))])
-        child_graph = sp.csr_matrix(
-            (np.ones(len(children), dtype=np.int8), by_parent, child_ptr), shape=(m, m)
-        )
+        child_graph = sp.csr_matrix((np.ones(len(children)), by_parent, child_ptr), shape=(m, m))
         pre = np.asarray(
             csgraph.depth_first_order(
                 child_graph, root_local, directed=True, return_predecessors=False
@@ -171,11 +171,19 @@ def _refine(
     dist: FloatArray,
     step_s: float,
     extra: FloatArray,
+    *,
+    peel: bool = False,
 ) -> None:
+    """Refine in place (module docstring); ``peel`` allows the peel move, for regions whose
+    tours do not depend on their shape (whole 2x2 blocks: a Spanning-Tree-Coverage tour of
+    N-1 moves on any connected union of them); on cells it makes ragged boundaries the tours
+    pay for."""
+
     def tree(i: int) -> _Tree:
         return _Tree(nbr, owner, i, int(entry_nodes[i]), w)
 
     trees = {int(i): tree(int(i)) for i in ids}
+    ring = _ring_table(grid) if peel else None
     budget = _MAX_MOVES_PER_ROBOT * len(ids)
     relocations = _RELOCATIONS_PER_ROBOT * len(ids)
     chains = _CHAINS_PER_ROBOT * len(ids)
@@ -202,6 +210,15 @@ def _refine(
                 load[a] -= moved_w
                 load[b] += moved_w
                 kept = trees[a].without(local)
+            elif (
+                ring is not None
+                and (peeled := _best_peel(a, trees[a], load, owner, nbr, ring, w)) is not None
+            ):
+                b, x = peeled
+                owner[x] = b
+                load[a] -= float(w[x])
+                load[b] += float(w[x])
+                kept = None  # the donor's tree changes shape: rebuilt below
             else:
                 keep = _best_keep(a, trees[a], load, owner, nbr, dist, step_s, extra)
                 if keep is None:
@@ -510,3 +527,60 @@ def _best_transfer(
     score = np.where(ok, score, np.inf)
     k = int(np.argmin(score))
     return int(cand_b[k]), int(cand_local[k])
+
+
+# The 8 cells around a cell, clockwise from north: N, NE, E, SE, S, SW, W, NW.
+_RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
+
+
+def _ring_table(grid: Grid) -> IntArray:
+    """(n_free, 8) node numbers of the cells around each free cell (``_RING``), -1 none."""
+    node = np.full((grid.rows + 2, grid.cols + 2), -1, dtype=np.int64)
+    node[1:-1, 1:-1] = grid.node_of
+    cells = grid.free_cells()
+    out = np.empty((len(cells), 8), dtype=np.int64)
+    for k, (dr, dc) in enumerate(_RING):
+        out[:, k] = node[cells[:, 0] + 1 + dr, cells[:, 1] + 1 + dc]
+    return out
+
+
+def _best_peel(
+    a: int,
+    tree: _Tree,
+    load: FloatArray,
+    owner: IntArray,
+    nbr: IntArray,
+    ring: IntArray,
+    w: FloatArray,
+) -> tuple[int, int] | None:
+    """The (receiver, cell) of the peel move (module docstring) that best evens ``a`` with a
+    lighter neighbour, or None. Removing a cell keeps its region connected when the region's
+    cells among its four neighbours are joined through the ring of eight around it (a path
+    through the cell can go round it), which is what is tested: four-neighbours in the region
+    minus the corners linking two consecutive ones, one group left."""
+    x = tree.nodes[np.arange(len(tree.nodes)) != tree.root_local]
+    if len(x) == 0:
+        return None
+    nb = nbr[x]
+    nb_owner = np.where(nb >= 0, owner[np.maximum(nb, 0)], -1)
+    nb_load = np.where((nb_owner >= 0) & (nb_owner != a), load[np.maximum(nb_owner, 0)], np.inf)
+    k = np.argmin(nb_load, axis=1)
+    b = nb_owner[np.arange(len(x)), k]
+    lb = nb_load[np.arange(len(x)), k]
+    s = w[x]
+    ok = (s > 0) & (s < load[a] - lb)
+    if not ok.any():
+        return None
+    x, b, s, lb = x[ok], b[ok], s[ok], lb[ok]
+    fg = ring[x] >= 0
+    fg &= owner[np.maximum(ring[x], 0)] == a
+    edges = fg[:, 0::2]
+    corners = fg[:, 1::2]
+    links = edges & corners & np.roll(edges, -1, axis=1)
+    groups = edges.sum(axis=1) - links.sum(axis=1)
+    simple = np.maximum(groups, 1) == 1
+    if not simple.any():
+        return None
+    score = np.where(simple, np.maximum(load[a] - s, lb + s), np.inf)
+    j = int(np.argmin(score))
+    return int(b[j]), int(x[j])
