@@ -50,7 +50,7 @@ from controller.mapping.starts import default_starts
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
 from planner.partition import lower_bound
-from planner.plan import Plan, plan
+from planner.plan import Plan, plan, plan_lower_bound
 from planner.tsp import order_length, tsp_order
 
 DEFAULT_MAPS = Path(__file__).resolve().parents[3] / "shared" / "data" / "maps"
@@ -306,11 +306,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cost = np.where(
             grid.free, grid.cell_size / DEFAULT_SPEED_M_S + PAPER_DWELL.dwell_seconds(dirt), 0.0
         )
+        # The per-component bound alone, without the commute bound (planner.bounds): how
+        # much the latter tightens it here.
+        dwell = np.where(grid.free, PAPER_DWELL.dwell_seconds(dirt), 0.0)
+        step_s = grid.cell_size / DEFAULT_SPEED_M_S
+        components_lb = plan_lower_bound(grid, starts, grid.free, dwell, step_s)
         records.append(
             {
                 "instance": name,
                 "cells": grid.n_free,
                 "robots": len(starts),
+                "lb_over_component_lb": round(ours.lower_bound_s / components_lb, 4)
+                if components_lb
+                else None,
                 "default": _summary(ours, t_ours, c_ours),
                 "paper": _summary(paper, t_paper, c_paper),
                 "metis": _metis(grid, starts, cost),
@@ -328,10 +336,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _table(records: list[dict[str, Any]]) -> str:
     head = (
-        "| instance | cells | robots | plan s (cpu) | makespan/LB | max/mean | moves/(N-1) "
+        "| instance | cells | robots | plan s (cpu) | makespan/LB | LB/old LB | max/mean "
+        "| moves/(N-1) "
         "| turns/10k moves | paper plan s | paper makespan/LB "
         "| METIS max/mean | cover moves ours / NN / N-1 | dirty TSP ours / NN / LKH |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in records:
@@ -343,7 +352,8 @@ def _table(records: list[dict[str, Any]]) -> str:
         rows.append(
             f"| {r['instance']} | {r['cells']} | {r['robots']} "
             f"| {r['default']['plan_s']} ({r['default']['plan_cpu_s']}) "
-            f"| {r['default']['makespan_over_lb']} | {r['default']['max_over_mean']} "
+            f"| {r['default']['makespan_over_lb']} | {r.get('lb_over_component_lb', '—')} "
+            f"| {r['default']['max_over_mean']} "
             f"| {r['default']['moves_over_n_minus_1']} | {r['default']['turns_per_10k_moves']} "
             f"| {r['paper']['plan_s']} | {r['paper']['makespan_over_lb']} "
             f"| {r['metis']['max_over_mean']} | {cover} | {dirty} |"
