@@ -27,6 +27,11 @@ counted) to a writer thread that encodes and writes them, so the loop never touc
 (docs/design.md §6).  Scans are kept at ``scan_hz`` per robot (the URG-04LX gives 10 a second;
 a 30-minute clean of three robots at 10 Hz is ~250 MB of JSON); odometry and poses at every
 scan.  A beam with no return is 0 m in ``ranges`` (JSON has no NaN or infinity).
+
+Beside it, unless ``ros2=False``, the same scans, odometry, estimated poses, ``/tf`` and map go
+as CDR-encoded ROS 2 messages into ``NAME.ros2.mcap`` (:mod:`controller.eval.recording_ros2`;
+a file of its own because rosbag2 opens no file that mixes JSON and CDR channels), written by
+the same thread from the same queue.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from controller.eval import recording_ros2 as _ros2
 from controller.lidar.scan import Scan
 from oi.odometry import Pose2D
 
@@ -243,23 +249,47 @@ def _grid(
     }
 
 
+def ros2_path(path: Path) -> Path:
+    """The ROS 2 file beside the recording ``path`` (``X.mcap`` -> ``X.ros2.mcap``)."""
+    return path.with_suffix(".ros2.mcap")
+
+
 @dataclass
 class RecordingStats:
-    """What went into the file: messages per topic, and live messages dropped (queue full)."""
+    """What went into the file: messages per topic, and live messages dropped (queue full);
+    the ROS 2 file's name (None if not written), messages per topic, and the scans left out
+    of it (beams not evenly spaced)."""
 
     path: Path
     messages: dict[str, int] = field(default_factory=dict)
     dropped: int = 0
+    ros2_path: Path | None = None
+    ros2_messages: dict[str, int] = field(default_factory=dict)
+    ros2_uneven_scans: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        return {"file": self.path.name, "messages": dict(self.messages), "dropped": self.dropped}
+        out: dict[str, Any] = {
+            "file": self.path.name,
+            "messages": dict(self.messages),
+            "dropped": self.dropped,
+        }
+        if self.ros2_path is not None:
+            out["ros2"] = {
+                "file": self.ros2_path.name,
+                "messages": dict(self.ros2_messages),
+                "uneven_scans": self.ros2_uneven_scans,
+            }
+        return out
 
 
 class Recording:
     """One mission's MCAP file: :meth:`attach` to the fleet before it runs, :meth:`finish`
-    after (it writes what only the end knows and closes the file)."""
+    after (it writes what only the end knows and closes the file).  ``ros2``: also write the
+    ROS 2 file (:func:`ros2_path`)."""
 
-    def __init__(self, path: Path, fleet: Fleet, *, scan_hz: float = 2.0) -> None:
+    def __init__(
+        self, path: Path, fleet: Fleet, *, scan_hz: float = 2.0, ros2: bool = True
+    ) -> None:
         if not (scan_hz >= 0 and math.isfinite(scan_hz)):
             raise ValueError(f"scan_hz must be finite and >= 0, got {scan_hz!r}")
         self.path = path
@@ -282,6 +312,8 @@ class Recording:
             for name, s in SCHEMAS.items()
         }
         self._channels: dict[str, int] = {}
+        self._ros2 = _ros2.Ros2File(ros2_path(path)) if ros2 else None
+        self.stats.ros2_path = None if self._ros2 is None else self._ros2.path
         self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
         self._thread.start()
         self._attached: list[RobotUnit] = []
@@ -324,6 +356,10 @@ class Recording:
         except queue.Full:
             self.stats.dropped += 1
 
+    def _put_ros2(self, topic: str, type_name: str, t_wall: float, msg: dict[str, Any]) -> None:
+        if self._ros2 is not None:
+            self._put(topic, f"ros2|{type_name}", t_wall, msg)
+
     def _on_scan(self, unit: RobotUnit, scan: Scan, od: Pose2D) -> None:
         t = self._wall_offset() + scan.t
         name = unit.name
@@ -348,6 +384,19 @@ class Recording:
                 "ranges": np.where(scan.valid, scan.ranges, 0.0).astype(np.float32),
                 "intensities": [],
             })  # fmt: skip
+            if self._ros2 is not None:
+                ls = _ros2.laser_scan(t, name, scan)
+                if ls is None:
+                    self.stats.ros2_uneven_scans += 1
+                else:
+                    self._put_ros2(f"/{name}/scan", _ros2.LASER_SCAN, t, ls)
+        if self._ros2 is not None:
+            self._put_ros2(f"/{name}/odom", _ros2.ODOMETRY, t,
+                           _ros2.odometry(t, name, od.x, od.y, od.theta))  # fmt: skip
+            self._put_ros2(f"/{name}/pose", _ros2.POSE_STAMPED, t,
+                           _ros2.pose_stamped(t, est.x, est.y, est.theta))  # fmt: skip
+            self._put_ros2("/tf", _ros2.TF_MESSAGE, t,
+                           _ros2.transform(t, name, est.x, est.y, est.theta))  # fmt: skip
 
     # -- the writer thread ------------------------------------------------------------------
     def _drain(self) -> None:
@@ -359,6 +408,13 @@ class Recording:
 
     def _write(self, key: str, t_wall: float, msg: dict[str, Any]) -> None:
         schema, topic = key.split("|", 1)
+        if schema == "ros2":
+            type_name, topic = topic.split("|", 1)
+            if self._ros2 is not None:
+                self._ros2.write(type_name, topic, t_wall, msg)
+                n = self.stats.ros2_messages
+                n[topic] = n.get(topic, 0) + 1
+            return
         ch = self._channels.get(topic)
         if ch is None:
             ch = self._writer.register_channel(topic, "json", self._schemas[schema])
@@ -425,6 +481,9 @@ class Recording:
         if f.occupancy is not None:
             occ, res, origin = f.occupancy
             self._write("foxglove.Grid|/map", end, _grid(end, occ, res, origin, INT8))
+            if self._ros2 is not None:
+                self._write(f"ros2|{_ros2.OCCUPANCY_GRID}|/map", end,
+                            _ros2.occupancy_grid(end, occ, res, origin))  # fmt: skip
         if mission is not None and mission.expected is not None and f.grid.grid is not None:
             g = f.grid.grid
             ox, oy = g.origin
@@ -441,6 +500,8 @@ class Recording:
                                 {"timestamp": _stamp(tp), "frame_id": "map", "poses": poses})  # fmt: skip
         self._writer.finish()  # type: ignore[no-untyped-call]
         self._file.close()
+        if self._ros2 is not None:
+            self._ros2.close()
 
     def _truth(
         self, truth: Sequence[Mapping[str, Any]], clock_offset: float | None, end: float
@@ -490,15 +551,23 @@ class MissionRecorder:
     """Records every mission of a running service (``cleanfleet run``), one MCAP file each in
     ``directory`` (``STATE_DIR/recordings/``), named by the mission's calendar start: a
     service extension (controller.app.service's ``extensions``), started by a mission's first
-    ``phase`` event and finished by its ``mission_end``.  Keeps the newest ``keep`` files."""
+    ``phase`` event and finished by its ``mission_end``.  Keeps the newest ``keep`` recordings
+    (each with its ROS 2 file, when ``ros2``)."""
 
     def __init__(
-        self, fleet: Fleet, directory: Path, *, scan_hz: float = 2.0, keep: int = KEEP_RECORDINGS
+        self,
+        fleet: Fleet,
+        directory: Path,
+        *,
+        scan_hz: float = 2.0,
+        keep: int = KEEP_RECORDINGS,
+        ros2: bool = True,
     ) -> None:
         self.fleet = fleet
         self.directory = directory
         self.scan_hz = scan_hz
         self.keep = keep
+        self.ros2 = ros2
         self.current: tuple[str, Recording, float] | None = None  # mission, file, start (wall)
         self.finished: list[RecordingStats] = []
         self._pending: set[asyncio.Task[None]] = set()
@@ -517,12 +586,18 @@ class MissionRecorder:
         import datetime as dt
 
         self.directory.mkdir(parents=True, exist_ok=True)
-        old = sorted(self.directory.glob("*.mcap"))
+        old = sorted(p for p in self.directory.glob("*.mcap") if not p.name.endswith(".ros2.mcap"))
         for p in old[: max(0, len(old) - self.keep + 1)]:
             p.unlink(missing_ok=True)
+            ros2_path(p).unlink(missing_ok=True)
         wall = self.fleet.clock.wall()
         stamp = dt.datetime.fromtimestamp(wall, dt.UTC).strftime("%Y%m%d-%H%M%S")
-        rec = Recording(self.directory / f"{stamp}-{name}.mcap", self.fleet, scan_hz=self.scan_hz)
+        rec = Recording(
+            self.directory / f"{stamp}-{name}.mcap",
+            self.fleet,
+            scan_hz=self.scan_hz,
+            ros2=self.ros2,
+        )
         rec.attach()
         self.current = (name, rec, wall)
 

@@ -179,7 +179,11 @@ def test_the_service_records_each_mission_in_its_own_file_and_keeps_the_newest(
         await rec.close()
         await fleet.store.aclose()
         assert [s.messages["/r1/odom"] for s in rec.finished] == [1, 2, 3]
-        return sorted((tmp_path / "recordings").glob("*.mcap")), m.name
+        every = sorted((tmp_path / "recordings").glob("*.mcap"))
+        files = [p for p in every if not p.name.endswith(".ros2.mcap")]
+        # Each recording has its ROS 2 file, deleted with it.
+        assert sorted(set(every) - set(files)) == [p.with_suffix(".ros2.mcap") for p in files]
+        return files, m.name
 
     files, last = asyncio.run(main())
     assert len(files) == 2  # the oldest deleted as the third began
