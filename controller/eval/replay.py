@@ -57,6 +57,14 @@ def read_recording(path: Path) -> RunRecord:
     try:
         with path.open("rb") as f:
             reader = make_reader(f)
+            if reader.get_header().profile == "ros2":
+                # The ROS 2 twin holds no truth and no matched poses: replaying it would give
+                # an empty report, not an error, so say which file to give instead.
+                twin = path.name.removesuffix(".ros2.mcap") + ".mcap"
+                raise RecordingError(
+                    f"{path}: a ROS 2 recording (for ros2 bag and Foxglove); replay reads "
+                    f"the cleanfleet recording beside it, {twin}"
+                )
             for meta in reader.iter_metadata():
                 if meta.name == CLOCKS_METADATA:
                     off = json.loads(meta.metadata.get("clock_offset_s", "null"))

@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from controller.cli import main as cli_main
-from controller.eval.recording import CLOCKS_METADATA, Recording
+from controller.eval.recording import CLOCKS_METADATA, Recording, ros2_path
 from controller.eval.replay import RecordingError, RunRecord, read_recording
 from controller.eval.run_pictures import write_localization
 from controller.fleet.fleet import Fleet
@@ -151,3 +151,11 @@ def test_a_file_that_is_no_recording_is_refused_by_name(
     assert "truth.mcap" in capsys.readouterr().err
     with pytest.raises(RecordingError, match="no such recording"):
         read_recording(tmp_path / "missing.mcap")
+
+
+def test_the_ros2_twin_is_refused_with_the_file_to_give_instead(tmp_path: Path) -> None:
+    path, _ = _write(tmp_path, _truth(20))
+    twin = ros2_path(path)
+    assert twin.exists()
+    with pytest.raises(RecordingError, match=r"recording\.mcap"):
+        read_recording(twin)
