@@ -13,6 +13,7 @@ from planner.dwell import PAPER_DWELL, DwellTable
 from planner.grid import Grid
 from planner.plan import Plan, plan, plan_remaining, replan
 from planner.tour import path_turns
+from tests.planner.exact import exact_makespan
 
 
 @st.composite
@@ -188,49 +189,6 @@ def test_bad_arguments_raise_value_error_naming_them(kwargs: dict, word: str) ->
         plan(grid, **args)
 
 
-def _exact_makespan(
-    grid: Grid, starts: list[tuple[int, int]], must: np.ndarray, dwell: np.ndarray, step_s: float
-) -> float:
-    """The true optimum over every assignment of cells to robots and every walk: per robot a
-    breadth-first search over (cell, cells-visited) states, then the best split."""
-    cells = [tuple(int(v) for v in c) for c in np.argwhere(must)]
-    bit = {c: 1 << i for i, c in enumerate(cells)}
-    full = (1 << len(cells)) - 1
-    best_moves = []
-    for s in starts:
-        first = (s, bit.get(s, 0))
-        seen = {first: 0}
-        frontier = [first]
-        while frontier:
-            nxt = []
-            for pos, m in frontier:
-                for nb in grid.neighbors(*pos):
-                    st_ = (nb, m | bit.get(nb, 0))
-                    if st_ not in seen:
-                        seen[st_] = seen[(pos, m)] + 1
-                        nxt.append(st_)
-            frontier = nxt
-        moves = np.full(full + 1, np.inf)
-        for (_, m), d in seen.items():
-            moves[m] = min(moves[m], d)
-        # a walk covering a superset covers the subset too
-        for i in range(len(cells)):
-            for m in range(full + 1):
-                if not m & (1 << i):
-                    moves[m] = min(moves[m], moves[m | (1 << i)])
-        best_moves.append(moves)
-    d = np.array([float(dwell[c]) for c in cells])
-    dwell_of = np.array(
-        [sum(d[i] for i in range(len(cells)) if m >> i & 1) for m in range(full + 1)]
-    )
-    if len(starts) == 1:
-        return float(step_s * best_moves[0][full] + dwell_of[full])
-    m = np.arange(full + 1)
-    t0 = step_s * best_moves[0][m] + dwell_of[m]
-    t1 = step_s * best_moves[1][full ^ m] + dwell_of[full ^ m]
-    return float(np.maximum(t0, t1).min())
-
-
 @given(st.integers(0, 2**31 - 1), st.sampled_from(["open", "maze", "remaining"]))
 def test_lower_bound_never_exceeds_the_true_optimum(seed: int, kind: str) -> None:
     from planner.plan import plan_lower_bound
@@ -256,7 +214,7 @@ def test_lower_bound_never_exceeds_the_true_optimum(seed: int, kind: str) -> Non
     dwell = np.where(must, rng.choice([0.0, 1.0, 2.5], size=free.shape), 0.0)
     step_s = 1.6
     bound = plan_lower_bound(grid, starts, must, dwell, step_s)
-    assert bound <= _exact_makespan(grid, starts, must, dwell, step_s) + 1e-9
+    assert bound <= exact_makespan(grid, starts, must, dwell, step_s) + 1e-9
 
 
 def test_lower_bound_counts_the_way_back_from_dead_ends() -> None:
@@ -268,4 +226,4 @@ def test_lower_bound_counts_the_way_back_from_dead_ends() -> None:
     must = grid.free.copy()
     dwell = np.zeros(grid.free.shape)
     bound = plan_lower_bound(grid, [(0, 0)], must, dwell, 1.0)
-    assert bound == _exact_makespan(grid, [(0, 0)], must, dwell, 1.0) == 10.0
+    assert bound == exact_makespan(grid, [(0, 0)], must, dwell, 1.0) == 10.0
