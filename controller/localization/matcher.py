@@ -230,6 +230,50 @@ def _children(a: I64, tx: I64, ty: I64, k: int, size: int) -> tuple[I64, I64, I6
     return oa[ok], ox[ok], oy[ok]
 
 
+def surface_directions(
+    points: F64, max_gap: float = 0.3, gap_per_m: float = 0.05, max_bend: float = np.radians(30.0)
+) -> tuple[F64, F64]:
+    """How a scan's surfaces constrain its translation: eigenvalues (ascending, summing to 1)
+    and eigenvectors (columns) of the mean n·nᵀ of its points' surface normals.
+
+    A point constrains the translation only along its surface normal (point-to-line ICP's
+    information, Censi 2007), so a direction that few normals point along is one the scan
+    cannot fix: the axis of a corridor, λ₀ ≈ 0.  The normals come from the neighbours in scan
+    order (``points`` as the beams ran, e.g. after :func:`~controller.localization.slam.voxel_filter`):
+    a point counts only when both neighbours are within ``max_gap`` + ``gap_per_m`` × its range
+    and the two segments bend by at most ``max_bend`` (corners and depth jumps say nothing
+    reliable).  This reads the scene's geometry, not a field's gradient: a likelihood field
+    drawn from sparse far returns has bumps along a featureless wall (one per old return), and
+    its Hessian sees those as structure.  With fewer than 10 usable points the answer is
+    isotropic (0.5, 0.5): nothing is known to be degenerate.
+    """
+    if not (max_gap > 0 and gap_per_m >= 0 and 0 < max_bend < np.pi):
+        raise ValueError(
+            f"need max_gap > 0, gap_per_m >= 0, 0 < max_bend < pi; got {max_gap}, "
+            f"{gap_per_m}, {max_bend}"
+        )
+    iso = (np.array([0.5, 0.5]), np.eye(2))
+    if points.shape[0] < 12:
+        return iso
+    a = points[1:-1] - points[:-2]
+    b = points[2:] - points[1:-1]
+    la = np.hypot(a[:, 0], a[:, 1])
+    lb = np.hypot(b[:, 0], b[:, 1])
+    r = np.hypot(points[1:-1, 0], points[1:-1, 1])
+    gap = max_gap + gap_per_m * r
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.sum(a * b, axis=1) / (la * lb)
+    ok = (la <= gap) & (lb <= gap) & (la > 0) & (lb > 0) & (cos >= np.cos(max_bend))
+    if int(ok.sum()) < 10:
+        return iso
+    t = (a[ok] + b[ok]) / (la[ok] + lb[ok])[:, None]
+    t /= np.hypot(t[:, 0], t[:, 1])[:, None]
+    n = np.column_stack((-t[:, 1], t[:, 0]))
+    cov = n.T @ n / n.shape[0]
+    w, v = np.linalg.eigh(cov)
+    return np.asarray(w, dtype=np.float64), np.asarray(v, dtype=np.float64)
+
+
 #: Floor of the mean residual in :func:`prior_information`.
 PRIOR_MIN_RESIDUAL = 0.01
 

@@ -24,7 +24,7 @@ import numpy.typing as npt
 from controller.lidar.scan import Scan
 from controller.localization.closures import Closure, ClosureVerifier, VerifierConfig
 from controller.localization.field import LikelihoodField
-from controller.localization.matcher import SearchWindow, match
+from controller.localization.matcher import SearchWindow, match, surface_directions
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.place import (
     PlaceConfig,
@@ -70,6 +70,14 @@ class SlamConfig:
         default_factory=lambda: SearchWindow(linear=0.15, angular=np.radians(5.0))
     )
     local_min_score: float = 0.25
+    # A direction along which fewer than this share of the scan's surface normals point (the
+    # axis of a corridor: :func:`~controller.localization.matcher.surface_directions`) is one
+    # the scan cannot fix: the match's correction along it is kept only in proportion
+    # (λ₀ / ``degenerate_share``), the rest of the motion along it is odometry's, and the
+    # sequential edge carries odometry's uncertainty along it.  Otherwise the matcher drags
+    # the robot back towards the previous node
+    # (`tests/controller/localization/test_slam_corridor.py`).
+    degenerate_share: float = 0.1
     # Score penalty per m² / rad² away from odometry: 0.05 of score costs 10 cm or 5°.
     local_prior: tuple[float, float] = (5.0, 6.5)
     reject_sigmas: float = 4.0  # a local match further than this from odometry is rejected
@@ -145,6 +153,7 @@ class SlamConfig:
             ("node_angle", self.node_angle, 0.0, np.pi),
             ("submap_nodes", self.submap_nodes, 2, 100_000),
             ("local_min_score", self.local_min_score, 0.0, 1.0),
+            ("degenerate_share", self.degenerate_share, 0.0, 0.5),
             ("reject_sigmas", self.reject_sigmas, 0.0, 1e6),
             ("recovery_ratio", self.recovery_ratio, 0.0, 1.0),
             ("recovery_margin", self.recovery_margin, 0.0, 1.0),
@@ -309,18 +318,30 @@ class Slam:
         # down a corridor the far end of what it sees moves with it, and matching those
         # against the submap (built from scans further back) would drag the pose backwards.
         near = np.hypot(pts[:, 0], pts[:, 1]) <= scan.max_range - cfg.range_margin
-        local, matched = self._track(pred, inc, pts[near])
+        local, matched, weak = self._track(pred, inc, pts[near])
         rel = between(self._local[prev], local)
         glob = compose(self.graph.poses[prev], rel)
         node = self.graph.add_node(glob)
+        d = float(np.hypot(inc[0], inc[1]))
+        odo_t, odo_r = cfg.odometry.sigmas(d, float(inc[2]))
         if matched:
             info = _info(*cfg.seq_sigma)
+            var_t = cfg.seq_sigma[0] ** 2
+            if weak is not None:
+                # Along the corridor the edge knows what odometry knows (in the new node's
+                # frame, where the graph expresses the edge's error).
+                share, axis = weak
+                c, s = np.cos(local[2]), np.sin(local[2])
+                v = np.array([c * axis[0] + s * axis[1], -s * axis[0] + c * axis[1]])
+                along = share / cfg.seq_sigma[0] ** 2 + (1.0 - share) / odo_t**2
+                info[:2, :2] -= (info[0, 0] - along) * np.outer(v, v)
+                var_t = 1.0 / along
         else:
-            d = float(np.hypot(inc[0], inc[1]))
-            info = _info(*cfg.odometry.sigmas(d, float(inc[2])))
+            info = _info(odo_t, odo_r)
+            var_t = odo_t**2
         self.graph.add_edge(prev, node, rel, info)
         self._path_m.append(self._path_m[-1] + float(np.hypot(rel[0], rel[1])))
-        self._chain_var.append(self._chain_var[-1] + 1.0 / np.array([info[0, 0], info[2, 2]]))
+        self._chain_var.append(self._chain_var[-1] + np.array([var_t, 1.0 / info[2, 2]]))
         self._local.append(local)
         self._node_odom.append(od)
         self._node_points.append(pts)
@@ -338,12 +359,14 @@ class Slam:
             self._nodes_since_opt = 0
         return node
 
-    def _track(self, pred: F64, inc: F64, pts: F64) -> tuple[F64, bool]:
-        """Local pose of a new node: matched in the fullest live submap, or odometry."""
+    def _track(self, pred: F64, inc: F64, pts: F64) -> tuple[F64, bool, tuple[float, F64] | None]:
+        """Local pose of a new node: matched in the fullest live submap, or odometry.  The
+        third value, for a match in a degenerate scene, is the share of the match's
+        correction kept along the weak direction and that direction (local frame)."""
         cfg = self.config
         sm = self._submaps[self._live[0]]
         if len(sm.nodes) < 1 or pts.shape[0] < 10:
-            return pred, False
+            return pred, False, None
         guess = between(sm.anchor, pred)
         d = float(np.hypot(inc[0], inc[1]))
         sig_t, sig_r = cfg.odometry.sigmas(d, float(inc[2]))
@@ -365,7 +388,7 @@ class Slam:
             )
         if ok and m is not None and m.score >= cfg.recovery_ratio * self._typical_score:
             self._typical_score += 0.05 * (m.score - self._typical_score)
-            return compose(sm.anchor, m.pose), True
+            return self._along_odometry(sm.anchor, guess, m.pose, pts)
         # The scan fits poorly where odometry says the robot is: odometry itself may be at
         # fault (wheel slip, a bumped robot, or a log whose odometry lost the sign of reverse
         # driving).  Search a wide window without the odometry prior, and believe it only if
@@ -376,11 +399,30 @@ class Slam:
             base + cfg.recovery_margin, cfg.recovery_ratio * self._typical_score
         ):
             self.stats.recovered += 1
-            return compose(sm.anchor, wide.pose), True
+            return self._along_odometry(sm.anchor, guess, wide.pose, pts)
         if ok and m is not None:
-            return compose(sm.anchor, m.pose), True
+            return self._along_odometry(sm.anchor, guess, m.pose, pts)
         self.stats.rejected += 1
-        return pred, False
+        return pred, False, None
+
+    def _along_odometry(
+        self, anchor: F64, guess: F64, pose: F64, pts: F64
+    ) -> tuple[F64, bool, tuple[float, F64] | None]:
+        """The matched ``pose`` (submap frame) with its correction of ``guess`` (odometry's)
+        along the scan's weak direction cut to the share the scene supports (see
+        ``SlamConfig.degenerate_share``); the local pose, and the share and the direction."""
+        share_cut = self.config.degenerate_share
+        lam, vec = surface_directions(pts)
+        if share_cut <= 0 or lam[0] >= share_cut:
+            return compose(anchor, pose), True, None
+        share = float(lam[0]) / share_cut
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        axis = np.array([c * vec[0, 0] - s * vec[1, 0], s * vec[0, 0] + c * vec[1, 0]])
+        out = pose.copy()
+        out[:2] -= (1.0 - share) * float(np.dot(pose[:2] - guess[:2], axis)) * axis
+        ca, sa = np.cos(anchor[2]), np.sin(anchor[2])
+        local_axis = np.array([ca * axis[0] - sa * axis[1], sa * axis[0] + ca * axis[1]])
+        return compose(anchor, out), True, (share, local_axis)
 
     @staticmethod
     def _score_at(f: LikelihoodField, pts: F64, pose: F64) -> float:

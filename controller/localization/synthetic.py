@@ -113,6 +113,43 @@ def ring_world(
     return np.concatenate(segs), centre
 
 
+def corridor_world(
+    length: float = 100.0,
+    width: float = 2.4,
+    angle: float = 0.0,
+    niches: int = 0,
+    seed: int = 0,
+) -> tuple[F64, F64]:
+    """A straight corridor ``length`` × ``width`` m turned by ``angle`` about the origin, with
+    ``niches`` seeded door recesses (0.9 m wide, 0.3 m deep) along its walls — a hospital
+    corridor to a scan matcher: without niches nothing along the walls says how far along
+    the robot is.  Returns the segments and the unit vector of the corridor's axis."""
+    if not (4.0 <= length <= 1000.0 and 0.8 <= width <= 20.0 and 0 <= niches <= length / 2):
+        raise ValueError(
+            f"need length in [4, 1000] m, width in [0.8, 20] m, 0 <= niches <= length / 2; got "
+            f"{length}, {width}, {niches}"
+        )
+    rng = np.random.default_rng(seed)
+    segs: list[list[float]] = []
+    for y, depth in ((0.0, -0.3), (width, 0.3)):
+        doors = np.sort(rng.uniform(2.0, length - 2.0, size=niches // 2 + (y == 0) * (niches % 2)))
+        x = 0.0
+        for d in doors:
+            if d - 0.45 <= x:
+                continue
+            segs.append([x, y, d - 0.45, y])
+            segs += [[d - 0.45, y, d - 0.45, y + depth], [d - 0.45, y + depth, d + 0.45, y + depth]]
+            segs.append([d + 0.45, y + depth, d + 0.45, y])
+            x = d + 0.45
+        segs.append([x, y, length, y])
+    segs += [[0.0, 0.0, 0.0, width], [length, 0.0, length, width]]
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    arr = np.asarray(segs, dtype=np.float64)
+    out = np.hstack((arr[:, :2] @ rot.T, arr[:, 2:] @ rot.T))
+    return out, np.array([c, s])
+
+
 def office(width: float = 12.0, height: float = 8.0) -> F64:
     """A room with an inner block, a partition wall and a few pillars: no symmetry to fool a
     matcher, corners everywhere."""
