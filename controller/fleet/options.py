@@ -52,11 +52,14 @@ class FleetOptions:
     dirt_session_gap_s: float = 900.0
     #: Drive cells that border a wall or machine as close to it as the robot fits with this
     #: margin (controller.mapping.sweep), and no closer anywhere; 0 drives every cell through its
-    #: centre.  Measured from the point to the obstacle's edge since the sweep was fixed: the
-    #: 5 cm it said before came to 1-4 cm (centre-to-centre distances), with points inside
-    #: machines.  Runs 0-1 of the experiment: 3 cm (the default) left (c) 19.3 % of the dirt
-    #: in 356 s and 323 mAh (before the fix 19.7 %, 354 s, 329 mAh); 5 cm 23.8 %, 313 s, 309 mAh.
-    hug_margin_m: float = 0.03
+    #: centre.  Measured from the point to the obstacle's edge.  Arm (c) with the edge passes
+    #: walked first (docs/results.md §3.1), 2 cm against 3 cm: factory run 0 14.8 % of the dirt
+    #: left against 16.5 % (332 s, 334 mAh against 344 s, 339 mAh), run 1 15.7 % against 17.4 %
+    #: (361 s, 348 mAh against 366 s, 336 mAh), the workshop 25.8 % against 26.2 % (228 s,
+    #: 213 mAh against 225 s, 212 mAh); 1 cm left 14.4 % on factory run 0 but took 383 s and
+    #: 365 mAh, more than the paper's arm (b) uses.  The side brush reaches 0.205 m right of the
+    #: axle, so at 0.17 m + 2 cm it just touches the wall the pass keeps on its right.
+    hug_margin_m: float = 0.02
     #: ... and let that point leave the cell by up to this much towards a neighbour the grid
     #: does not hold (partly a machine): that floor belongs to no cell, and it is where a
     #: factory's dirt lies.  Measured on the factory, the experiment's 10 runs with 0.4 m cells
