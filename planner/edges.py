@@ -6,10 +6,9 @@ brush (front right on a Create 2) faces the wall only where the lane happens to 
 wall on its right.  The band next to a wall is floor the inlet never reaches (the robot's
 body is wider than the inlet), so only the side brush cleans it, and only from that side.
 
-:func:`brushed_sides` finds the wall sides a path already sweeps; :func:`edge_walk` traces
-the boundary of a region's cells with the right-hand rule (the wall-follower's rule: turn
-right if you can, else straight, else left, else back) from every wall side the path left
-unswept, keeps each contour's stretch from its first to its last such side (the rest runs
+:func:`brushed_sides` finds the wall sides a path sweeps; :func:`edge_walk` traces the
+boundary of a region's cells with the right-hand rule (the wall-follower's rule: turn right
+if you can, else straight, else left, else back) from every wall side it must sweep, keeps each contour's stretch from its first to its last such side (the rest runs
 along other robots' cells, not walls) and joins the stretches by shortest paths, nearest
 first.  A wall side is a cell's edge towards a cell that is not free (a wall, a machine, a
 no-go zone, the map's edge); edges towards free cells of other regions are not walls.
@@ -25,7 +24,7 @@ the walk first leaves in 343 s.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -138,15 +137,13 @@ def edge_walk(
     grid: Grid,
     region: npt.NDArray[np.bool_],
     start: Cell,
-    *,
-    skip: Iterable[Side] = (),
 ) -> list[Cell]:
     """A walk from ``start`` over the region's cells that drives past every wall side of the
-    region (of :func:`brushable_sides`) not in ``skip`` with the wall on its right (module docstring); ``[start]`` when
-    there is none.  Consecutive cells are 4-neighbours; the joins between contours may cross
+    region (of :func:`brushable_sides`) with the wall on its right (module docstring);
+    ``[start]`` when there is none.  Consecutive cells are 4-neighbours; the joins between contours may cross
     free cells outside the region."""
     region = np.asarray(region, dtype=bool) & grid.free
-    todo = brushable_sides(grid, region) - set(skip)
+    todo = brushable_sides(grid, region)
     stretches: list[list[Cell]] = []
     while todo:
         cell, n = min(todo)  # the first in (row, col) order: deterministic

@@ -9,6 +9,7 @@ the lower-left corner of the map, as in ROS. Cells are ``cell_size`` metres squa
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -117,6 +118,18 @@ class Grid:
         node[self.free] = np.arange(self.n_free, dtype=np.int64)
         node.flags.writeable = False
         return node
+
+    def offset_nodes(self, offsets: Sequence[tuple[int, int]]) -> IntArray:
+        """(n_free, len(offsets)) node numbers of the cells at each ``(d_row, d_col)`` of
+        ``offsets`` from every free cell, in node order; -1 where that cell is not free or
+        off the grid."""
+        node = np.full((self.rows + 2, self.cols + 2), -1, dtype=np.int64)
+        node[1:-1, 1:-1] = self.node_of
+        cells = self.free_cells()
+        out = np.empty((len(cells), len(offsets)), dtype=np.int64)
+        for k, (dr, dc) in enumerate(offsets):
+            out[:, k] = node[cells[:, 0] + 1 + dr, cells[:, 1] + 1 + dc]
+        return out
 
     @cached_property
     def adjacency(self) -> csr_matrix:

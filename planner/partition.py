@@ -116,13 +116,7 @@ class Partition:
 # -- graph helpers ---------------------------------------------------------------------------
 def neighbour_table(grid: Grid) -> IntArray:
     """(n_free, 4) node numbers of each free cell's neighbours (down, up, right, left), -1 none."""
-    node = np.full((grid.rows + 2, grid.cols + 2), -1, dtype=np.int64)
-    node[1:-1, 1:-1] = grid.node_of
-    cells = grid.free_cells()
-    out = np.empty((len(cells), 4), dtype=np.int64)
-    for k, (dr, dc) in enumerate(OFFSETS):
-        out[:, k] = node[cells[:, 0] + 1 + dr, cells[:, 1] + 1 + dc]
-    return out
+    return grid.offset_nodes(OFFSETS)
 
 
 def _check_inputs(

@@ -535,13 +535,7 @@ _RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
 
 def _ring_table(grid: Grid) -> IntArray:
     """(n_free, 8) node numbers of the cells around each free cell (``_RING``), -1 none."""
-    node = np.full((grid.rows + 2, grid.cols + 2), -1, dtype=np.int64)
-    node[1:-1, 1:-1] = grid.node_of
-    cells = grid.free_cells()
-    out = np.empty((len(cells), 8), dtype=np.int64)
-    for k, (dr, dc) in enumerate(_RING):
-        out[:, k] = node[cells[:, 0] + 1 + dr, cells[:, 1] + 1 + dc]
-    return out
+    return grid.offset_nodes(_RING)
 
 
 def _best_peel(

@@ -1,7 +1,6 @@
 """Tests the edge passes: the walk passes every wall side of a region with the wall on its
-right (but a dead end's far face), steps between 4-neighbours, and skips what the tour
-already swept; planner.plan drives it first, tours only what it left, and counts both in the
-robot's time."""
+right (but a dead end's far face) and steps between 4-neighbours; planner.plan drives it
+first, tours only what it left, and counts both in the robot's time."""
 
 from __future__ import annotations
 
@@ -90,16 +89,6 @@ def test_the_walk_passes_every_wall_with_the_wall_on_its_right(
     assert _must_brush(grid, mine) == brushable_sides(grid, mine)
     missed = {s for s in _must_brush(grid, mine) if s not in brushed}
     assert not missed, missed
-
-
-@settings(max_examples=60, deadline=None)
-@given(floors())
-def test_sides_the_tour_swept_are_not_walked_again(f: tuple[Grid, np.ndarray, Cell]) -> None:
-    grid, region, start = f
-    full = edge_walk(grid, region, start)
-    # Skipping what the full walk brushed leaves nothing to walk.
-    again = edge_walk(grid, region, full[-1], skip=brushed_sides(grid, full))
-    assert again == [full[-1]]
 
 
 def test_a_room_is_walked_round_clockwise_with_the_wall_on_the_right() -> None:
