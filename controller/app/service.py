@@ -93,6 +93,7 @@ def options_of(cfg: FleetConfig, *, speed: float | None = None) -> FleetOptions:
 def _options_of(cfg: FleetConfig) -> FleetOptions:
     return FleetOptions(
         cell_size_m=cfg.cell_size_m,
+        survey_cell_size_m=cfg.survey_cell_size_m,
         localization_processes=cfg.localization_processes,
         clean_speed_m_s=cfg.motion.cleaning_speed_m_s,
         max_accel_m_s2=cfg.motion.max_accel_m_s2,

@@ -30,17 +30,22 @@ def set_map(
 
 
 def map_cells(
-    fleet: Fleet, occupancy: I8, resolution: float, origin: tuple[float, float, float]
+    fleet: Fleet,
+    occupancy: I8,
+    resolution: float,
+    origin: tuple[float, float, float],
+    cell_size_m: float | None = None,
 ) -> tuple[Grid, F64 | None]:
-    """The cleaning grid of a map and where each cell is driven through (None: the centres).
-    Reads the fleet's options and docks only, so a worker thread may run it (the grid's
-    placement search and the sweep points take ~80 ms on a factory map)."""
+    """The cleaning grid of a map and where each cell is driven through (None: the centres),
+    of the fleet's cell size or of ``cell_size_m``.  Reads the fleet's options and docks
+    only, so a worker thread may run it (the grid's placement search and the sweep points
+    take ~80 ms on a factory map)."""
     opts = fleet.options
     grid = cleaning_grid(
         occupancy,
         resolution,
         origin,
-        cell_size=opts.cell_size_m,
+        cell_size=opts.cell_size_m if cell_size_m is None else cell_size_m,
         robot_radius=opts.robot_radius_m,
         keepout=opts.keepout,
         align=opts.align_grid,

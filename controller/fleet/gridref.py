@@ -3,6 +3,8 @@ through."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
@@ -10,6 +12,16 @@ from controller.motion.cells import Cell
 from planner.grid import Grid
 
 F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class GridState:
+    """A grid with where its cells are driven through and its no-go cells: what a phase on
+    a grid of its own (the dirt survey's) swaps in and gives back."""
+
+    grid: Grid | None
+    points: F64 | None
+    nogo: frozenset[Cell]
 
 
 class GridRef:
@@ -33,6 +45,18 @@ class GridRef:
         if points is not None and points.shape != (g.rows, g.cols, 2):
             raise ValueError(f"points must have shape {(g.rows, g.cols, 2)}, got {points.shape}")
         self._points, self._points_grid = points, g
+
+    def state(self) -> GridState:
+        points = self._points if self._points_grid is self.grid else None
+        return GridState(self.grid, points, frozenset(self.nogo))
+
+    def restore(self, state: GridState) -> None:
+        """Make ``state`` the current grid (its points and no-go cells with it)."""
+        self.grid = state.grid
+        self.nogo = set(state.nogo)
+        self._points, self._points_grid = None, None
+        if state.points is not None:
+            self.set_points(state.points)
 
     def center_of(self, r: int, c: int) -> tuple[float, float]:
         """The point the robot drives through in cell (r, c)."""

@@ -13,6 +13,7 @@ from controller.runtime.config import (
     DEFAULT_DOCK_BELOW_PCT,
     DEFAULT_LOCALIZATION_PROCESSES,
     DEFAULT_RESUME_ABOVE_PCT,
+    DEFAULT_SURVEY_CELL_SIZE_M,
     RobotConfig,
 )
 from planner.dwell import PAPER_DWELL, DwellTable
@@ -33,6 +34,9 @@ class FleetOptions:
     """How the fleet runs a mission (the defaults suit the shipped factory world)."""
 
     cell_size_m: float = DEFAULT_CELL_SIZE_M
+    #: The dirt survey's cells (controller.mission.surveygrid); None: the cleaning grid's.
+    #: The survey only reads the dirt, so its lanes need not overlap as the clean's do.
+    survey_cell_size_m: float | None = DEFAULT_SURVEY_CELL_SIZE_M
     robot_radius_m: float = 0.17
     survey_passes: int = 2  # passes over each robot's share collecting dirt readings
     explore_max_s: float = 900.0  # time box of the first robot's mapping survey
@@ -145,6 +149,9 @@ class FleetOptions:
         for name, v, lo, hi in checks:
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
+        s = self.survey_cell_size_m
+        if s is not None and not (math.isfinite(s) and 0.1 <= s <= 2.0):
+            raise ValueError(f"survey_cell_size_m must be None or in [0.1, 2.0], got {s!r}")
         if not 1 <= self.survey_passes <= 20:
             raise ValueError(f"survey_passes must be in 1..20, got {self.survey_passes!r}")
         if self.plan_method not in ("default", "paper"):

@@ -10,6 +10,7 @@ The phases themselves are functions of a :class:`MissionContext`, one module eac
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -367,6 +368,11 @@ class MissionContext:
         fresh = TurnCost(prior_s=self.fleet.options.plan_turn_s)
         if fresh.restore(await self.fleet.store.meta(key)):
             log.info("turn_cost_restored", turn_s=fresh.seconds, tours=fresh.tours)
+        elif self.turn_cost.tours > 0:
+            # Nothing stored for these cells yet, but this mission's tours on others (the
+            # survey's coarser grid) measured a turn at this speed: a better start than the
+            # setting.  Their figures stay in the count, outweighed as these cells' tours add up.
+            fresh = dataclasses.replace(self.turn_cost)
         self.turn_cost = fresh
 
     def _learn_turns(self, steps: Sequence[PathStep], elapsed_s: float) -> None:

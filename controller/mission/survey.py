@@ -18,8 +18,10 @@ from controller.mission.context import DriveOutcome, MissionContext, Phase, cell
 from controller.mission.explore import explore
 from controller.mission.night import wait_for_dirt
 from controller.mission.plan import plan_cells
+from controller.mission.surveygrid import survey_grid
 from controller.motion.cells import steps_from
 from controller.robot.state import Event
+from planner.grid import Grid
 
 
 async def survey(m: MissionContext) -> None:
@@ -33,12 +35,16 @@ async def survey(m: MissionContext) -> None:
 
 async def dirt_survey(m: MissionContext) -> None:
     """Each robot drives its share of the floor ``survey_passes`` times, back and forth."""
-    f = m.fleet
     m.enter(Phase.SURVEY_DIRT)
-    grid = f.grid.require()
     units = await m.available_units()
     if not units:
         return
+    async with survey_grid(m) as grid:
+        await _drive_survey(m, grid, units)
+
+
+async def _drive_survey(m: MissionContext, grid: Grid, units: list[RobotUnit]) -> None:
+    f = m.fleet
     flat = np.zeros((grid.rows, grid.cols))
     # Shares of equal work whatever the fleet's planner: the paper's partition balances
     # dirt, and before a survey there is none to balance (on zero dirt it gave the whole

@@ -28,6 +28,11 @@ from controller.robot.dirtdetect import DEFAULT_DIRT_DETECT, DirtDetectOptions
 # Measured on the experiment (docs/experiment.md), not chosen by eye.
 DEFAULT_CELL_SIZE_M = 0.3
 DEFAULT_CLEANING_SPEED_M_S = 0.4
+# The dirt survey's own cells (controller.mission.surveygrid); None surveys on the cleaning
+# grid.  Measured on the factory (docs/results.md §3.4): 0.4 m survey cells under a 0.3 m
+# clean took the survey 375 s instead of 381 s (its time is set by the balance of its plan,
+# not by its lanes) and the clean's plan came out less even; so no default.
+DEFAULT_SURVEY_CELL_SIZE_M: float | None = None
 # Battery thresholds (percent of capacity), one source for the config file and FleetOptions.
 DEFAULT_DOCK_BELOW_PCT = 20.0
 DEFAULT_RESUME_ABOVE_PCT = 95.0
@@ -161,6 +166,8 @@ class FleetConfig:
     control_socket: Path
     map: Path | None = None
     cell_size_m: float = DEFAULT_CELL_SIZE_M
+    #: The dirt survey's cells; None: the cleaning grid's (controller.mission.surveygrid).
+    survey_cell_size_m: float | None = DEFAULT_SURVEY_CELL_SIZE_M
     localization_processes: int = DEFAULT_LOCALIZATION_PROCESSES
     tcp_control: tuple[str, int] | None = None
     log_level: str = "info"
@@ -181,6 +188,7 @@ _FLEET_KEYS = {
     "control_socket",
     "map",
     "cell_size_m",
+    "survey_cell_size_m",
     "localization_processes",
     "tcp_control",
     "log_level",
@@ -446,6 +454,13 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
     )
     map_path = Path(c.string(fleet, "map", "fleet.map")) if "map" in fleet else None
     cell = c.number(fleet, "cell_size_m", "fleet.cell_size_m", DEFAULT_CELL_SIZE_M, 0.1, 2.0)
+    survey_cell: float | None = DEFAULT_SURVEY_CELL_SIZE_M
+    if "survey_cell_size_m" in fleet:
+        # 0 is how a TOML file says "none": survey on the cleaning grid.
+        size = c.number(fleet, "survey_cell_size_m", "fleet.survey_cell_size_m", 0.0, 0.0, 2.0)
+        if 0 < size < 0.1:
+            raise c.fail("fleet.survey_cell_size_m", f"must be 0 or in 0.1..2.0, got {size!r}")
+        survey_cell = size or None
     procs = fleet.get("localization_processes", DEFAULT_LOCALIZATION_PROCESSES)
     if isinstance(procs, bool) or not isinstance(procs, int) or not 0 <= procs <= 64:
         raise c.fail("fleet.localization_processes", f"must be an integer 0..64, got {procs!r}")
@@ -563,6 +578,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         control_socket=control_socket,
         map=map_path,
         cell_size_m=cell,
+        survey_cell_size_m=survey_cell,
         localization_processes=procs,
         tcp_control=tcp,
         log_level=level,

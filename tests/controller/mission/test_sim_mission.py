@@ -212,9 +212,10 @@ def test_restart_mid_mission_rebuilds_the_dirt_model_from_the_store(
         return clock.now()
 
     state = tmp_path / "state"
-    t_crash = run_fleet(
-        world_dir, state, first, options=FleetOptions(survey_passes=3, localization_workers=1)
-    )
+    # Survey readings on the cleaning grid's own cells, so that the model rebuilt on it can
+    # be checked cell for cell (readings re-filed by area: tests/controller/mission/test_history.py).
+    opts = FleetOptions(survey_passes=3, localization_workers=1, survey_cell_size_m=None)
+    t_crash = run_fleet(world_dir, state, first, options=opts)
     assert len(observed) > 20
 
     async def second(h: Harness) -> tuple[DirtModel, bool]:
