@@ -28,11 +28,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import gc
 import json
+import math
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -135,6 +138,12 @@ async def _fleet_phase(
             cpu0, wall0 = time.thread_time(), time.perf_counter()
             lag = await _probe(seconds)
             cpu1, wall1 = time.thread_time(), time.perf_counter()
+            # The causes, measured apart (the wrapping costs ~1 us a callback): what runs
+            # on the loop per callback and per iteration, and the GC's pauses.
+            streaming_profile = await _profiled(min(seconds, 5.0))
+            with _unpaced():  # the baseline: every burst in one block, as it arrives
+                unpaced_lag = await _probe(seconds)
+            heap = _gc_full_pass()
             frames1 = sum(u.agent.supervisor.stats.frames for u in fleet.units.values())
             stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
             cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
@@ -157,6 +166,9 @@ async def _fleet_phase(
             pool = shared_pool(processes)
             await pool.warm_up()  # started, not measured: a worker's start costs 1-2 s of CPU
             in_workers = await _matching(fleet, seconds, ros, res, origin, sim_pid, pool)
+            in_workers["profile"] = await _profiled(min(seconds, 5.0))
+            with _unpaced():
+                unpaced = await _matching(fleet, seconds, ros, res, origin, sim_pid, pool)
             fleet.options = base
             await fleet.shutdown()
             task.cancel()
@@ -172,21 +184,89 @@ async def _fleet_phase(
         "frames_per_s": (frames1 - frames0) / (wall1 - wall0),
         "stale_episodes": stale,
         "loop_lag_ms": lag,
+        "baseline_unpaced_loop_lag_ms": unpaced_lag,
         "loop_cpu_pct_of_core": cpu_pct,
         "loop_cpu_pct_per_robot": cpu_pct / n,
         "localization": {
             "processes": in_workers,
             "baseline_threads": on_threads,
+            "baseline_processes_unpaced": unpaced,
             "needed_per_robot_at_top_speed": NEEDED_MATCH_HZ,
         },
         "dashboard": dash_cost,
-        "targets_met": {
-            "loop_lag_p99": lag["p99_ms"] <= TARGET_LAG_P99_MS,
-            "cpu_per_robot": cpu_pct / n <= TARGET_CPU_PCT_PER_ROBOT,
-            "loop_lag_p99_matching_in_processes": in_workers["loop_lag_ms"]["p99_ms"]
-            <= TARGET_LAG_P99_MS,
-            "every_scan_matched_in_processes": in_workers["every_scan_matched"],
-        },
+        "streaming_profile": streaming_profile,
+        "gc_full_pass": heap,
+        "targets_met": _targets_met(lag, cpu_pct / n, in_workers),
+    }
+
+
+def _targets_met(lag: dict[str, Any], cpu_per_robot: float, m: dict[str, Any]) -> dict[str, Any]:
+    """Each target of the issue (loop lag p99 <= 5 ms streaming and while every scan is
+    matched in the workers, every scan matched, CPU per robot <= 2 %), and all of them."""
+    met = {
+        "loop_lag_p99_streaming": lag["p99_ms"] <= TARGET_LAG_P99_MS,
+        "loop_cpu_per_robot_streaming": cpu_per_robot <= TARGET_CPU_PCT_PER_ROBOT,
+        "loop_lag_p99_matching_in_processes": m["loop_lag_ms"]["p99_ms"] <= TARGET_LAG_P99_MS,
+        "every_scan_matched_in_processes": bool(m["every_scan_matched"]),
+        "controller_cpu_per_robot_matching_in_processes": m["controller_cpu_pct_per_robot"]
+        <= TARGET_CPU_PCT_PER_ROBOT,
+    }
+    return {**met, "all": all(met.values())}
+
+
+async def _profiled(seconds: float) -> dict[str, Any]:
+    """The loop's own work for ``seconds``: per callback, per iteration, GC pauses, and the
+    loop's pacer (controller.runtime.pacer) in that time."""
+    from controller.bench.loopprofile import LoopProfile
+    from controller.runtime.pacer import loop_pacer
+
+    pacer = loop_pacer()
+    before = pacer.stats.as_dict()
+    pacer.stats.max_wait_s = pacer.stats.max_queue = 0
+    prof = LoopProfile()
+    prof.install()
+    try:
+        lag = await _probe(seconds)
+    finally:
+        prof.uninstall()
+    after = pacer.stats.as_dict()
+    paced = {k: after[k] - before[k] for k in ("calls", "queued", "slices", "work_s")}
+    paced.update(max_queue=after["max_queue"], max_wait_ms=1000.0 * after["max_wait_s"])
+    return {"loop_lag_ms_profiled": lag, **prof.report(), "pacer": paced}
+
+
+@contextlib.contextmanager
+def _unpaced() -> Iterator[None]:
+    """The loop's pacer off (an unbounded budget: every call runs as it comes), as before it
+    was there."""
+    from controller.runtime.pacer import loop_pacer
+
+    pacer = loop_pacer()
+    budget, pacer.budget_s = pacer.budget_s, math.inf
+    try:
+        yield
+    finally:
+        pacer.budget_s = budget
+
+
+def _gc_full_pass() -> dict[str, Any]:
+    """A full collection's pause with the fleet's heap frozen (controller.runtime.heap) and,
+    the baseline, with it unfrozen, one after the other."""
+    frozen = gc.get_freeze_count()
+    t0 = time.perf_counter()
+    gc.collect()
+    with_freeze = time.perf_counter() - t0
+    gc.unfreeze()
+    t0 = time.perf_counter()
+    gc.collect()
+    without = time.perf_counter() - t0
+    tracked = len(gc.get_objects())
+    gc.freeze()  # as the fleet had it (its heap's garbage is gone by now)
+    return {
+        "objects_frozen": frozen,
+        "objects_tracked": tracked,
+        "pause_ms_frozen": 1000.0 * with_freeze,
+        "pause_ms_unfrozen_baseline": 1000.0 * without,
     }
 
 
@@ -354,6 +434,11 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "baseline_idle_loop_lag_ms": idle,
         "fleets": fleets,
         "planning": planning,
+        # Per fleet size: every target of the issue met in this run (details per fleet).
+        "all_targets_met": {str(f["robots"]): f["targets_met"]["all"] for f in fleets},
+        # The machine's load as the run ended: wall-clock lag on a loaded machine is not the
+        # controller's own (its streaming_profile's CPU figures are).
+        "load_average_1m_end": os.getloadavg()[0],
         "targets": {
             "loop_lag_p99_ms": TARGET_LAG_P99_MS,
             "loop_cpu_pct_per_robot": TARGET_CPU_PCT_PER_ROBOT,

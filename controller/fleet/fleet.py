@@ -39,6 +39,7 @@ from controller.robot.agent import RobotAgent
 from controller.robot.state import State
 from controller.robot.supervisor import Opener, _default_opener
 from controller.runtime.clock import Clock, LoopClock
+from controller.runtime.heap import frozen_heap
 from controller.runtime.lagprobe import LagProbe
 from controller.runtime.store import Store
 from oi.odometry import Pose2D
@@ -159,6 +160,15 @@ class Fleet:
         """Run every robot until :meth:`shutdown`; robots' crashes are contained."""
         self.lag.start()
         try:
+            # The start-up heap out of the GC's full passes while the fleet runs
+            # (controller.runtime.heap): a pass over it stopped the loop for 30-50 ms.
+            with frozen_heap():
+                await self._run_units()
+        finally:
+            await self.lag.stop()
+
+    async def _run_units(self) -> None:
+        try:
             async with asyncio.TaskGroup() as tg:
                 for unit in self.units.values():
                     tg.create_task(unit.run(), name=f"unit:{unit.name}")
@@ -168,8 +178,6 @@ class Fleet:
                 raise _Stopped
         except* _Stopped:
             pass
-        finally:
-            await self.lag.stop()
 
     async def started(self) -> None:
         await self._running.wait()

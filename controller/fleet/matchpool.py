@@ -53,6 +53,7 @@ from controller.fleet.relocalize import LocalizerAdapter
 from controller.lidar.scan import Scan
 from controller.localization.localizer import Localizer
 from controller.runtime.childproc import die_with_parent, lower_priority, on_parent_thread
+from controller.runtime.pacer import loop_pacer
 
 log = structlog.get_logger("cleanfleet.matchpool")
 
@@ -399,9 +400,12 @@ class MatchPool:
     async def _call(self, w: _Worker, msg: _Update | _Ping) -> Any:
         if not w.alive:
             raise _WorkerDied()
+        # A scan's pickle is ~10 KB of copying, and 32 robots' scans come at once: paced
+        # with the loop's other bursts (controller.runtime.pacer).
+        frame = _frame(msg) if isinstance(msg, _Ping) else await loop_pacer().run(_frame, msg)
         fut: asyncio.Future[Any] = self.loop.create_future()
         w.pending[msg.seq] = fut
-        self._send(w, _frame(msg))
+        self._send(w, frame)
         return await fut
 
     def _send(self, w: _Worker, frame: bytes) -> None:

@@ -34,6 +34,7 @@ from controller.lidar.scip_host import (
 from controller.lidar.urg import SCAN_PERIOD_US, VirtualURG04LX
 from controller.robot.timesync import MinDelaySync
 from controller.runtime.clock import Clock
+from controller.runtime.pacer import loop_pacer
 from oi.link import Link
 
 READ_SIZE = 4096
@@ -225,14 +226,16 @@ class LaserClient:
                 self.stale_replies += 1
 
     async def _read_loop(self) -> None:
+        pacer = loop_pacer()
         try:
             while True:
                 data = await self.link.read(READ_SIZE)
                 if not data:
                     break
-                t = self.clock.now()
-                for ev in self.protocol.feed(data):
-                    self._dispatch(ev, t)
+                # Stamped on receipt; decoded when the loop's pacer gives it a slice: 32
+                # lasers' scans land in one instant, and their decodes in one block would
+                # hold every timer back (controller.runtime.pacer).
+                await pacer.run(self._feed, data, self.clock.now())
         except asyncio.CancelledError:
             raise
         except Exception as e:  # surfaced to the consumer through scans()
@@ -240,6 +243,10 @@ class LaserClient:
         self._eof = True
         self._replies.put_nowait(None)
         self._finish()
+
+    def _feed(self, data: bytes, t: float) -> None:
+        for ev in self.protocol.feed(data):
+            self._dispatch(ev, t)
 
     def _finish(self) -> None:
         if self._scans.full():

@@ -60,6 +60,7 @@ from controller.robot.linkfaults import (
 )
 from controller.robot.timesync import MinDelaySync, PoseHistory
 from controller.runtime.clock import Clock, LoopClock
+from controller.runtime.pacer import loop_pacer
 from oi import commands
 from oi.commands import Opcode
 from oi.link import Link, LinkError, open_link
@@ -403,19 +404,26 @@ class LinkSupervisor:
                 self._set_state(LinkState.STALE)
 
     async def _read_loop(self, link: Link) -> None:
+        # Frames go through the loop's pacer (urgent: ahead of laser decodes), so 32 robots'
+        # frames arriving in one instant are handled in slices between which the loop's
+        # timers run (controller.runtime.pacer), in arrival order.
+        pacer = loop_pacer()
         while True:
             data = await link.read(4096)
             if not data:
                 return  # EOF: the watchdog reopens
-            for ev in self._parser.feed(data):
-                if isinstance(ev, Text):
-                    self._on_text(ev.line)
-                else:
-                    self._on_frame(ev)
-            s = self._parser.stats
-            self.stats.checksum_errors = s.checksum_errors
-            self.stats.false_headers = s.false_headers
-            self.stats.skipped_bytes = s.skipped_bytes
+            await pacer.run_urgent(self._feed, data)
+
+    def _feed(self, data: bytes) -> None:
+        for ev in self._parser.feed(data):
+            if isinstance(ev, Text):
+                self._on_text(ev.line)
+            else:
+                self._on_frame(ev)
+        s = self._parser.stats
+        self.stats.checksum_errors = s.checksum_errors
+        self.stats.false_headers = s.false_headers
+        self.stats.skipped_bytes = s.skipped_bytes
 
     async def _write_loop(self, link: Link) -> None:
         while True:
