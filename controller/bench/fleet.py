@@ -143,6 +143,7 @@ async def _fleet_phase(
             streaming_profile = await _profiled(min(seconds, 5.0))
             with _unpaced():  # the baseline: every burst in one block, as it arrives
                 unpaced_lag = await _probe(seconds)
+                unpaced_profile = await _profiled(min(seconds, 5.0))
             heap = _gc_full_pass()
             frames1 = sum(u.agent.supervisor.stats.frames for u in fleet.units.values())
             stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
@@ -195,6 +196,7 @@ async def _fleet_phase(
         },
         "dashboard": dash_cost,
         "streaming_profile": streaming_profile,
+        "baseline_unpaced_streaming_profile": unpaced_profile,
         "gc_full_pass": heap,
         "targets_met": _targets_met(lag, cpu_pct / n, in_workers),
     }

@@ -47,6 +47,17 @@ def callback_key(handle: asyncio.Handle) -> str:
     return str(name)
 
 
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    v = sorted(values)
+
+    def at(q: float) -> float:
+        return 1000.0 * v[min(len(v) - 1, int(q * len(v)))]
+
+    return {"p50": at(0.5), "p99": at(0.99), "p999": at(0.999), "max": 1000.0 * v[-1]}
+
+
 @dataclass
 class _Stat:
     n: int = 0
@@ -62,6 +73,7 @@ class LoopProfile:
     stats: dict[str, _Stat] = field(default_factory=dict)
     iterations: int = 0
     burst_sizes: Counter[int] = field(default_factory=Counter)
+    iteration_cpu_s: list[float] = field(default_factory=list)  # of iterations that ran any
     worst: list[tuple[float, int, float, list[str]]] = field(default_factory=list)
     gc_pauses: dict[int, list[float]] = field(default_factory=lambda: {0: [], 1: [], 2: []})
     _current: list[str] = field(default_factory=list)
@@ -102,6 +114,7 @@ class LoopProfile:
             n = len(prof._current)
             prof.burst_sizes[n] += 1
             if n:
+                prof.iteration_cpu_s.append(cpu)
                 item = (cpu, prof.iterations, time.perf_counter() - w0, prof._current)
                 if len(prof.worst) < WORST_ITERATIONS:
                     heapq.heappush(prof.worst, item)
@@ -154,6 +167,8 @@ class LoopProfile:
             ],
             "iterations_per_s": self.iterations / wall,
             "callbacks_per_iteration": {"p50": pct(0.5), "p99": pct(0.99), "max": pct(1.0)},
+            # What a timer due during an iteration waits for, whatever the machine's load.
+            "iteration_cpu_ms": _percentiles(self.iteration_cpu_s),
             "worst_iterations": [
                 {
                     "cpu_ms": 1000.0 * cpu,

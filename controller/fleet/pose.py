@@ -16,7 +16,6 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.lidar.scan import Scan
-from controller.localization.se2 import between
 from oi.odometry import Pose2D
 
 F64 = npt.NDArray[np.float64]
@@ -152,11 +151,18 @@ class PoseTracker:
         if self._settle > 0:
             self._settle -= 1
             return True
-        inc = between(self._last_odom, pose_array(odom))
-        if math.hypot(inc[0], inc[1]) >= self.every_m or abs(inc[2]) >= self.every_rad:
+        if self.moved_enough(self._last_odom, odom):
             return True
         self.stats.skipped_still += 1
         return False
+
+    def moved_enough(self, last: F64, odom: Pose2D) -> bool:
+        """``odom`` is ``every_m`` or ``every_rad`` from ``last``: the distance and the turn of
+        ``between(last, odom)`` in scalars (the distance is the same in either frame), as this
+        runs on every scan of every robot and numpy costs ~10x on three numbers."""
+        lx, ly, lth = last.tolist()
+        turn = (odom.theta - lth + math.pi) % (2.0 * math.pi) - math.pi
+        return math.hypot(odom.x - lx, odom.y - ly) >= self.every_m or abs(turn) >= self.every_rad
 
     async def match(
         self,

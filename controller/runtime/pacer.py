@@ -31,7 +31,9 @@ _Item = tuple[Callable[..., Any], tuple[Any, ...], "asyncio.Future[Any]", float]
 
 #: Seconds of paced work per loop iteration: well under the fleet's 5 ms lag target and its
 #: 15 ms sensor period, and a few scans' decode (so a burst of 32 takes a handful of slices).
-DEFAULT_BUDGET_S = 0.001
+#: An iteration can hold up to two budgets (calls made at once with the last one's rest, then
+#: its own slice): 2 x 0.5 ms.
+DEFAULT_BUDGET_S = 0.0005
 
 
 @dataclass
