@@ -8,7 +8,9 @@ only between iterations: when 32 robots' lasers deliver their scans in the same 
 ``budget_s`` of it per iteration: a call made while the iteration's budget is spent waits
 in a FIFO queue, and the queue is drained a budget at a time at the head of the following
 iterations, so the loop gets back to its timers and its sockets after every slice.  The total
-work is the same; no timer waits for more than a slice of it.
+work is the same; no timer waits for more than a slice of it.  A call that has waited
+``max_delay_s`` runs in the next slice whatever the budget: on an overloaded loop pacing
+must not hold a robot's frames back longer than that.
 
 Work that fits the budget runs at once (no await, no extra iteration); on virtual time
 everything runs at once, so an experiment's callbacks keep their order for a seed.
@@ -34,6 +36,9 @@ _Item = tuple[Callable[..., Any], tuple[Any, ...], "asyncio.Future[Any]", float]
 #: An iteration can hold up to two budgets (calls made at once with the last one's rest, then
 #: its own slice): 2 x 0.5 ms.
 DEFAULT_BUDGET_S = 0.0005
+#: Seconds a call may wait before it runs regardless of the budget: under the 15 ms of a
+#: robot's sensor period, and far under its link's silence watchdog (several periods).
+MAX_DELAY_S = 0.010
 
 
 @dataclass
@@ -53,10 +58,16 @@ class Pacer:
     """Runs callables on the running loop, at most ~``budget_s`` of them per iteration."""
 
     def __init__(
-        self, budget_s: float = DEFAULT_BUDGET_S, timer: Callable[[], float] = time.perf_counter
+        self,
+        budget_s: float = DEFAULT_BUDGET_S,
+        max_delay_s: float = MAX_DELAY_S,
+        timer: Callable[[], float] = time.perf_counter,
     ) -> None:
         if not budget_s > 0:
             raise ValueError(f"budget_s must be > 0 s, got {budget_s!r}")
+        if not max_delay_s >= 0:
+            raise ValueError(f"max_delay_s must be >= 0 s, got {max_delay_s!r}")
+        self.max_delay_s = max_delay_s
         #: math.inf runs every call as it comes (no pacing: the benchmark's baseline).
         self.budget_s = budget_s
         self._now = timer  # the work's own time (injectable: tests give it a fake one)
@@ -107,6 +118,13 @@ class Pacer:
             self.stats.work_s += dt
             self._schedule(loop)
 
+    def _overdue(self, now: float) -> bool:
+        """The next call has waited ``max_delay_s``: an overloaded loop must not hold a
+        robot's frames back (the work would lag as much unpaced; here it is not delayed
+        more)."""
+        head = self._urgent or self._normal
+        return bool(head) and now - head[0][3] >= self.max_delay_s
+
     def _schedule(self, loop: asyncio.AbstractEventLoop) -> None:
         if not self._tick_due:
             self._tick_due = True
@@ -138,7 +156,7 @@ class Pacer:
                 fut.set_result(result)
             t1 = self._now()
             self.stats.work_s += t1 - t0
-            if t1 >= t_end:
+            if t1 >= t_end and not self._overdue(t1):
                 break
         # What ran here counts against this iteration: a call made after it may get the rest.
         spent = self._now() - (t_end - self.budget_s)

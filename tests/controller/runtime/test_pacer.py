@@ -37,7 +37,7 @@ def test_every_call_runs_once_in_order_within_the_budget(
     calls: list[tuple[float, bool, bool]], budget: float
 ) -> None:
     timer = FakeTimer()
-    pacer = Pacer(budget, timer=timer)
+    pacer = Pacer(budget, max_delay_s=math.inf, timer=timer)
     ran: list[tuple[int, int]] = []  # (iteration, call index)
     iteration = 0
 
@@ -100,7 +100,7 @@ def test_every_call_runs_once_in_order_within_the_budget(
 
 def test_a_burst_is_spread_over_iterations_and_timers_run_between() -> None:
     timer = FakeTimer()
-    pacer = Pacer(1.0, timer=timer)
+    pacer = Pacer(1.0, max_delay_s=math.inf, timer=timer)
     log: list[str] = []
 
     async def main() -> None:
@@ -118,6 +118,24 @@ def test_a_burst_is_spread_over_iterations_and_timers_run_between() -> None:
     # all ten.
     assert log.index("timer") <= 4
     assert pacer.stats.queued >= 6 and pacer.stats.slices >= 2
+
+
+def test_a_call_that_waited_max_delay_runs_whatever_the_budget() -> None:
+    timer = FakeTimer()
+
+    def work() -> None:
+        timer.t += 1.0
+
+    async def burst(pacer: Pacer) -> None:
+        await asyncio.gather(*(pacer.run(work) for _ in range(12)))
+
+    patient = Pacer(1.0, max_delay_s=math.inf, timer=timer)
+    asyncio.run(burst(patient))
+    assert patient.stats.slices == 11  # one call a slice after the first ran at once
+    hurried = Pacer(1.0, max_delay_s=2.5, timer=timer)
+    asyncio.run(burst(hurried))
+    # Queued at once, the calls are overdue after 2.5 s of work: the rest runs in that slice.
+    assert hurried.stats.slices == 3
 
 
 def test_unbounded_budget_and_virtual_time_run_everything_at_once() -> None:
@@ -140,7 +158,7 @@ def test_unbounded_budget_and_virtual_time_run_everything_at_once() -> None:
 
 def test_a_cancelled_caller_s_call_is_skipped() -> None:
     timer = FakeTimer()
-    pacer = Pacer(1.0, timer=timer)
+    pacer = Pacer(1.0, max_delay_s=math.inf, timer=timer)
     ran: list[int] = []
 
     def work(i: int) -> None:
