@@ -5,13 +5,18 @@ One controller process (this one) runs a :class:`~controller.fleet.fleet.Fleet` 
 robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.  Per size:
 
 * event-loop lag (a probe task sleeping 5 ms) p50 / p99 / max, robots streaming at 15 ms and
-  lasers at the fleet's rate (5 Hz by default; ``--laser-skip 0`` offers all 10 Hz);
+  lasers at the fleet's rate (5 Hz by default; ``--laser-skip 0`` offers all 10 Hz), with the
+  loop's pacer (:mod:`controller.runtime.pacer`) and, the baseline, without it;
+* what the loop spends its time on (:mod:`controller.bench.loopprofile`): CPU per callback,
+  callbacks and CPU per iteration, the worst iterations, the GC's pauses, the pacer's queue;
+  and a full collection's pause with the fleet's heap frozen and unfrozen;
 * the loop thread's CPU per robot — links, parsing, safety, state machines, motion — as a
   percentage of one core (``time.thread_time`` on the loop thread, so localization threads
   are not counted);
 * localization at its worst case, every robot's tracker matching every scan: in the worker
   processes (:mod:`controller.fleet.matchpool`, ``--processes``) and, as the baseline in the
   same run on the same fleet, on the fleet's thread pool (which shares the loop's GIL) --
+  then in the processes without the pacer (the baseline) --
   the loop's lag, scans matched per second per robot against those offered and against the
   rate needed to match a robot at top speed (0.5 m/s) every 10 cm, and the CPU of the whole
   controller (every thread, plus the workers) and of the simulator beside it;
@@ -21,7 +26,8 @@ robots served by a ``cleanfleet sim-world`` subprocess on sockets, in real time.
   (:mod:`controller.runtime.planwork`, as the mission does), with two baselines: the same plan on
   the loop (the stall it avoids) and on a thread (which shares the loop's GIL).
 
-Baseline for the lag figures: the same probe on an idle loop, measured first.
+Baseline for the lag figures: the same probe on an idle loop, measured first.  The JSON's
+``targets_met_at_32_robots`` says whether each of the issue's targets was met.
 """
 
 from __future__ import annotations
@@ -138,6 +144,8 @@ async def _fleet_phase(
             cpu0, wall0 = time.thread_time(), time.perf_counter()
             lag = await _probe(seconds)
             cpu1, wall1 = time.thread_time(), time.perf_counter()
+            frames1 = sum(u.agent.supervisor.stats.frames for u in fleet.units.values())
+            stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
             # The causes, measured apart (the wrapping costs ~1 us a callback): what runs
             # on the loop per callback and per iteration, and the GC's pauses.
             streaming_profile = await _profiled(min(seconds, 5.0))
@@ -145,8 +153,6 @@ async def _fleet_phase(
                 unpaced_lag = await _probe(seconds)
                 unpaced_profile = await _profiled(min(seconds, 5.0))
             heap = _gc_full_pass()
-            frames1 = sum(u.agent.supervisor.stats.frames for u in fleet.units.values())
-            stale = sum(u.agent.supervisor.stats.stale_episodes for u in fleet.units.values())
             cpu_pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
             dash_cost = None
             if dashboard_rounds:
@@ -438,6 +444,11 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "planning": planning,
         # Per fleet size: every target of the issue met in this run (details per fleet).
         "all_targets_met": {str(f["robots"]): f["targets_met"]["all"] for f in fleets},
+        # The issue's targets are for 32 robots (at 3, two workers' fixed cost over three
+        # robots is more than 2 % each): this is the line that says whether they are met.
+        "targets_met_at_32_robots": next(
+            (f["targets_met"] for f in fleets if f["robots"] == 32), None
+        ),
         # The machine's load as the run ended: wall-clock lag on a loaded machine is not the
         # controller's own (its streaming_profile's CPU figures are).
         "load_average_1m_end": os.getloadavg()[0],

@@ -77,7 +77,9 @@ class LoopProfile:
     worst: list[tuple[float, int, float, list[str]]] = field(default_factory=list)
     gc_pauses: dict[int, list[float]] = field(default_factory=lambda: {0: [], 1: [], 2: []})
     _current: list[str] = field(default_factory=list)
+    gc_cpu: dict[int, list[float]] = field(default_factory=lambda: {0: [], 1: [], 2: []})
     _gc_t0: float = 0.0
+    _gc_c0: float = 0.0
     _restore: list[Any] = field(default_factory=list)
     _t0: float = 0.0
     _cpu0: float = 0.0
@@ -123,9 +125,11 @@ class LoopProfile:
 
         def on_gc(phase: str, info: dict[str, int]) -> None:
             if phase == "start":
-                prof._gc_t0 = time.perf_counter()
+                prof._gc_t0, prof._gc_c0 = time.perf_counter(), time.thread_time()
             else:
-                prof.gc_pauses[info["generation"]].append(time.perf_counter() - prof._gc_t0)
+                g = info["generation"]
+                prof.gc_pauses[g].append(time.perf_counter() - prof._gc_t0)
+                prof.gc_cpu[g].append(time.thread_time() - prof._gc_c0)
 
         asyncio.Handle._run = timed_run  # type: ignore[method-assign,assignment]
         loop._run_once = timed_once  # type: ignore[attr-defined]
@@ -183,6 +187,8 @@ class LoopProfile:
                     "n": len(p),
                     "pause_ms_max": 1000.0 * max(p) if p else 0.0,
                     "pause_ms_total": 1000.0 * sum(p),
+                    # The wall pause less any time the process was off its core meanwhile.
+                    "pause_cpu_ms_max": 1000.0 * max(self.gc_cpu[g]) if p else 0.0,
                 }
                 for g, p in self.gc_pauses.items()
             },
