@@ -29,10 +29,11 @@ from controller.robot.dirtdetect import DEFAULT_DIRT_DETECT, DirtDetectOptions
 DEFAULT_CELL_SIZE_M = 0.3
 DEFAULT_CLEANING_SPEED_M_S = 0.4
 # The dirt survey's own cells (controller.mission.surveygrid); None surveys on the cleaning
-# grid.  Measured on the factory (docs/results.md §3.4): 0.4 m survey cells under a 0.3 m
-# clean took the survey 375 s instead of 381 s (its time is set by the balance of its plan,
-# not by its lanes) and the clean's plan came out less even; so no default.
-DEFAULT_SURVEY_CELL_SIZE_M: float | None = None
+# grid.  Measured on the experiment's arm (c), three factory runs and the workshop
+# (docs/results.md §3.4): 0.4 m survey cells under the 0.3 m clean took the two survey
+# passes 19 % less time on average (-2 to -36 %), and the clean after them left the same
+# dirt (-0.7 to +0.4 points) in 2 % less time and 3 % less battery.
+DEFAULT_SURVEY_CELL_SIZE_M: float | None = 0.4
 # Battery thresholds (percent of capacity), one source for the config file and FleetOptions.
 DEFAULT_DOCK_BELOW_PCT = 20.0
 DEFAULT_RESUME_ABOVE_PCT = 95.0

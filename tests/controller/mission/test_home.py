@@ -46,7 +46,12 @@ def test_robots_go_home_when_done_or_all_together(
             "states": {u.name: u.state for u in f.units.values()},
         }
 
-    options = FleetOptions(home_when_done=home, seed=1, localization_workers=1)
+    # The survey on the cleaning grid's own 0.3 m cells: on 0.4 m ones this 108-cell world's
+    # robots end their survey two cells apart, their clean tours wait on each other's
+    # reservations, and all three end together -- nothing left to tell the two modes apart.
+    options = FleetOptions(
+        home_when_done=home, seed=1, localization_workers=1, survey_cell_size_m=None
+    )
     seen = run_fleet(world_dir, tmp_path / "state", scenario, options=options)
     summary = seen["summary"]
     assert seen["clean_seen"]

@@ -204,7 +204,7 @@ def test_every_tuning_key_reaches_the_fleet() -> None:
     assert base.dwell_table == PAPER_DWELL
     fleet_default = FleetOptions()
     assert base.cell_size_m == fleet_default.cell_size_m
-    assert base.survey_cell_size_m is fleet_default.survey_cell_size_m is None
+    assert base.survey_cell_size_m == fleet_default.survey_cell_size_m == 0.4
     assert base.clean_speed_m_s == fleet_default.clean_speed_m_s
     assert base.max_accel_m_s2 == fleet_default.max_accel_m_s2
     assert base.charged_frac == fleet_default.charged_frac
