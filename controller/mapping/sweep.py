@@ -13,11 +13,24 @@ from the point to the nearest obstacle pixel's edge — and keeps it inside the 
 than that moves the other way, to the nearest point of the cell with the margin.  Cells in
 the open, near a dock or near a no-go zone keep their centre: the dock needs its approach
 straight, and a drop-off is not in the laser's map.
+
+A point moved towards a wall by ``s`` takes its inlet ``s`` away from the cell's far side: a
+lane beside it that keeps its centre leaves a strip never under the inlet (measured on the
+factory's arm (c): 29 % of the floor 30-50 cm from the machines never passed, against 7 %
+at 15-30 cm; the dirt left there was 5.6 of the 14.8 points left).  So the lane beside a
+moved point follows it (:func:`_follow`), as far as the lanes' overlap (inlet width less cell
+size) lets each next lane stay joined to the one after: with lanes exactly as wide as the
+inlet there is no overlap to spend and the strip cannot be closed by moving points, only by
+another pass.
+
+Candidate points lie on the map's pixel lattice round the cell's centre, so the clearance a
+point keeps is the margin plus up to a pixel, depending on how the grid falls on the map
+(docs/physics.md §5).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +45,8 @@ Rect = tuple[float, float, float, float]
 MIN_SHIFT_M = 0.03
 #: The point stays this far inside its cell's edges (m), so it never reads as a neighbour.
 INSIDE_M = 0.04
+#: The Create 2's main head (inlet) width (m), under the axle.
+INLET_WIDTH_M = 0.30
 
 
 def sweep_points(
@@ -47,6 +62,7 @@ def sweep_points(
     keepout: Iterable[Rect] = (),
     keepout_clear: float = 0.6,
     reach: float = 0.0,
+    inlet_width: float = INLET_WIDTH_M,
 ) -> F64:
     """Per cell (rows, cols, 2): the (x, y) the robot drives through; the centre unless moved.
 
@@ -60,6 +76,9 @@ def sweep_points(
     cell wide along every machine — is otherwise never under the head.  Never across an edge
     to a held cell: that floor is its own cell's.  With ``reach`` > 0 ``cell_of`` of a point
     may be such a partial neighbour.
+
+    ``inlet_width`` (m) is the head's width: the lanes beside a moved point follow it by what
+    their overlap (``inlet_width`` less the cell size) cannot absorb (module docstring).
     """
     for name, v in (
         ("resolution", resolution),
@@ -68,6 +87,7 @@ def sweep_points(
         ("avoid_radius", avoid_radius),
         ("keepout_clear", keepout_clear),
         ("reach", reach),
+        ("inlet_width", inlet_width),
     ):
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be in [0, inf), got {v!r}")
@@ -117,6 +137,17 @@ def sweep_points(
     avoid_pts = [(float(x), float(y)) for x, y in avoid]
     rects = [tuple(float(v) for v in r) for r in keepout]
     free = grid.free
+    # By a dock or a no-go zone: keeps its centre, and no lane follows into it.
+    fixed = np.zeros(free.shape, dtype=bool)
+    for r, c in np.argwhere(free):
+        cx, cy = out[r, c]
+        fixed[r, c] = any(
+            (cx - ax) ** 2 + (cy - ay) ** 2 <= avoid_radius**2 for ax, ay in avoid_pts
+        ) or any(
+            x0 - keepout_clear <= cx <= x1 + keepout_clear
+            and y0 - keepout_clear <= cy <= y1 + keepout_clear
+            for x0, y0, x1, y1 in rects
+        )
 
     def held(nr: int, nc: int) -> bool:
         return 0 <= nr < grid.rows and 0 <= nc < grid.cols and bool(free[nr, nc])
@@ -139,13 +170,7 @@ def sweep_points(
         else:
             box = (np.abs(dx) <= half + 1e-9) & (np.abs(dy) <= half + 1e-9)
         cx, cy = out[r, c]
-        if any((cx - ax) ** 2 + (cy - ay) ** 2 <= avoid_radius**2 for ax, ay in avoid_pts):
-            continue
-        if any(
-            x0 - keepout_clear <= cx <= x1 + keepout_clear
-            and y0 - keepout_clear <= cy <= y1 + keepout_clear
-            for x0, y0, x1, y1 in rects
-        ):
+        if fixed[r, c]:
             continue
         if reach > 0:
             # Never off the grid (its partial top and right strips are dropped): every point
@@ -172,4 +197,54 @@ def sweep_points(
         k = int(np.argmin(key))
         if centre_d - d[k] >= MIN_SHIFT_M:
             out[r, c] = (cx + dx[k], cy + dy[k])
+    overlap = inlet_width - cs
+    if overlap > 1e-6:  # lanes exactly as wide as the inlet: nothing to spend
+        _follow(grid, out, fixed, overlap, half, lambda x, y: clearance(x, y) >= need)
     return out
+
+
+def _follow(
+    grid: Grid,
+    out: F64,
+    fixed: npt.NDArray[np.bool_],
+    overlap: float,
+    half: float,
+    fits: Callable[[F64, F64], npt.NDArray[np.bool_]],
+) -> None:
+    """Moves the lanes beside every moved point after it, in place (module docstring).
+
+    A point moved by ``s`` along an axis leaves its inlet's far edge ``s`` inside its cell;
+    the next cell back along that axis must come ``s - overlap`` after it for its inlet to
+    meet that edge, the one after that ``s - 2 overlap``, and so on until nothing is left to
+    make up.  A cell keeps its own point when it is fixed (dock, no-go zone), moved the other
+    way already (a corridor between two walls: both cannot be met), moved as far already, or
+    the robot would not fit there; and no point leaves ``half`` of its centre.
+    """
+    centres = np.zeros_like(out)
+    for r in range(grid.rows):
+        for c in range(grid.cols):
+            centres[r, c] = grid.center_of(r, c)
+    moved = out - centres  # the sweep's own shifts, which start the chains
+    # (axis of the point, step in (row, col) against a positive shift): x grows with the
+    # column, y against the row.
+    for axis, back in ((0, (0, -1)), (1, (1, 0))):
+        for r, c in np.argwhere(grid.free):
+            s = float(moved[r, c, axis])
+            if abs(s) < MIN_SHIFT_M:
+                continue
+            sign = 1.0 if s > 0 else -1.0
+            dr, dc = back[0] * int(sign), back[1] * int(sign)
+            need = abs(s) - overlap
+            nr, nc = int(r) + dr, int(c) + dc
+            while need > 1e-9 and grid.is_free(nr, nc) and not fixed[nr, nc]:
+                own = float(out[nr, nc, axis] - centres[nr, nc, axis]) * sign
+                if own < -1e-9 or own >= need - 1e-9:
+                    break
+                t = min(need, half)
+                p = out[nr, nc].copy()
+                p[axis] = centres[nr, nc, axis] + sign * t
+                if not bool(fits(p[:1], p[1:])[0]):
+                    break
+                out[nr, nc] = p
+                need = t - overlap
+                nr, nc = nr + dr, nc + dc

@@ -85,9 +85,12 @@ def test_a_centre_closer_to_a_machine_than_the_margin_moves_away_from_it() -> No
     assert near > 0
 
 
-def test_open_floor_docks_and_no_go_zones_keep_their_centres() -> None:
+@pytest.mark.parametrize("cell", [0.3, 0.25])
+def test_open_floor_docks_and_no_go_zones_keep_their_centres(cell: float) -> None:
+    # With 0.25 m cells under the 0.30 m inlet, lanes in the open may follow a moved point
+    # (test below); never those by a dock or a no-go zone.
     occ = _room((40, 50, 10, 10), (3, 5))
-    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0))
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), cell_size=cell)
     dock = (1.0, 0.3)
     zone = (4.0, 3.0, 5.0, 4.0)
     pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, avoid=[dock], keepout=[zone])
@@ -99,7 +102,7 @@ def test_open_floor_docks_and_no_go_zones_keep_their_centres() -> None:
         )
         near_dock = np.hypot(cx - dock[0], cy - dock[1]) <= 0.8
         near_zone = 4.0 - 0.6 <= cx <= 5.0 + 0.6 and 3.0 - 0.6 <= cy <= 4.0 + 0.6
-        if open_floor or near_dock or near_zone:
+        if (open_floor and cell >= 0.3) or near_dock or near_zone:
             assert tuple(pts[r, c]) == (cx, cy)
 
 
@@ -141,3 +144,69 @@ def test_reach_leaves_a_cell_only_towards_floor_no_cell_holds(
             assert not grid.free[cell], ((r, c), cell)
     # Machines and walls that cut cells leave partial neighbours worth reaching into.
     assert left > 0
+
+
+def _gaps(grid: object, pts: np.ndarray, inlet: float) -> list[float]:
+    """Per pair of held 4-neighbours: how far apart their inlets' facing edges lie across
+    the axis joining them (> 0: a strip between the two lanes never under the inlet)."""
+    out = []
+    for r, c in np.argwhere(grid.free):  # type: ignore[attr-defined]
+        for dr, dc, axis, sign in ((0, 1, 0, 1.0), (-1, 0, 1, 1.0)):
+            if grid.is_free(r + dr, c + dc):  # type: ignore[attr-defined]
+                a, b = pts[r, c, axis], pts[r + dr, c + dc, axis]
+                out.append(sign * (b - a) - inlet)
+    return out
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.tuples(st.integers(15, 45), st.integers(15, 60), st.integers(6, 25), st.integers(6, 25)),
+    st.tuples(st.integers(0, 7), st.integers(0, 7)),
+    st.sampled_from([0.0, 0.16]),
+)
+def test_lanes_beside_a_moved_point_follow_it_while_their_overlap_allows(
+    box: tuple[int, int, int, int], shift: tuple[int, int], reach: float
+) -> None:
+    occ = _room(box, shift)
+    grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), cell_size=0.25, align=False)
+    kw = {"robot_radius": 0.17, "margin": 0.02, "reach": reach}
+    still = sweep_points(grid, occ, RES, (0.0, 0.0), inlet_width=0.25, **kw)  # no overlap
+    pts = sweep_points(grid, occ, RES, (0.0, 0.0), inlet_width=0.30, **kw)
+    moved_on = 0
+    for r, c in np.argwhere(grid.free):
+        cx, cy = grid.center_of(r, c)
+        px, py = pts[r, c]
+        if (px, py) != tuple(still[r, c]):
+            moved_on += 1  # a lane that followed: in its cell, the robot fits there
+            cell = grid.cell_of(px, py)
+            # (or reaching out across the other axis into a cell the grid does not hold)
+            assert cell == (r, c) or not grid.free[cell]
+            assert abs(px - cx) <= 0.125 + reach + 1e-9 and abs(py - cy) <= 0.125 + reach + 1e-9
+            assert _clearance(occ, px, py) >= 0.17 + 0.02 - 1e-9
+    before, after = _gaps(grid, still, 0.30), _gaps(grid, pts, 0.30)
+    # Lanes follow the moved points: fewer and narrower strips, none wider than before.
+    assert sum(max(g, 0.0) for g in after) <= sum(max(g, 0.0) for g in before) + 1e-9
+    if moved_on:
+        assert sum(max(g, 0.0) for g in after) < sum(max(g, 0.0) for g in before)
+
+
+def test_the_lane_beside_a_wall_lane_closes_the_strip_between_them() -> None:
+    # A machine whose west face lies at x = 2.15 m or 2.20 m: the column of 0.25 m cells
+    # against it (centres at x 1.875) moves east on the map's 5 cm lattice, reaching into the
+    # partial cell the machine cuts, by 5 or 10 cm; with a 0.30 m inlet (5 cm overlap) the
+    # next lane follows by what the overlap cannot absorb, 0 or 5 cm, and the lane after
+    # that does not move.
+    for face, follow in ((2.15, 0.0), (2.20, 0.05)):
+        occ = _room((20, round(face / RES), 30, 20), (0, 0))
+        grid = cleaning_grid(occ, RES, (0.0, 0.0, 0.0), cell_size=0.25, align=False)
+        pts = sweep_points(grid, occ, RES, (0.0, 0.0), robot_radius=0.17, margin=0.02, reach=0.16)
+        rows = [r for r in range(grid.rows) if 1.3 < grid.center_of(r, 0)[1] < 2.3]
+        col = int(face // 0.25) - 1  # the column of cells against the machine
+        assert rows
+        for r in rows:
+            wall_x = pts[r, col, 0]
+            assert 0.19 - 1e-9 <= face - wall_x <= 0.19 + RES + 1e-9
+            nxt = pts[r, col - 1, 0]
+            assert nxt - grid.center_of(r, col - 1)[0] == pytest.approx(follow, abs=1e-6)
+            assert wall_x - nxt <= 0.30 + 1e-9  # the inlets meet
+            assert pts[r, col - 2, 0] == grid.center_of(r, col - 2)[0]
