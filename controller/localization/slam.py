@@ -16,18 +16,18 @@ thread (the fleet controller may run it with ``asyncio.to_thread``).
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from controller.lidar.scan import Scan
 from controller.localization.closures import Closure, ClosureVerifier, VerifierConfig
+from controller.localization.drift import DriftGraph
 from controller.localization.field import LikelihoodField
-from controller.localization.matcher import SearchWindow, match, surface_directions
+from controller.localization.matcher import match, surface_directions
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.place import (
-    PlaceConfig,
     PlaceMatch,
     coarse_field,
     place_hypotheses,
@@ -35,149 +35,19 @@ from controller.localization.place import (
 )
 from controller.localization.posegraph import PoseGraph
 from controller.localization.se2 import between, compose, inverse, transform_points, wrap
+from controller.localization.slam_config import OdometryNoise, SlamConfig
 from controller.localization.submap import Submap
 
+__all__ = [
+    "OdometryNoise",
+    "Slam",
+    "SlamConfig",
+    "SlamStats",
+    "odometry_trajectory",
+    "voxel_filter",
+]
+
 F64 = npt.NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class OdometryNoise:
-    """Odometry error model: std of an increment of d metres and |dθ| radians."""
-
-    trans_base: float = 0.02  # m
-    trans_per_m: float = 0.10  # m/m
-    rot_base: float = np.radians(1.0)  # rad
-    rot_per_rad: float = 0.10  # rad/rad
-    rot_per_m: float = np.radians(5.0)  # rad/m
-
-    def sigmas(self, d: float, dth: float) -> tuple[float, float]:
-        return (
-            self.trans_base + self.trans_per_m * d,
-            self.rot_base + self.rot_per_rad * abs(dth) + self.rot_per_m * d,
-        )
-
-
-@dataclass(frozen=True)
-class SlamConfig:
-    """Tuning of :class:`Slam`; the defaults are the benchmark settings."""
-
-    resolution: float = 0.05  # m, field and map cell
-    sigma: float = 0.05  # m, std of a return's blob in the field
-    node_distance: float = 0.15  # m moved before a scan becomes a node
-    node_angle: float = np.radians(7.0)  # rad turned before a scan becomes a node
-    submap_nodes: int = 40  # nodes per submap (consecutive submaps overlap by half)
-    local_window: SearchWindow = field(
-        default_factory=lambda: SearchWindow(linear=0.15, angular=np.radians(5.0))
-    )
-    local_min_score: float = 0.25
-    # A direction along which fewer than this share of the scan's surface normals point (the
-    # axis of a corridor: :func:`~controller.localization.matcher.surface_directions`) is one
-    # the scan cannot fix: the match's correction along it is kept only in proportion
-    # (λ₀ / ``degenerate_share``), the rest of the motion along it is odometry's, and the
-    # sequential edge carries odometry's uncertainty along it.  Otherwise the matcher drags
-    # the robot back towards the previous node
-    # (`tests/controller/localization/test_slam_corridor.py`).
-    degenerate_share: float = 0.1
-    # Score penalty per m² / rad² away from odometry: 0.05 of score costs 10 cm or 5°.
-    local_prior: tuple[float, float] = (5.0, 6.5)
-    reject_sigmas: float = 4.0  # a local match further than this from odometry is rejected
-    # Below this fraction of the running typical match score, odometry is suspect and a wide
-    # search without its prior is tried; its result must beat the odometry pose by the margin.
-    recovery_ratio: float = 0.75
-    recovery_margin: float = 0.1
-    recovery_window: SearchWindow = field(
-        default_factory=lambda: SearchWindow(linear=0.5, angular=np.radians(15.0))
-    )
-    closure_window: SearchWindow = field(
-        default_factory=lambda: SearchWindow(linear=1.0, angular=np.radians(15.0))
-    )
-    closure_every: int = 4  # try loop closure on every n-th node
-    closure_radius: float = 5.0  # m between the node and a submap's centre
-    # The nearest frozen submaps are mostly the robot's own recent past, which carries the
-    # same drift as the node: closing against them confirms the drift instead of removing it.
-    # Four candidates at least four submaps back reach the older, straighter ones.  Measured
-    # on 26 factory surveys (`cleanfleet experiment --survey-only --explore`): with 2 and 2,
-    # 7 maps came out turned by 0.9-2.0°; with 4 and 4, none by more than 0.61° (with the
-    # refinement prior of :func:`~controller.localization.matcher.prior_information`; without
-    # it one map of 10 still bent, 17 % of its walls > 10 cm off).  The price: about twice the
-    # closure searches, so SLAM takes 1.2 x the CPU on the Intel log and the mapping robot of
-    # `bench slam --sim` 1.36 x; a whole survey costs about the same.
-    closure_max_candidates: int = 4
-    # Candidates are found by place: a frozen submap qualifies when the node lies within
-    # ``closure_radius`` of the path its scans were taken along, widened by how far the
-    # estimate may have drifted since the last verified closure (``closure_drift_per_m`` of
-    # the path driven since, the matched trajectory's drift — a fifth of the odometry model's
-    # 10 %/m — up to ``closure_radius_max``).  The nearest are tried first.
-    closure_drift_per_m: float = 0.02
-    closure_radius_max: float = 15.0
-    # Every closure is verified (:mod:`controller.localization.closures`) before it enters
-    # the graph: a second closure found within ``verify_window`` nodes must agree.
-    verify_closures: bool = True
-    # Place recognition (:mod:`controller.localization.place`): once the path driven since the
-    # last verified closure has drifted the estimate (``closure_drift_per_m`` of it) past half
-    # the closure window, the window no longer reaches where the robot really is.  Every
-    # ``place_every``-th node is then matched against whole old submaps, over any translation
-    # along their path and any rotation the chain's heading uncertainty allows (see
-    # ``Slam._search_places``).  Candidates: submaps within ``closure_radius`` + ``place_drift_per_m`` of the path
-    # (up to ``place_radius_max``), nearest first, ``place_max_candidates`` per attempt, the
-    # next ones at the next attempt.  A drift bound wider than the recency search's: an
-    # unmatched return is what this search is for, so it must not assume the estimate is good.
-    place_every: int = 16
-    place_max_candidates: int = 2
-    place_drift_per_m: float = 0.05
-    place_radius_max: float = 60.0
-    # A unique place match enters the graph only when the nodes this far back along the path
-    # (m) match where its correction puts them (``Slam._check_place``).
-    place_check_m: tuple[float, ...] = (1.5, 3.5, 6.0)
-    place: PlaceConfig = field(default_factory=PlaceConfig)
-    verify_window: int = 40
-    closure_min_score: float = 0.55
-    closure_min_gap: int = 4  # submaps this close in index are never closure candidates
-    optimize_every: int = 25  # nodes between optimisations (when closures arrived)
-    seq_sigma: tuple[float, float] = (0.02, np.radians(0.5))  # m, rad of a matched increment
-    closure_sigma: tuple[float, float] = (0.05, np.radians(1.0))
-    max_points: int = 400  # voxel-filtered points per scan
-    range_margin: float = 0.5  # m below the sensor's range: such returns are not matched
-    odometry: OdometryNoise = field(default_factory=OdometryNoise)
-    cache_submaps: int = 12  # decoded frozen submaps (with pyramids) kept in memory
-    # The laser's pose in the robot base's frame (x, y, θ): scans are in the laser's frame,
-    # odometry in and poses out are the base's.  A laser ahead of the base sweeps a circle
-    # when the robot turns on the spot; ignoring that smears every turn into the map.
-    sensor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        checks: list[tuple[str, float, float, float]] = [
-            ("resolution", self.resolution, 0.005, 1.0),
-            ("sigma", self.sigma, 0.005, 1.0),
-            ("node_distance", self.node_distance, 0.0, 10.0),
-            ("node_angle", self.node_angle, 0.0, np.pi),
-            ("submap_nodes", self.submap_nodes, 2, 100_000),
-            ("local_min_score", self.local_min_score, 0.0, 1.0),
-            ("degenerate_share", self.degenerate_share, 0.0, 0.5),
-            ("reject_sigmas", self.reject_sigmas, 0.0, 1e6),
-            ("recovery_ratio", self.recovery_ratio, 0.0, 1.0),
-            ("recovery_margin", self.recovery_margin, 0.0, 1.0),
-            ("closure_every", self.closure_every, 1, 100_000),
-            ("closure_radius", self.closure_radius, 0.0, 1e6),
-            ("closure_max_candidates", self.closure_max_candidates, 0, 1000),
-            ("closure_drift_per_m", self.closure_drift_per_m, 0.0, 1.0),
-            ("closure_radius_max", self.closure_radius_max, 0.0, 1e6),
-            ("verify_window", self.verify_window, 1, 100_000),
-            ("place_every", self.place_every, 0, 100_000),
-            ("place_max_candidates", self.place_max_candidates, 0, 1000),
-            ("place_drift_per_m", self.place_drift_per_m, 0.0, 1.0),
-            ("place_radius_max", self.place_radius_max, 0.0, 1e6),
-            ("closure_min_score", self.closure_min_score, 0.0, 1.0),
-            ("optimize_every", self.optimize_every, 1, 100_000),
-            ("max_points", self.max_points, 3, 100_000),
-            ("range_margin", self.range_margin, 0.0, 100.0),
-            ("cache_submaps", self.cache_submaps, 1, 10_000),
-        ]
-        for name, v, lo, hi in checks:
-            if not lo <= v <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-        if len(self.sensor_offset) != 3 or not np.all(np.isfinite(self.sensor_offset)):
-            raise ValueError(f"sensor_offset must be 3 finite numbers, got {self.sensor_offset!r}")
 
 
 def _info(sig_t: float, sig_r: float) -> F64:
@@ -231,6 +101,8 @@ class Slam:
         self._coarse: dict[int, LikelihoodField] = {}  # frozen submaps, max-pooled
         self._submap_path: dict[int, F64] = {}  # frozen submaps: node positions in their frame
         self._place_cursor = 0
+        self._drift = DriftGraph(self.config.closure_sigma[1] ** 2)
+        self._anchor_submap: dict[int, int] = {}  # anchor node -> submap
         self._scan_node: list[int] = []
         self._scan_rel: list[F64] = []
         self._closed_since_opt = 0
@@ -306,9 +178,9 @@ class Slam:
             self._local.append(local)
             self._node_odom.append(od)
             self._node_points.append(pts)
-            self._insert(node, local, pts)
             self._path_m.append(0.0)
             self._chain_var.append(np.zeros(2))
+            self._insert(node, local, pts)
             self.stats.nodes = 1
             return node
         prev = len(self._local) - 1
@@ -432,6 +304,11 @@ class Slam:
         cfg = self.config
         if not self._live or len(self._submaps[self._live[-1]].nodes) >= cfg.submap_nodes // 2:
             sm = Submap(local, node, cfg.resolution, cfg.sigma)
+            prev = self._submaps[-1].anchor_node if self._submaps else node
+            self._anchor_submap[node] = self._drift.add_submap(
+                self._path_m[node] - self._path_m[prev],
+                float(self._chain_var[node][1] - self._chain_var[prev][1]),
+            )
             self._submaps.append(sm)
             self._live.append(len(self._submaps) - 1)
         for k in self._live:
@@ -546,35 +423,53 @@ class Slam:
         return out
 
     def _search_places(self, node: int) -> None:
-        """Whole-submap place search, when the estimate may have drifted past the recency
-        search's window (see ``SlamConfig.place_every``)."""
+        """Whole-submap place search against the old submaps the recency search may no longer
+        reach (see ``SlamConfig.place_every``).  How far the estimate may be off a submap is
+        what the graph's shortest chain to it allows (:mod:`controller.localization.drift`):
+        the drift since the last closure bounds it only near that closure."""
         cfg = self.config
-        since = self._path_m[node] - self._last_closure_m
-        if cfg.closure_drift_per_m * since <= 0.5 * cfg.closure_window.linear:
-            return
         pts = self._node_points[node]
         if not self._frozen_store or cfg.place_max_candidates == 0 or pts.shape[0] < 20:
             return
+        src = self._node_submap[node]
+        along, var_r = self._drift.from_submap(
+            src,
+            self._path_m[node] - self._path_m[self._submaps[src].anchor_node],
+            float(self._chain_var[node][1] - self._chain_var[self._submaps[src].anchor_node][1]),
+        )
         poses = self.graph.poses
         me = poses[node]
-        radius = min(cfg.closure_radius + cfg.place_drift_per_m * since, cfg.place_radius_max)
-        cands = self._candidates(me[:2], radius)
+        current = self._live[0] if self._live else len(self._submaps)
+        d_nodes = np.hypot(poses[:, 0] - me[0], poses[:, 1] - me[1])
+        # (distance, submap, reach, heading window), nearest first
+        cands: list[tuple[float, int, float, float]] = []
+        for k in self._frozen_store:
+            chain = float(along[k])
+            if current - k < cfg.closure_min_gap or not np.isfinite(chain):
+                continue
+            if cfg.closure_drift_per_m * chain <= 0.5 * cfg.closure_window.linear:
+                continue  # the recency search's window still reaches it
+            reach = min(cfg.closure_radius + cfg.place_drift_per_m * chain, cfg.place_radius_max)
+            nodes = self._submaps[k].nodes
+            dist = float(d_nodes[nodes[0] : nodes[-1] + 1].min())
+            if dist <= reach:
+                # The heading may have drifted by what the chain's sequential edges allow (3σ of
+                # their summed variance), no more: a corner that matches only turned further
+                # (one corridor corner seen as another) is not searched for.
+                turn = cfg.closure_window.angular + 3.0 * np.sqrt(max(float(var_r[k]), 0.0))
+                cands.append((dist, k, reach, min(np.pi, turn)))
         if not cands:
             return
+        cands.sort()
         take = min(cfg.place_max_candidates, len(cands))
         start = self._place_cursor % len(cands)
         self._place_cursor += take
-        # The heading may have drifted by what the chain's own sequential edges allow since
-        # the last closure (3σ of their summed variance), no more: a place that matches only
-        # turned further (one corridor corner seen as another) is not searched for.
-        var_r = float(self._chain_var[node][1] - self._chain_var[self._last_closure_node][1])
-        angular = min(np.pi, cfg.closure_window.angular + 3.0 * np.sqrt(max(var_r, 0.0)))
         # Every distinct place in every candidate, in the world frame: the best must be
         # unique among all of them, not only within its own submap.
         found: list[tuple[F64, PlaceMatch]] = []
-        anchors: list[int] = []
-        for j in range(take):
-            k = cands[(start + j) % len(cands)][1]
+        meta: list[tuple[int, float]] = []  # per place: its submap's anchor node and reach
+
+        def search(k: int, reach: float, turn: float) -> None:
             sm = self._submaps[k]
             guess = between(poses[sm.anchor_node], me)
             self.stats.place_attempts += 1
@@ -584,18 +479,38 @@ class Slam:
                 pts,
                 guess,
                 self._submap_path[k],
-                angular,
+                turn,
                 cfg.closure_min_score,
                 cfg.place,
             ):
                 found.append((compose(poses[sm.anchor_node], h.pose), h))
-                anchors.append(sm.anchor_node)
+                meta.append((sm.anchor_node, reach))
+
+        searched = set()
+        for j in range(take):
+            _, k, reach, turn = cands[(start + j) % len(cands)]
+            search(k, reach, turn)
+            searched.add(k)
         best = unique_best(found, cfg.closure_min_score, cfg.place)
         if best is None:
             return
+        # The likeliest alias of a place is the same corridor a few submaps along it: before
+        # a place is believed, the submaps next to its own in the chain are searched too, and
+        # it must still be the unique best.
+        k_best = self._anchor_submap[meta[best][0]]
+        _, _, reach, turn = next(c for c in cands if c[1] == k_best)
+        for k in range(k_best - cfg.place_neighbours, k_best + cfg.place_neighbours + 1):
+            if k in self._frozen_store and k not in searched and current - k >= cfg.closure_min_gap:
+                search(k, reach, turn)
+        again = unique_best(found, cfg.closure_min_score, cfg.place)
+        if again != best:
+            return
+        # A place further from the estimate than the chain's drift allows is not this one.
+        where, h = found[best]
+        if float(np.hypot(*(where[:2] - me[:2]))) > meta[best][1]:
+            return
         self.stats.place_candidates += 1
-        h = found[best][1]
-        c = Closure(anchors[best], node, h.pose, h.score)
+        c = Closure(meta[best][0], node, h.pose, h.score)
         checks = self._check_place(c)
         if checks is not None:
             self.stats.place_verified += 1
@@ -627,6 +542,8 @@ class Slam:
                 abs(float(d[2])) / cfg.closure_sigma[1],
             )
             self.graph.add_edge(c.anchor, c.node, c.z, _info(*cfg.closure_sigma), robust=True)
+            a = self._anchor_submap.get(c.anchor, self._node_submap[c.anchor])
+            self._drift.close(a, self._node_submap[c.node])
             self.stats.closures += 1
             self._closed_since_opt += 1
         if verified:

@@ -7,6 +7,8 @@ true increment with seeded Gaussian noise.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import numpy.typing as npt
 
@@ -66,6 +68,26 @@ def polygon_path(corners: F64, laps: float = 1.0, step: float = 0.1) -> F64:
     d = np.diff(xy, axis=0, append=xy[-1:] + (xy[-1:] - xy[-2:-1]))
     th = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     # Smooth the heading so the robot turns over ~1 m, like a real one, not on the spot.
+    kernel = np.ones(9) / 9
+    th = np.convolve(np.pad(th, 4, mode="edge"), kernel, mode="valid")
+    return np.column_stack((xy, (th + np.pi) % (2 * np.pi) - np.pi))
+
+
+def polyline_path(points: npt.ArrayLike, step: float = 0.1) -> F64:
+    """True poses every ``step`` metres along the open polyline ``points`` (k, 2), turning
+    smoothly at its vertices (a U-turn is two close vertices a metre apart)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 2:
+        raise ValueError(f"points must be (k >= 2, 2), got {pts.shape}")
+    if not 0.01 <= step <= 1.0:
+        raise ValueError(f"step must be in [0.01, 1] m, got {step}")
+    legs = []
+    for a, b in itertools.pairwise(pts):
+        n = max(1, int(np.ceil(np.hypot(*(b - a)) / step)))
+        legs.append(a + (b - a) * np.linspace(0, 1, n, endpoint=False)[:, None])
+    xy = np.concatenate([*legs, pts[-1:]])
+    d = np.diff(xy, axis=0, append=xy[-1:] + (xy[-1:] - xy[-2:-1]))
+    th = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     kernel = np.ones(9) / 9
     th = np.convolve(np.pad(th, 4, mode="edge"), kernel, mode="valid")
     return np.column_stack((xy, (th + np.pi) % (2 * np.pi) - np.pi))
