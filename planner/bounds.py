@@ -87,12 +87,18 @@ def release_lower_bound(
     cells = np.flatnonzero(reach.any(axis=0))
     if len(cells) == 0 or int(reach[:, cells].sum()) > max_arcs:
         return at_least
-    dist = dist_all[:, cells]
-    ok = dist >= 0
     w = step_s + dwell[grid.free][cells]
-    cap_w = np.floor(w * _SCALE).astype(np.int64)
-    need = int(cap_w.sum())
-    n_cells, n_robots = len(cells), len(starts)
+    cap_w_cells = np.floor(w * _SCALE).astype(np.int64)
+    need = int(cap_w_cells.sum())
+    # Cells at the same distance from every robot are interchangeable in the network (same
+    # arcs, each as wide as the cell's work): one node per distance vector with their summed
+    # work has the same maximum flow, on far fewer arcs where robots start close together.
+    dist, group = np.unique(dist_all[:, cells].T, axis=0, return_inverse=True)
+    dist = np.ascontiguousarray(dist.T)
+    cap_w = np.bincount(group.ravel(), weights=cap_w_cells, minlength=dist.shape[1])
+    cap_w = np.rint(cap_w).astype(np.int64)
+    ok = dist >= 0
+    n_cells, n_robots = dist.shape[1], len(starts)
     layers = np.where(ok, dist, 0).max(axis=1) + 1  # per robot: layers 0 .. max distance
     first = 2 + n_cells + np.concatenate([[0], np.cumsum(layers)[:-1]])  # node of layer 0
     # Arcs that do not depend on T: source → cell, cell → layer, layer → next layer.

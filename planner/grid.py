@@ -15,14 +15,11 @@ from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
-
-_FOUR = ndimage.generate_binary_structure(2, 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,13 +143,12 @@ class Grid:
     def components(self) -> IntArray:
         """Label per free cell (0..n-1 in row-major order of each component's first cell), -1
         for blocked cells."""
-        raw, n = ndimage.label(self.free, structure=_FOUR)
-        raw = raw.astype(np.int64)
+        raw, n = label_components(self.free)
         if n == 0:
             return np.full(self.free.shape, -1, dtype=np.int64)
         flat = raw.ravel()
         # Relabel by first appearance so the labelling does not depend on scipy internals.
-        labels_in_order = flat[flat > 0]
+        labels_in_order = flat[flat >= 0]
         uniq, first = np.unique(labels_in_order, return_index=True)
         remap = np.full(n + 1, -1, dtype=np.int64)
         remap[uniq[np.argsort(first)]] = np.arange(n, dtype=np.int64)
@@ -287,3 +283,24 @@ class Grid:
                 raise ValueError(f"rows[{i}] holds characters {sorted(bad)}; only '.' and '#'")
         free = np.array([[ch == "." for ch in line] for line in rows], dtype=np.bool_)
         return cls(free.reshape(len(rows), width), cell_size=cell_size, origin=origin)
+
+
+def label_components(mask: BoolArray) -> tuple[IntArray, int]:
+    """4-connected components of ``mask``: (labels, count), labels 0..count-1 on the mask and
+    -1 elsewhere. (A sparse graph search rather than ``scipy.ndimage.label``: importing
+    scipy.ndimage costs a command-line start-up about half a second.)"""
+    free = np.asarray(mask, dtype=bool)
+    node = np.full(free.shape, -1, dtype=np.int64)
+    n = int(free.sum())
+    node[free] = np.arange(n, dtype=np.int64)
+    if n == 0:
+        return node, 0
+    right = free[:, :-1] & free[:, 1:]
+    down = free[:-1, :] & free[1:, :]
+    a = np.concatenate([node[:, :-1][right], node[:-1, :][down]])
+    b = np.concatenate([node[:, 1:][right], node[1:, :][down]])
+    adj = csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
+    count, lab = connected_components(adj, directed=False)
+    out = np.full(free.shape, -1, dtype=np.int64)
+    out[free] = lab
+    return out, int(count)

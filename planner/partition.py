@@ -51,7 +51,6 @@ Default method, per component:
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -59,11 +58,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from planner.diffuse import diffuse
 from planner.grid import Grid
-from planner.refine import _refine
-from planner.seeds import pair_robots, spread_seeds
-from planner.shape import region_returns
+from planner.grow import _grow_and_refine
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -200,6 +196,7 @@ def partition(
     seed: int = 0,
     speed_m_s: float = 0.25,
     extra_s: Sequence[float] | None = None,
+    warm: Partition | None = None,
 ) -> Partition:
     """Split the reachable free cells of ``grid`` into one connected region per robot.
 
@@ -211,11 +208,21 @@ def partition(
     ``extra_s`` (default method only) adds known seconds to each robot's load while
     balancing — e.g. the overhead its tour showed over the estimate on a first pass; the
     reported ``times_s`` stay the plain estimate.
+
+    ``warm`` (default method only): a partition of the same floor and starts to refine from,
+    instead of the starting partitions of step 2 — what a second pass with new ``extra_s``
+    needs, since the loads moved little. Ignored where it leaves some robot without a region.
     """
     extra = np.zeros(len(starts)) if extra_s is None else np.asarray(extra_s, dtype=np.float64)
     if extra.shape != (len(starts),) or not np.all(np.isfinite(extra)) or np.any(extra < 0):
         raise ValueError(f"extra_s must be {len(starts)} seconds in [0, inf), got {extra_s!r}")
-    return _partition(grid, starts, cost, method, dirt, seed, speed_m_s, extra, allow_blocks=True)
+    if warm is not None and (
+        warm.labels.shape != (grid.rows, grid.cols) or warm.n_robots != len(starts)
+    ):
+        raise ValueError("warm must be a partition of the same grid and starts")
+    return _partition(
+        grid, starts, cost, method, dirt, seed, speed_m_s, extra, allow_blocks=True, warm=warm
+    )
 
 
 def _partition(
@@ -230,6 +237,7 @@ def _partition(
     *,
     allow_blocks: bool,
     whole_blocks: bool = False,
+    warm: Partition | None = None,
 ) -> Partition:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -268,7 +276,7 @@ def _partition(
         # The map is made of aligned 2x2 blocks (as 2x-upsampled benchmark maps are): regions
         # made of whole blocks admit a Spanning-Tree-Coverage tour of exactly N-1 moves, so
         # the estimate is met; and the block graph is 4x smaller.
-        coarse = _partition_blocks(grid, blocks, cells, work, seed, speed_m_s, extra)
+        coarse = _partition_blocks(grid, blocks, cells, work, seed, speed_m_s, extra, warm)
         owner[:] = coarse[grid.free]
     for k in range(int(comp.max()) + 1 if n else 0):
         members = np.flatnonzero(comp == k)
@@ -289,6 +297,7 @@ def _partition(
             _assign_paper(regions, robots, dist, owner, entry_nodes)
         else:
             target = _component_bound(members, w, robots, dist, step_s) * (1 + _TOLERANCE)
+            start = _warm_start(warm, grid, robots, members, dist, w, step_s, extra)
             _grow_and_refine(
                 grid,
                 members,
@@ -304,6 +313,7 @@ def _partition(
                 target,
                 extra,
                 whole_blocks,
+                start,
             )
 
     labels = np.full((grid.rows, grid.cols), -1, dtype=np.int64)
@@ -362,6 +372,7 @@ def _partition_blocks(
     seed: int,
     speed_m_s: float,
     extra: FloatArray,
+    warm: Partition | None = None,
 ) -> IntArray:
     """Partition the block grid (cost = the sum of a block's cells; a coarse step is two fine
     moves, which the doubled cell size already says) and return fine labels."""
@@ -370,6 +381,18 @@ def _partition_blocks(
     padded[: grid.rows, : grid.cols] = work
     coarse_cost = padded.reshape(rows, 2, cols, 2).sum(axis=(1, 3))
     coarse = Grid(blocks, cell_size=2 * grid.cell_size)
+    coarse_warm = None
+    if warm is not None:
+        # whole blocks: a block's top-left cell carries its label
+        fine = np.full((rows * 2, cols * 2), -1, dtype=np.int64)
+        fine[: grid.rows, : grid.cols] = warm.labels
+        coarse_warm = Partition(
+            labels=np.where(blocks, fine[::2, ::2], -1),
+            entries=[None if e is None else (e[0] // 2, e[1] // 2) for e in warm.entries],
+            times_s=warm.times_s,
+            commute_s=warm.commute_s,
+            lower_bound_s=warm.lower_bound_s,
+        )
     # One level only: coarser blocks would make the balance too granular.
     part = _partition(
         coarse,
@@ -382,6 +405,7 @@ def _partition_blocks(
         extra,
         allow_blocks=False,
         whole_blocks=True,
+        warm=coarse_warm,
     )
     fine = np.kron(part.labels, np.ones((2, 2), dtype=np.int64))[: grid.rows, : grid.cols]
     labels: IntArray = np.where(grid.free, fine, -1).astype(np.int64)
@@ -414,219 +438,30 @@ def _assign_paper(
 
 
 # -- default method ----------------------------------------------------------------------------
-def _grow_and_refine(
+def _warm_start(
+    warm: Partition | None,
     grid: Grid,
-    members: IntArray,
     robots: IntArray,
-    start_nodes: IntArray,
-    dist: FloatArray,
-    w: FloatArray,
-    nbr: IntArray,
-    rank: IntArray,
-    step_s: float,
-    owner: IntArray,
-    entry_nodes: IntArray,
-    target: float,
-    extra: FloatArray,
-    whole_blocks: bool = False,
-) -> None:
-    # 1. seeds: distinct cells, a robot whose dock cell is taken walks to the nearest free one
-    taken: set[int] = set()
-    seeded: list[int] = []
-    for i in robots:
-        s = int(start_nodes[i])
-        if s in taken:
-            free_members = members[~np.isin(members, list(taken))]
-            if len(free_members) == 0:
-                continue  # more robots than cells here: this robot gets an empty region
-            order = np.lexsort((rank[free_members], dist[i, free_members]))
-            s = int(free_members[order[0]])
-        taken.add(s)
-        entry_nodes[i] = s
-        seeded.append(int(i))
-    if not seeded:
-        return
-    ids = np.asarray(seeded, dtype=np.int64)
-    seeds = entry_nodes[ids]
-    # What the balance counts besides the region's work: the commute and any known extra.
-    commute = step_s * dist[ids, seeds] + extra[ids]
-    # 2. two starting partitions, both refined, the better kept: balanced growth (robust when
-    # many robots crowd a maze) and an additive-weighted Voronoi (compact regions when there
-    # is room). Which one refines better depends on the map, so both are tried.
-    load = np.zeros(int(ids.max()) + 1)
-    load[ids] = commute + w[seeds]
-    grown = owner.copy()
-    grown[seeds] = ids
-    _grow(ids, load, grown, entry_nodes, dist, w, nbr, rank)
-    d_seed = grid.node_distances(seeds).astype(np.float64)[:, members]
-    vor = _weighted_voronoi(d_seed, w[members], commute)
-    vor_owner = owner.copy()
-    vor_owner[members] = ids[vor]
-    vor_load = load.copy()
-    vor_load[ids] = commute + np.bincount(vor, weights=w[members], minlength=len(ids))
-    candidates = [
-        (vor_owner, vor_load, entry_nodes.copy()),
-        (grown, load, entry_nodes.copy()),
-        _spread_start(grid, members, ids, dist, w, rank, step_s, owner, entry_nodes, extra),
-    ]
-    best: tuple[float, IntArray, FloatArray, IntArray] | None = None
-    for cand_owner, cand_load, cand_entry in candidates:
-        # 3. refinement by subtree transfers
-        if len(ids) > 1:
-            _refine(
-                grid, ids, cand_load, cand_owner, cand_entry, w, nbr, target, dist, step_s, extra
-            )
-            if whole_blocks:
-                # where subtree moves stall, single blocks can still go (see _polish)
-                _refine(
-                    grid,
-                    ids,
-                    cand_load,
-                    cand_owner,
-                    cand_entry,
-                    w,
-                    nbr,
-                    target,
-                    dist,
-                    step_s,
-                    extra,
-                    peel=True,
-                )
-        # scored as the tours will walk: the returns the regions' dangling trees force
-        walked = cand_load[ids] + step_s * region_returns(nbr, cand_owner, cand_entry, ids)[ids]
-        score = float(walked.max())
-        if best is None or score < best[0]:
-            best = (score, cand_owner, cand_load, cand_entry)
-        if score <= target:
-            break  # already at the bound: the others cannot do better
-    assert best is not None
-    if best[0] > target and len(ids) > 2:
-        best = _polish(grid, ids, best, w, nbr, target, dist, step_s, extra, whole_blocks)
-    owner[members] = best[1][members]
-    entry_nodes[ids] = best[3][ids]
-
-
-def _polish(
-    grid: Grid,
-    ids: IntArray,
-    best: tuple[float, IntArray, FloatArray, IntArray],
-    w: FloatArray,
-    nbr: IntArray,
-    target: float,
-    dist: FloatArray,
-    step_s: float,
-    extra: FloatArray,
-    whole_blocks: bool,
-) -> tuple[float, IntArray, FloatArray, IntArray]:
-    """Where pairwise moves stalled above the target: the best refined partition evened
-    globally by diffusion (:mod:`planner.diffuse`: one part of the floor holding more work per
-    robot than another) and refined again — and, on whole blocks, refined with single-block
-    peel moves too, with and without the diffusion. The best walked score wins, the given
-    partition included (so this never makes it worse)."""
-    tries = ([(False, True)] if whole_blocks else []) + [(True, whole_blocks)]
-    for spread, peel in tries:
-        owner, load, entry = best[1].copy(), best[2].copy(), best[3].copy()
-        if spread:
-            diffuse(ids, load, owner, entry, w, nbr)
-        _refine(grid, ids, load, owner, entry, w, nbr, target, dist, step_s, extra, peel=peel)
-        walked = load[ids] + step_s * region_returns(nbr, owner, entry, ids)[ids]
-        if float(walked.max()) < best[0]:
-            best = (float(walked.max()), owner, load, entry)
-    return best
-
-
-def _spread_start(
-    grid: Grid,
     members: IntArray,
-    ids: IntArray,
     dist: FloatArray,
     w: FloatArray,
-    rank: IntArray,
     step_s: float,
-    owner: IntArray,
-    entry_nodes: IntArray,
     extra: FloatArray,
-) -> tuple[IntArray, FloatArray, IntArray]:
-    """The starting partition grown from seeds spread over the floor, not from the starts
-    (see :mod:`planner.seeds`): owner, load and entry cell per robot."""
-    seeds, d_seeds = spread_seeds(grid, members, dist[ids], w, len(ids))
-    seeds_of = pair_robots(dist[ids], seeds)
-    commute = step_s * dist[ids, seeds[seeds_of]] + extra[ids]
-    lab = _weighted_voronoi(d_seeds[seeds_of][:, members], w[members], commute)
-    out_owner = owner.copy()
-    out_owner[members] = ids[lab]
-    out_entry = entry_nodes.copy()
-    load = np.zeros(len(dist))
-    for a, i in enumerate(ids.tolist()):
-        region = members[lab == a]
-        # Enter at the region's cell nearest the start; the walk there may cross others.
-        e = int(region[np.lexsort((rank[region], dist[i, region]))[0]])
-        out_entry[i] = e
-        load[i] = step_s * float(dist[i, e]) + float(extra[i]) + float(w[region].sum())
-    return out_owner, load, out_entry
-
-
-def _grow(
-    ids: IntArray,
-    load: FloatArray,
-    owner: IntArray,
-    entry_nodes: IntArray,
-    dist: FloatArray,
-    w: FloatArray,
-    nbr: IntArray,
-    rank: IntArray,
-) -> None:
-    """Grow the regions from their seeds until the component is claimed; a robot boxed in by
-    others stops growing (the refinement feeds it later)."""
-    frontier: dict[int, list[tuple[float, int, int]]] = {int(i): [] for i in ids}
-
-    def push(i: int, c: int) -> None:
-        for m in nbr[c]:
-            if m >= 0 and owner[m] < 0:
-                heapq.heappush(frontier[i], (float(dist[i, m]), int(rank[m]), int(m)))
-
-    for i in ids:
-        push(int(i), int(entry_nodes[i]))
-    robots_heap = [(float(load[i]), int(i)) for i in ids]
-    heapq.heapify(robots_heap)
-    while robots_heap:
-        _, i = heapq.heappop(robots_heap)
-        fr = frontier[i]
-        while fr and owner[fr[0][2]] >= 0:
-            heapq.heappop(fr)
-        if not fr:
-            continue
-        _, _, c = heapq.heappop(fr)
-        owner[c] = i
-        load[i] += float(w[c])
-        push(i, c)
-        heapq.heappush(robots_heap, (float(load[i]), i))
-
-
-def _weighted_voronoi(d: FloatArray, w: FloatArray, commute: FloatArray) -> IntArray:
-    """Region (row of ``d``) of every cell: argmin_i d[i, c] + b_i, the offsets b chosen to
-    even ``commute + sum(w)``. Such regions are connected and hold their seed: a cell's
-    predecessor on its seed's shortest path scores one less for that seed and at most one less
-    for any other. Offsets that would cost a robot its own seed are never kept."""
-    r, n = d.shape
-    seeds = np.argmin(d, axis=1)
-    radius = math.sqrt(n / r)
-    b = np.zeros(r)
-    best_b, best_max = b.copy(), math.inf
-    alpha = 1.0
-    for _ in range(80):
-        lab = np.argmin(d + b[:, None], axis=0)
-        if np.all(lab[seeds] == np.arange(r)):
-            loads = commute + np.bincount(lab, weights=w, minlength=r)
-            mx = float(loads.max())
-            if mx < best_max:
-                best_b, best_max = b.copy(), mx
-            mean = float(loads.mean())
-            if mean <= 0 or mx - float(loads.min()) <= 1e-9 * mean:
-                break
-            b = b + alpha * radius * (loads - mean) / mean
-        else:
-            b = best_b + 0.5 * (b - best_b)  # overshot: back off towards the last good offsets
-        alpha *= 0.94
-    out: IntArray = np.argmin(d + best_b[:, None], axis=0).astype(np.int64)
-    return out
+) -> tuple[IntArray, FloatArray, IntArray] | None:
+    """The owner, load and entry arrays of ``warm`` on this component, or None where it has
+    none to give (no warm partition, or a robot of the component without a region)."""
+    if warm is None:
+        return None
+    owner = warm.labels[grid.free].astype(np.int64)
+    entry = np.full(len(warm.entries), -1, dtype=np.int64)
+    for i in robots.tolist():
+        e = warm.entries[i]
+        if e is None or not grid.free[e] or owner[grid.node_of[e]] != i:
+            return None
+        entry[i] = int(grid.node_of[e])
+    if not np.all(np.isin(owner[members], robots)):
+        return None
+    load = np.zeros(len(warm.entries))
+    for i in robots.tolist():
+        load[i] = step_s * float(dist[i, entry[i]]) + float(extra[i]) + float(w[owner == i].sum())
+    return owner, load, entry

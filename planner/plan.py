@@ -302,7 +302,21 @@ def plan_remaining(
     dwell = np.where(must, table.dwell_seconds(np.where(grid.free, dirt, 0.0)), 0.0)
     cost = np.where(must, step_s + dwell, 0.0)
 
-    def attempt(extra: npt.NDArray[np.float64] | None) -> tuple[Partition, tuple[RobotPlan, ...]]:
+    toured: dict[tuple[int, bytes, Cell | None], RobotPlan] = {}
+
+    def robot_plan(part: Partition, i: int) -> RobotPlan:
+        # A region the previous pass already toured (same cells, same entry) is not toured
+        # again: a warm-started pass changes only the regions its refinement moved.
+        key = (i, np.packbits(part.labels == i).tobytes(), part.entries[i])
+        if key not in toured:
+            toured[key] = _robot_plan(
+                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
+            )
+        return toured[key]
+
+    def attempt(
+        extra: npt.NDArray[np.float64] | None, warm: Partition | None = None
+    ) -> tuple[Partition, tuple[RobotPlan, ...]]:
         part = partition(
             grid,
             starts,
@@ -312,32 +326,28 @@ def plan_remaining(
             seed=seed,
             speed_m_s=speed_m_s,
             extra_s=None if extra is None else extra.tolist(),
+            warm=warm,
         )
-        robots = tuple(
-            _robot_plan(
-                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
-            )
-            for i in range(len(starts))
-        )
-        return part, robots
+        return part, tuple(robot_plan(part, i) for i in range(len(starts)))
 
     part, robots = attempt(None)
     if method == "default" and len(starts) > 1:
         # Tours can need more moves than the estimate's N-1 (dead ends, odd corners), and
         # the turns cost time the estimate does not count: feed each robot's measured
         # overhead back as extra load, keep the best plan. The overhead belongs to the
-        # region toured, so each pass feeds back what its own tours showed.
+        # region toured, so each pass feeds back what its own tours showed. A pass refines
+        # the previous one's partition (the loads moved by the overheads only), not a new one.
         makespan = max(r.time_s for r in robots)
-        tried = robots
+        tried, tried_part = robots, part
         for _ in range(_OVERHEAD_PASSES):
             overhead = np.array(
                 [max(0.0, r.time_s - (r.estimate_s - step_s)) if r.region else 0.0 for r in tried]
             )
             if overhead.max() <= _OVERHEAD_REPLAN * makespan:
                 break
-            part2, tried = attempt(overhead)
+            tried_part, tried = attempt(overhead, warm=tried_part)
             if max(r.time_s for r in tried) < makespan:
-                part, robots = part2, tried
+                part, robots = tried_part, tried
                 makespan = max(r.time_s for r in robots)
     unreachable = tuple(
         tuple((int(r), int(c)) for r, c in comp if must[r, c])

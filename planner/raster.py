@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage
 
 from planner.grid import Grid
 
@@ -116,9 +115,30 @@ def _whole_cells(h: int, w: int, ratio: float) -> bool:
 
 
 def _safe_pixels(px: BoolArray, resolution: float, robot_radius: float) -> BoolArray:
-    padded = np.pad(px, 1, constant_values=False)
-    dist_px = ndimage.distance_transform_edt(padded)[1:-1, 1:-1]
-    safe: BoolArray = dist_px * resolution > robot_radius
+    """Pixels with no non-free pixel centre (outside the image counting as non-free) within
+    ``robot_radius``: the Euclidean distance transform's ``dist * resolution > robot_radius``,
+    computed as an erosion by the disc, one row offset at a time with running sums along the
+    rows (no scipy.ndimage, whose import costs a command-line start-up about half a second)."""
+    blocked = ~np.pad(px, 1, constant_values=False)
+    rows, cols = blocked.shape
+    reach = math.floor(robot_radius / resolution) + 1
+    unsafe = np.zeros_like(blocked)
+    for dy in range(-reach, reach + 1):
+        if abs(dy) >= rows:
+            continue
+        dx = np.arange(reach + 1)
+        # The same test as on a distance transform: offsets not farther than the radius.
+        within = ~(np.sqrt(dx * dx + dy * dy) * resolution > robot_radius)
+        if not within.any():
+            continue
+        half = int(dx[within].max())
+        src = blocked[max(dy, 0) : rows + min(dy, 0)]
+        # blocked pixels in the window [x - half, x + half] of each row, by prefix sums
+        csum = np.zeros((src.shape[0], cols + 2 * half + 1), dtype=np.int32)
+        np.cumsum(np.pad(src, ((0, 0), (half, half))), axis=1, out=csum[:, 1:])
+        hits = csum[:, 2 * half + 1 :] - csum[:, :cols]
+        unsafe[max(-dy, 0) : rows - max(dy, 0)] |= hits > 0
+    safe: BoolArray = ~unsafe[1:-1, 1:-1]
     return safe
 
 

@@ -21,9 +21,10 @@ across the others, move by move. Here the seeds come from the floor instead:
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import linear_sum_assignment
 
 from planner.grid import Grid
 
@@ -32,6 +33,9 @@ FloatArray = npt.NDArray[np.float64]
 
 # Lloyd rounds at most; seeds usually settle in 3-6.
 _LLOYD_ROUNDS = 8
+# Up to this many robots the pairing tries every permutation (7! = 5040 sums) rather than
+# import scipy.optimize, which costs a command-line start-up about a quarter of a second.
+_PERMUTE_MAX = 7
 
 
 def spread_seeds(
@@ -74,8 +78,17 @@ def spread_seeds(
 def pair_robots(dist_from_starts: FloatArray, seeds: IntArray) -> IntArray:
     """The seed index for each robot (rows of ``dist_from_starts``) minimising the total
     commute (step 2 of the module docstring)."""
-    commute = dist_from_starts[:, seeds]
-    rows, cols = linear_sum_assignment(np.where(np.isfinite(commute), commute, 1e12))
+    commute = np.where(np.isfinite(c := dist_from_starts[:, seeds]), c, 1e12)
+    k = len(seeds)
+    if commute.shape[0] == k <= _PERMUTE_MAX:
+        perms = np.array(list(itertools.permutations(range(k))), dtype=np.int64).reshape(-1, k)
+        totals = commute[np.arange(k), perms].sum(axis=1)
+        # the first (lexicographic) permutation of least total: a deterministic tie-break
+        out_p: IntArray = perms[int(np.argmin(totals))].astype(np.int64)
+        return out_p
+    from scipy.optimize import linear_sum_assignment
+
+    rows, cols = linear_sum_assignment(commute)
     out = np.empty(len(rows), dtype=np.int64)
     out[rows] = cols
     return out

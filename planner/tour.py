@@ -30,11 +30,10 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
-from planner.grid import Grid
+from planner.grid import Grid, label_components
 from planner.lattice import _check_reachable, _check_start, _expand, _Lattice, _region_mask
 from planner.localsearch import _dense_polish, _first_visits, _or_opt, _two_opt
 from planner.tsp import PAPER_START_CITIES, tsp_order
@@ -105,8 +104,10 @@ def tour(
     s = lat.idx(*start)
 
     def score(p: list[int]) -> float:
-        cells_p = [lat.cell(i) for i in p]
-        return path_length(cells_p) + turn_weight * path_turns(cells_p)
+        # path_length + turn_weight * path_turns, on the flat indices: a step is +-1 or +-w
+        # there, so a direction change is a change of the flat difference.
+        d = np.diff(np.asarray(p, dtype=np.int64))
+        return max(len(p) - 1, 0) + turn_weight * int(np.count_nonzero(d[1:] != d[:-1]))
 
     if method == "paper":
         candidates = _paper_walks(lat, region, mask, s)
@@ -118,7 +119,7 @@ def tour(
     if cycle is not None:
         candidates.extend(_open_from_cycle(lat, cycle, s))
     else:
-        n_components = int(ndimage.label(mask, structure=_FOUR)[1])
+        n_components = label_components(mask)[1]
         k = int(mask.sum())
         # fast-tsp's answer depends on its time budget, so it is only used where the caller
         # accepts that (time_limit given) or where it is exact (≤ 20 cells).
@@ -161,9 +162,6 @@ def _dense(grid: Grid, lat: _Lattice, path: list[int], region: list[bool], s: in
     d = grid.distance_matrix(cells)
     polished = _dense_polish(d, list(range(len(order))))
     return _expand(lat, [order[i] for i in polished])
-
-
-_FOUR = ndimage.generate_binary_structure(2, 1)
 
 
 # -- greedy walks --------------------------------------------------------------------------

@@ -31,13 +31,24 @@ Per instance, measured side by side in this run:
 * ``dirty``: the top 10 % dirtiest cells of that region visited from the robot's start, as an
   open geodesic TSP: ours (fast-tsp), the paper's NN, and LKH-3 (elkai, if installed — an
   optional benchmark extra, never a run-time dependency).
+
+And ``cli`` (not with ``--quick``): ``cleanfleet plan`` as a user runs it, in a fresh
+interpreter (start-up and imports included: wall and CPU of the child process) on the factory
+with clustered starts beside the same with spread starts, at the command's own speed and
+dwell, turns free; each run ``--cli-runs`` times, the median kept.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import json
 import re
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -72,6 +83,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tour-cells", type=int, default=2000, help="largest region toured")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-lkh", action="store_true", help="skip LKH-3 even if installed")
+    parser.add_argument(
+        "--cli-runs", type=int, default=3, help="runs of `cleanfleet plan` per case (0: none)"
+    )
 
 
 def _roots(path: Path) -> list[tuple[int, int]]:
@@ -325,13 +339,67 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "tour": _tours(grid, dirt, ours, paper, args.tour_cells, lkh),
             }
         )
+    cli = [] if args.quick or args.cli_runs < 1 else _cli_runs(args.cli_runs, args.seed)
     return {
         "benchmark": "planner",
         "lkh": "elkai (LKH-3)" if lkh else "not installed or disabled",
+        "cli": cli,
         "records": records,
         "skipped": skipped,
         "table_markdown": _table(records),
     }
+
+
+def _cli_runs(runs: int, seed: int) -> list[dict[str, Any]]:
+    """``cleanfleet plan`` in a child interpreter on the factory, clustered and spread starts
+    (module docstring): median wall and CPU seconds of ``runs`` runs each."""
+    factory = load_grid(FACTORY, cell_size=0.075)
+    cases = [
+        ("factory-clustered", _south_corner(factory, 3)),
+        ("factory-spread", default_starts(factory, 3)),
+    ]
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, starts in cases:
+            dirt_path = Path(tmp) / f"{name}.npy"
+            np.save(dirt_path, _dirt(factory, seed, name))
+            argv = [
+                sys.executable,
+                "-c",
+                "import sys; from controller.cli import main; sys.exit(main(sys.argv[1:]))",
+                "plan",
+                "--map",
+                str(FACTORY),
+                "--cell-size",
+                "0.075",
+                "--dirt",
+                str(dirt_path),
+                "--turn-s",
+                "0",
+                "--out",
+                str(Path(tmp) / f"{name}.json"),
+                "--starts",
+                *[f"{r},{c}" for r, c in starts],
+            ]
+            walls, cpus = [], []
+            for _ in range(runs):
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t = time.perf_counter()
+                subprocess.run(argv, check=True, capture_output=True)
+                walls.append(time.perf_counter() - t)
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+            result = json.loads((Path(tmp) / f"{name}.json").read_text())
+            out.append(
+                {
+                    "instance": name,
+                    "cells": factory.n_free,
+                    "wall_s": round(statistics.median(walls), 3),
+                    "cpu_s": round(statistics.median(cpus), 3),
+                    "makespan_over_lb": round(result["makespan_s"] / result["lower_bound_s"], 4),
+                }
+            )
+    return out
 
 
 def _table(records: list[dict[str, Any]]) -> str:

@@ -17,8 +17,9 @@ from scipy.sparse.csgraph import connected_components
 
 from planner.diffuse import diffuse
 from planner.grid import Grid
+from planner.grow import _weighted_voronoi
 from planner.mapformats import parse_movingai
-from planner.partition import _weighted_voronoi, neighbour_table
+from planner.partition import neighbour_table
 from planner.plan import plan
 from planner.refine import _best_peel, _ring_table, _Tree
 
