@@ -14,7 +14,7 @@ import numpy.typing as npt
 
 from planner.diffuse import diffuse
 from planner.grid import Grid
-from planner.refine import _refine
+from planner.refine import _refine, _ring_table
 from planner.seeds import pair_robots, spread_seeds
 from planner.shape import region_returns
 
@@ -173,8 +173,98 @@ def _refine_candidates(
     assert best is not None
     if best[0] > target and len(ids) > 2:
         best = _polish(grid, ids, best, w, nbr, target, dist, step_s, extra, whole_blocks)
+    if best[0] > target and len(ids) > 1 and not whole_blocks:
+        best = _pulled(grid, ids, best, w, nbr, target, dist, step_s, extra)
     owner[members] = best[1][members]
     entry_nodes[ids] = best[3][ids]
+
+
+def _pulled(
+    grid: Grid,
+    ids: IntArray,
+    best: tuple[float, IntArray, FloatArray, IntArray],
+    w: FloatArray,
+    nbr: IntArray,
+    target: float,
+    dist: FloatArray,
+    step_s: float,
+    extra: FloatArray,
+) -> tuple[float, IntArray, FloatArray, IntArray]:
+    """The best partition with the commutes cleaned on the way (:func:`_pull_entries`) and
+    refined again, where that lowers the walked score; else ``best``."""
+    owner, load, entry = best[1].copy(), best[2].copy(), best[3].copy()
+    if not _pull_entries(grid, ids, load, owner, entry, w, nbr, dist, step_s):
+        return best
+    _refine(grid, ids, load, owner, entry, w, nbr, target, dist, step_s, extra)
+    walked = load[ids] + step_s * region_returns(nbr, owner, entry, ids)[ids]
+    if float(walked.max()) < best[0]:
+        return float(walked.max()), owner, load, entry
+    return best
+
+
+def _pull_entries(
+    grid: Grid,
+    ids: IntArray,
+    load: FloatArray,
+    owner: IntArray,
+    entry: IntArray,
+    w: FloatArray,
+    nbr: IntArray,
+    dist: FloatArray,
+    step_s: float,
+) -> bool:
+    """Clean the commutes on the way: a robot whose entry lies ``d`` steps from its start takes
+    the cell before its entry on a shortest path from its start (one step nearer), when that
+    cell's region stays connected without it and is left a cell; the cell becomes its entry.
+    Its load changes by the cell's work less the step it no longer commutes (its dwell), the
+    donor's falls by the cell's work: the fleet's total falls by one step per cell taken, which
+    the commute estimate spent walking over cells another robot cleans. The load rises by the dwell only; the loads are evened by refining afterwards (and the
+    caller keeps the result only where its walked score is lower). Returns whether any cell was taken."""
+    ring = _ring_table(grid)
+    taken = False
+    for a in sorted(ids.tolist(), key=lambda i: -float(dist[i, entry[i]])):
+        roots = {int(entry[i]) for i in ids.tolist()}
+        while dist[a, entry[a]] > 0:
+            e = int(entry[a])
+            prev = [int(v) for v in nbr[e] if v >= 0 and dist[a, v] == dist[a, e] - 1]
+            own = [p for p in prev if owner[p] == a]
+            if own:  # already its cell: the entry just moves nearer, a step less commute
+                roots.discard(e)
+                roots.add(own[0])
+                entry[a] = own[0]
+                load[a] -= step_s
+                taken = True
+                continue
+            pick = None
+            for p in prev:
+                b = int(owner[p])
+                if b < 0 or p in roots or not _removable(p, b, owner, ring):
+                    continue
+                pick = p
+                break
+            if pick is None:
+                break
+            b = int(owner[pick])
+            owner[pick] = a
+            load[a] += float(w[pick]) - step_s
+            load[b] -= float(w[pick])
+            roots.discard(e)
+            roots.add(pick)
+            entry[a] = pick
+            taken = True
+    return taken
+
+
+def _removable(x: int, b: int, owner: IntArray, ring: IntArray) -> bool:
+    """Whether region ``b`` stays connected without cell ``x`` (its region neighbours of the
+    four meet around it through the ring of eight: the simple-cell test of
+    :func:`planner.refine._best_peel`) and keeps another cell."""
+    fg = ring[x] >= 0
+    fg &= owner[np.maximum(ring[x], 0)] == b
+    edges = fg[0::2]
+    corners = fg[1::2]
+    links = edges & corners & np.roll(edges, -1)
+    return int(edges.sum()) >= 1 and int(edges.sum() - links.sum()) == 1
 
 
 def _polish(

@@ -7,8 +7,8 @@ change of direction along it (``turn_s``, what a 90° turn costs the robot over 
 straight on, is the controller's to measure; 0 by default), and each region cell dwells
 once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
-robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times) and
-the best plan kept.
+robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times, while
+each pass lowers the makespan) and the best plan kept.
 
 Lower bound (``lower_bound_s``), per free component k with r_k robots and the M_k cells to
 clean there (D_k their total dwell, S_k the distinct start cells among them), the max of
@@ -61,9 +61,9 @@ SCHEMA = "cleanfleet.plan/1"
 # A second partition pass runs when some robot's tour overhead exceeds this share of the
 # makespan.
 _OVERHEAD_REPLAN = 0.01
-# Partition passes fed with tour overheads at most (each costs a partition and the tours;
-# a second pass gains about 0.5 % makespan on the IPA floor plans for 70 % more time).
-_OVERHEAD_PASSES = 1
+# Partition passes fed with tour overheads at most, each refining the previous one's partition
+# and kept only while it lowers the makespan (the passes stop at the first that does not).
+_OVERHEAD_PASSES = 3
 
 
 @dataclass(frozen=True)
@@ -346,9 +346,10 @@ def plan_remaining(
             if overhead.max() <= _OVERHEAD_REPLAN * makespan:
                 break
             tried_part, tried = attempt(overhead, warm=tried_part)
-            if max(r.time_s for r in tried) < makespan:
-                part, robots = tried_part, tried
-                makespan = max(r.time_s for r in robots)
+            if max(r.time_s for r in tried) >= makespan:
+                break  # the tours did not follow the rebalance: further passes chase noise
+            part, robots = tried_part, tried
+            makespan = max(r.time_s for r in robots)
     unreachable = tuple(
         tuple((int(r), int(c)) for r, c in comp if must[r, c])
         for comp in part.unreachable
