@@ -64,6 +64,9 @@ _OVERHEAD_REPLAN = 0.01
 # Partition passes fed with tour overheads at most, each refining the previous one's partition
 # and kept only while it lowers the makespan (the passes stop at the first that does not).
 _OVERHEAD_PASSES = 3
+# Where some robot's tour overhead exceeds this share of the makespan, the first pass also
+# partitions afresh (with the overheads as extra load) and keeps the better of the two.
+_OVERHEAD_FRESH = 0.05
 
 
 @dataclass(frozen=True)
@@ -337,15 +340,22 @@ def plan_remaining(
         # overhead back as extra load, keep the best plan. The overhead belongs to the
         # region toured, so each pass feeds back what its own tours showed. A pass refines
         # the previous one's partition (the loads moved by the overheads only), not a new one.
+        # Where the overhead is large the regions' shapes are what the tours pay for, which
+        # a refinement of them keeps: the first pass then also partitions afresh.
         makespan = max(r.time_s for r in robots)
         tried, tried_part = robots, part
-        for _ in range(_OVERHEAD_PASSES):
+        for n_pass in range(_OVERHEAD_PASSES):
             overhead = np.array(
                 [max(0.0, r.time_s - (r.estimate_s - step_s)) if r.region else 0.0 for r in tried]
             )
             if overhead.max() <= _OVERHEAD_REPLAN * makespan:
                 break
-            tried_part, tried = attempt(overhead, warm=tried_part)
+            warm_part, warm_robots = attempt(overhead, warm=tried_part)
+            tried_part, tried = warm_part, warm_robots
+            if n_pass == 0 and overhead.max() > _OVERHEAD_FRESH * makespan:
+                fresh_part, fresh = attempt(overhead)
+                if max(r.time_s for r in fresh) < max(r.time_s for r in warm_robots):
+                    tried_part, tried = fresh_part, fresh
             if max(r.time_s for r in tried) >= makespan:
                 break  # the tours did not follow the rebalance: further passes chase noise
             part, robots = tried_part, tried

@@ -4,6 +4,7 @@ office floor with a robot in a room corner."""
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,32 @@ def test_whole_plan_on_corpus_floors_is_near_its_bound(path: Path) -> None:
 
 def test_plan_corpus_is_present() -> None:
     assert len(PLAN_CORPUS) >= 4
+
+
+# Floors the random property found whose whole plan is still above 1.10 x the bound (shelf
+# rows of one- and two-cell aisles whose regions cut the aisles; robots crowded in a room or an
+# alcove behind a door, see docs/benchmarks.md §2). Every robot still gets its share there;
+# the bound is the known miss, held strictly so a fix shows (then the floor moves to plan/).
+PLAN_MISSES = sorted((Path(__file__).parent / "corpus" / "plan_misses").glob("*.json"))
+
+
+@functools.cache
+def _whole_plan(path: Path) -> tuple[float, np.ndarray]:
+    f = Floor.load(path)
+    p = plan(f.grid, f.dirt(), list(f.starts), turn_s=0.0)
+    return p.makespan_s / p.lower_bound_s, np.array([r.time_s for r in p.robots])
+
+
+@pytest.mark.parametrize("path", PLAN_MISSES, ids=[p.stem for p in PLAN_MISSES])
+def test_known_misses_still_give_every_robot_its_share(path: Path) -> None:
+    ratio, times = _whole_plan(path)
+    assert times.min() >= STARVED * times.mean(), (path.stem, times)
+    # the tours stay within a generous bound of the plan's bound even here
+    assert ratio <= 1.6, (path.stem, ratio)
+
+
+@pytest.mark.xfail(strict=True, reason="known misses of docs/benchmarks.md §2")
+@pytest.mark.parametrize("path", PLAN_MISSES, ids=[p.stem for p in PLAN_MISSES])
+def test_known_misses_of_the_whole_plan_bound(path: Path) -> None:
+    ratio, _ = _whole_plan(path)
+    assert ratio <= PLAN_OVER_BOUND, (path.stem, ratio)
