@@ -5,6 +5,7 @@ growth, an additive-weighted geodesic Voronoi, the Voronoi from spread seeds, or
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 from collections.abc import Callable, Sequence
@@ -13,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from planner.diffuse import diffuse
-from planner.grid import Grid
+from planner.grid import Grid, label_components
 from planner.refine import _refine, _ring_table
 from planner.seeds import pair_robots, spread_seeds
 from planner.shape import region_returns
@@ -100,10 +101,27 @@ def _grow_and_refine(
         return grown_owner, grown_load, entry_nodes.copy()
 
     # Built only when the ones before them were refined and missed the target.
-    candidates: list[Callable[[], tuple[IntArray, FloatArray, IntArray]]] = [
+    candidates: list[Callable[[], tuple[IntArray, FloatArray, IntArray] | None]] = [
         voronoi,
         grown,
         lambda: _spread_start(grid, members, ids, dist, w, rank, step_s, owner, entry_nodes, extra),
+        *(
+            functools.partial(
+                _sweep_start,
+                grid,
+                members,
+                ids,
+                dist,
+                w,
+                rank,
+                step_s,
+                owner,
+                entry_nodes,
+                extra,
+                ax,
+            )
+            for ax in (0, 1)
+        ),
     ]
     _refine_candidates(
         grid,
@@ -125,7 +143,7 @@ def _grow_and_refine(
 def _refine_candidates(
     grid: Grid,
     ids: IntArray,
-    candidates: Sequence[Callable[[], tuple[IntArray, FloatArray, IntArray]]],
+    candidates: Sequence[Callable[[], tuple[IntArray, FloatArray, IntArray] | None]],
     w: FloatArray,
     nbr: IntArray,
     target: float,
@@ -141,7 +159,10 @@ def _refine_candidates(
     its walked score written into ``owner`` and ``entry_nodes``."""
     best: tuple[float, IntArray, FloatArray, IntArray] | None = None
     for make in candidates:
-        cand_owner, cand_load, cand_entry = make()
+        made = make()
+        if made is None:
+            continue
+        cand_owner, cand_load, cand_entry = made
         # 3. refinement by subtree transfers
         if len(ids) > 1:
             _refine(
@@ -294,6 +315,57 @@ def _polish(
         if float(walked.max()) < best[0]:
             best = (float(walked.max()), owner, load, entry)
     return best
+
+
+def _sweep_start(
+    grid: Grid,
+    members: IntArray,
+    ids: IntArray,
+    dist: FloatArray,
+    w: FloatArray,
+    rank: IntArray,
+    step_s: float,
+    owner: IntArray,
+    entry_nodes: IntArray,
+    extra: FloatArray,
+    axis: int,
+) -> tuple[IntArray, FloatArray, IntArray] | None:
+    """The starting partition that sweeps the floor row by row (``axis`` 0) or column by
+    column (1) and cuts it into equal work, paired with the robots by least total commute, or
+    None where some part is not connected. Shelf rows of narrow aisles are why: regions grown
+    or refined from a tree cut every aisle they share in two, each half a stub its tour walks
+    in and back out of, where a sweep keeps the aisles whole but at its cuts."""
+    cells = grid.free_cells()[members]
+    order = np.lexsort((cells[:, 1 - axis], cells[:, axis]))
+    csum = np.cumsum(w[members][order])
+    k = len(ids)
+    if k < 2 or csum[-1] <= 0:
+        return None
+    part = np.minimum((csum / csum[-1] * k - 1e-9).astype(np.int64), k - 1)
+    lab = np.empty(len(members), dtype=np.int64)
+    lab[order] = part
+    mask = np.zeros(grid.free.shape, dtype=bool)
+    firsts = np.empty(k, dtype=np.int64)
+    for j in range(k):
+        mine = members[lab == j]
+        if len(mine) == 0:
+            return None
+        mask[:] = False
+        mask[grid.free] = np.isin(np.arange(grid.n_free), mine)
+        if label_components(mask)[1] != 1:
+            return None
+        firsts[j] = mine[0]
+    seeds_of = pair_robots(dist[ids], firsts)
+    out_owner = owner.copy()
+    out_entry = entry_nodes.copy()
+    load = np.zeros(len(dist))
+    for a, i in enumerate(ids.tolist()):
+        region = members[lab == seeds_of[a]]
+        out_owner[region] = i
+        e = int(region[np.lexsort((rank[region], dist[i, region]))[0]])
+        out_entry[i] = e
+        load[i] = step_s * float(dist[i, e]) + float(extra[i]) + float(w[region].sum())
+    return out_owner, load, out_entry
 
 
 def _spread_start(
