@@ -22,6 +22,12 @@ from planner.shape import region_returns
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
 
+# A starting partition whose refined estimate exceeds this multiple of the target is kept only
+# where no other is within it, whatever its walked score: the partition's estimate stays within
+# 1.10 x its bound wherever some starting partition reaches that (the random-floor property of
+# tests/planner/test_floors.py holds it there).
+_PROMISE = 1.10
+
 
 def _grow_and_refine(
     grid: Grid,
@@ -158,6 +164,7 @@ def _refine_candidates(
     """Step 3 on each starting partition in turn (until one reaches the target), the best by
     its walked score written into ``owner`` and ``entry_nodes``."""
     best: tuple[float, IntArray, FloatArray, IntArray] | None = None
+    best_key = (True, math.inf)
     for make in candidates:
         made = make()
         if made is None:
@@ -187,8 +194,9 @@ def _refine_candidates(
         # scored as the tours will walk: the returns the regions' dangling trees force
         walked = cand_load[ids] + step_s * region_returns(nbr, cand_owner, cand_entry, ids)[ids]
         score = float(walked.max())
-        if best is None or score < best[0]:
-            best = (score, cand_owner, cand_load, cand_entry)
+        key = (float(cand_load[ids].max()) > _PROMISE * target, score)
+        if best is None or key < best_key:
+            best, best_key = (score, cand_owner, cand_load, cand_entry), key
         if score <= target:
             break  # already at the bound: the others cannot do better
     assert best is not None

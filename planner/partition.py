@@ -28,8 +28,8 @@ Default method, per component:
    so the estimate is what the tour achieves; and the graph is 4x smaller;
 1. seeds: every robot starts its region at its start cell (or, when that cell is already
    taken by another robot's seed, at the nearest free one — the commute);
-2. three starting partitions, each refined in turn until one reaches the target, the best
-   kept: balanced growth (the robot with the smallest T_i claims its unclaimed frontier cell
+2. starting partitions (:mod:`planner.grow`), each built and refined in turn until one
+   reaches the target, the best kept: balanced growth (the robot with the smallest T_i claims its unclaimed frontier cell
    nearest its start; ties by a seeded random rank — the seed's only role), an
    additive-weighted geodesic Voronoi from the starts (argmin_i d(seed_i, c) + b_i, offsets
    tuned to even the loads; connected because a cell's predecessor towards its seed scores
@@ -37,7 +37,11 @@ Default method, per component:
    seeds spread over the floor and paired with the robots (:mod:`planner.seeds`): where the
    starts are not where the work is — docks side by side, a robot in a pocket, a strip or a
    room corner — regions grown from the starts box some robot in, while spread seeds give
-   every robot a share and charge it the commute to it, across other regions;
+   every robot a share and charge it the commute to it, across other regions; then sweeps
+   of the floor row by row and column by column cut into equal work (where every part is
+   connected): shelf rows of narrow aisles, which regions grown along a tree cut into stubs,
+   keep their aisles whole but at the cuts. A ``warm`` partition (a later pass with new
+   ``extra_s``) replaces them all;
 3. refinement by subtree moves between neighbouring regions (transfer, keep, chain,
    relocate; see :mod:`planner.refine`) until the makespan is within 1.001 x the bound or no
    move lowers the largest load it touches. The refined starting partitions are compared as
@@ -46,7 +50,10 @@ Default method, per component:
    :mod:`planner.shape`), which the N-1 estimate does not see; ``times_s`` stay T_i.
    On whole blocks the refinement may also peel single blocks (any connected union of blocks
    keeps its N-1 tour). Where the best stays above the target it is evened globally
-   (:mod:`planner.diffuse`) and refined again, kept only if its walked score is lower.
+   (:mod:`planner.diffuse`) and refined again, and its commutes are cleaned on the way (a
+   robot takes the cells before its entry on its path where their regions stay connected:
+   a step of commute less per cell) and refined again, each kept only if its walked score
+   is lower.
 """
 
 from __future__ import annotations

@@ -8,7 +8,10 @@ straight on, is the controller's to measure; 0 by default), and each region cell
 once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
 robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times, while
-each pass lowers the makespan) and the best plan kept.
+each pass lowers the makespan) and the best plan kept. A pass refines the previous pass's
+partition with the new loads (cheap: a few moves, and only regions that changed are toured
+again); where an overhead exceeds ``_OVERHEAD_FRESH`` of the makespan the first pass also
+partitions afresh, since a refinement keeps the shapes the tours pay for.
 
 Lower bound (``lower_bound_s``), per free component k with r_k robots and the M_k cells to
 clean there (D_k their total dwell, S_k the distinct start cells among them), the max of
