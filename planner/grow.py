@@ -126,7 +126,8 @@ def _grow_and_refine(
                 extra,
                 ax,
             )
-            for ax in (0, 1)
+            # on whole blocks any region has a tour of N-1 moves: no stubs to keep whole
+            for ax in (() if whole_blocks else (0, 1))
         ),
     ]
     _refine_candidates(
