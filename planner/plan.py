@@ -7,8 +7,11 @@ change of direction along it (``turn_s``, what a 90° turn costs the robot over 
 straight on, is the controller's to measure; 0 by default), and each region cell dwells
 once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
-robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times) and
-the best plan kept.
+robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times, while
+each pass lowers the makespan) and the best plan kept. A pass refines the previous pass's
+partition with the new loads (cheap: a few moves, and only regions that changed are toured
+again); where an overhead exceeds ``_OVERHEAD_FRESH`` of the makespan the first pass also
+partitions afresh, since a refinement keeps the shapes the tours pay for.
 
 Lower bound (``lower_bound_s``), per free component k with r_k robots and the M_k cells to
 clean there (D_k their total dwell, S_k the distinct start cells among them), the max of
@@ -61,9 +64,12 @@ SCHEMA = "cleanfleet.plan/1"
 # A second partition pass runs when some robot's tour overhead exceeds this share of the
 # makespan.
 _OVERHEAD_REPLAN = 0.01
-# Partition passes fed with tour overheads at most (each costs a partition and the tours;
-# a second pass gains about 0.5 % makespan on the IPA floor plans for 70 % more time).
-_OVERHEAD_PASSES = 1
+# Partition passes fed with tour overheads at most, each refining the previous one's partition
+# and kept only while it lowers the makespan (the passes stop at the first that does not).
+_OVERHEAD_PASSES = 3
+# Where some robot's tour overhead exceeds this share of the makespan, the first pass also
+# partitions afresh (with the overheads as extra load) and keeps the better of the two.
+_OVERHEAD_FRESH = 0.05
 
 
 @dataclass(frozen=True)
@@ -302,7 +308,21 @@ def plan_remaining(
     dwell = np.where(must, table.dwell_seconds(np.where(grid.free, dirt, 0.0)), 0.0)
     cost = np.where(must, step_s + dwell, 0.0)
 
-    def attempt(extra: npt.NDArray[np.float64] | None) -> tuple[Partition, tuple[RobotPlan, ...]]:
+    toured: dict[tuple[int, bytes, Cell | None], RobotPlan] = {}
+
+    def robot_plan(part: Partition, i: int) -> RobotPlan:
+        # A region the previous pass already toured (same cells, same entry) is not toured
+        # again: a warm-started pass changes only the regions its refinement moved.
+        key = (i, np.packbits(part.labels == i).tobytes(), part.entries[i])
+        if key not in toured:
+            toured[key] = _robot_plan(
+                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
+            )
+        return toured[key]
+
+    def attempt(
+        extra: npt.NDArray[np.float64] | None, warm: Partition | None = None
+    ) -> tuple[Partition, tuple[RobotPlan, ...]]:
         part = partition(
             grid,
             starts,
@@ -312,33 +332,37 @@ def plan_remaining(
             seed=seed,
             speed_m_s=speed_m_s,
             extra_s=None if extra is None else extra.tolist(),
+            warm=warm,
         )
-        robots = tuple(
-            _robot_plan(
-                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
-            )
-            for i in range(len(starts))
-        )
-        return part, robots
+        return part, tuple(robot_plan(part, i) for i in range(len(starts)))
 
     part, robots = attempt(None)
     if method == "default" and len(starts) > 1:
         # Tours can need more moves than the estimate's N-1 (dead ends, odd corners), and
         # the turns cost time the estimate does not count: feed each robot's measured
         # overhead back as extra load, keep the best plan. The overhead belongs to the
-        # region toured, so each pass feeds back what its own tours showed.
+        # region toured, so each pass feeds back what its own tours showed. A pass refines
+        # the previous one's partition (the loads moved by the overheads only), not a new one.
+        # Where the overhead is large the regions' shapes are what the tours pay for, which
+        # a refinement of them keeps: the first pass then also partitions afresh.
         makespan = max(r.time_s for r in robots)
-        tried = robots
-        for _ in range(_OVERHEAD_PASSES):
+        tried, tried_part = robots, part
+        for n_pass in range(_OVERHEAD_PASSES):
             overhead = np.array(
                 [max(0.0, r.time_s - (r.estimate_s - step_s)) if r.region else 0.0 for r in tried]
             )
             if overhead.max() <= _OVERHEAD_REPLAN * makespan:
                 break
-            part2, tried = attempt(overhead)
-            if max(r.time_s for r in tried) < makespan:
-                part, robots = part2, tried
-                makespan = max(r.time_s for r in robots)
+            warm_part, warm_robots = attempt(overhead, warm=tried_part)
+            tried_part, tried = warm_part, warm_robots
+            if n_pass == 0 and overhead.max() > _OVERHEAD_FRESH * makespan:
+                fresh_part, fresh = attempt(overhead)
+                if max(r.time_s for r in fresh) < max(r.time_s for r in warm_robots):
+                    tried_part, tried = fresh_part, fresh
+            if max(r.time_s for r in tried) >= makespan:
+                break  # the tours did not follow the rebalance: further passes chase noise
+            part, robots = tried_part, tried
+            makespan = max(r.time_s for r in robots)
     unreachable = tuple(
         tuple((int(r), int(c)) for r, c in comp if must[r, c])
         for comp in part.unreachable
