@@ -365,16 +365,8 @@ def _sweep_start(
             return None
         firsts[j] = mine[0]
     seeds_of = pair_robots(dist[ids], firsts)
-    out_owner = owner.copy()
-    out_entry = entry_nodes.copy()
-    load = np.zeros(len(dist))
-    for a, i in enumerate(ids.tolist()):
-        region = members[lab == seeds_of[a]]
-        out_owner[region] = i
-        e = int(region[np.lexsort((rank[region], dist[i, region]))[0]])
-        out_entry[i] = e
-        load[i] = step_s * float(dist[i, e]) + float(extra[i]) + float(w[region].sum())
-    return out_owner, load, out_entry
+    regions = [members[lab == seeds_of[a]] for a in range(k)]
+    return _take_regions(regions, ids, owner, entry_nodes, dist, w, rank, step_s, extra)
 
 
 def _spread_start(
@@ -395,13 +387,29 @@ def _spread_start(
     seeds_of = pair_robots(dist[ids], seeds)
     commute = step_s * dist[ids, seeds[seeds_of]] + extra[ids]
     lab = _weighted_voronoi(d_seeds[seeds_of][:, members], w[members], commute)
+    regions = [members[lab == a] for a in range(len(ids))]
+    return _take_regions(regions, ids, owner, entry_nodes, dist, w, rank, step_s, extra)
+
+
+def _take_regions(
+    regions: Sequence[IntArray],
+    ids: IntArray,
+    owner: IntArray,
+    entry_nodes: IntArray,
+    dist: FloatArray,
+    w: FloatArray,
+    rank: IntArray,
+    step_s: float,
+    extra: FloatArray,
+) -> tuple[IntArray, FloatArray, IntArray]:
+    """A starting partition of robot ``ids[a]`` taking ``regions[a]``: owner, load and entry
+    cell per robot.  Each enters at its region's cell nearest its start (the walk there may
+    cross the others'), and its load counts that walk, its extra and its region's work."""
     out_owner = owner.copy()
-    out_owner[members] = ids[lab]
     out_entry = entry_nodes.copy()
     load = np.zeros(len(dist))
-    for a, i in enumerate(ids.tolist()):
-        region = members[lab == a]
-        # Enter at the region's cell nearest the start; the walk there may cross others.
+    for i, region in zip(ids.tolist(), regions, strict=True):
+        out_owner[region] = i
         e = int(region[np.lexsort((rank[region], dist[i, region]))[0]])
         out_entry[i] = e
         load[i] = step_s * float(dist[i, e]) + float(extra[i]) + float(w[region].sum())
