@@ -40,6 +40,24 @@ def walk_moves(grid: Grid, start: Cell, cells: Sequence[Cell]) -> npt.NDArray[np
     return moves
 
 
+def tiny_floor(
+    rng: np.random.Generator, max_cols: int, blocked: float
+) -> tuple[Grid, npt.NDArray[np.int64], Cell, npt.NDArray[np.int64]]:
+    """A random floor small enough for :func:`exact_makespan`: 1-3 rows of 2..``max_cols``
+    cells, each blocked with probability ``blocked`` (one at least free).  Returns the grid,
+    its components, a random free cell and the free cells of that cell's component."""
+    rows, cols = int(rng.integers(1, 4)), int(rng.integers(2, max_cols + 1))
+    free = rng.random((rows, cols)) >= blocked
+    if not free.any():
+        free[0, 0] = True
+    grid = Grid(free)
+    comp = grid.components()
+    cells = grid.free_cells()
+    r, c = (int(v) for v in cells[int(rng.integers(len(cells)))])
+    same = cells[comp[cells[:, 0], cells[:, 1]] == comp[r, c]]
+    return grid, comp, (r, c), same
+
+
 def exact_makespan(
     grid: Grid,
     starts: Sequence[Cell],

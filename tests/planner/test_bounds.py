@@ -11,7 +11,7 @@ from planner.bounds import release_lower_bound
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
 from planner.plan import plan, plan_lower_bound
-from tests.planner.exact import exact_makespan
+from tests.planner.exact import exact_makespan, tiny_floor
 from tests.planner.floors import Floor, floors
 
 Cell = tuple[int, int]
@@ -21,16 +21,9 @@ def _tiny(
     seed: int, n_robots: int, crowd: float
 ) -> tuple[Grid, list[Cell], np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
-    rows, cols = int(rng.integers(1, 4)), int(rng.integers(2, 6))
-    free = rng.random((rows, cols)) >= 0.25
-    if not free.any():
-        free[0, 0] = True
-    grid = Grid(free)
-    comp = grid.components()
-    cells = grid.free_cells()
-    first = tuple(int(v) for v in cells[int(rng.integers(len(cells)))])
-    same = cells[comp[cells[:, 0], cells[:, 1]] == comp[first]]
-    starts: list[Cell] = [first]  # type: ignore[list-item]
+    grid, comp, first, same = tiny_floor(rng, max_cols=5, blocked=0.25)
+    free = grid.free
+    starts: list[Cell] = [first]
     for _ in range(n_robots - 1):  # crowded: on the first start; else anywhere it can reach
         pick = same[int(rng.integers(len(same)))]
         starts.append(first if rng.random() < crowd else (int(pick[0]), int(pick[1])))  # type: ignore[arg-type]

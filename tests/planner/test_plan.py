@@ -13,7 +13,7 @@ from planner.dwell import PAPER_DWELL, DwellTable
 from planner.grid import Grid
 from planner.plan import Plan, plan, plan_remaining, replan
 from planner.tour import path_turns
-from tests.planner.exact import exact_makespan
+from tests.planner.exact import exact_makespan, tiny_floor
 
 
 @st.composite
@@ -194,15 +194,8 @@ def test_lower_bound_never_exceeds_the_true_optimum(seed: int, kind: str) -> Non
     from planner.plan import plan_lower_bound
 
     rng = np.random.default_rng(seed)
-    rows, cols = int(rng.integers(1, 4)), int(rng.integers(2, 5))
-    free = rng.random((rows, cols)) >= (0.0 if kind == "open" else 0.3)
-    if not free.any():
-        free[0, 0] = True
-    grid = Grid(free)
-    comp = grid.components()
-    cells = grid.free_cells()
-    first = tuple(int(v) for v in cells[int(rng.integers(len(cells)))])
-    same = cells[comp[cells[:, 0], cells[:, 1]] == comp[first]]
+    grid, comp, first, same = tiny_floor(rng, max_cols=4, blocked=0.0 if kind == "open" else 0.3)
+    free = grid.free
     starts = [first]
     if len(same) > 1 and rng.random() < 0.6:
         starts.append(tuple(int(v) for v in same[int(rng.integers(len(same)))]))
