@@ -199,17 +199,25 @@ def edge_walk(
 
 
 def walk_first(
-    grid: Grid, region: npt.NDArray[np.bool_], start: Cell
+    grid: Grid,
+    region: npt.NDArray[np.bool_],
+    start: Cell,
+    again: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[list[Cell], npt.NDArray[np.bool_]]:
     """The region's edge walk from ``start`` (:func:`edge_walk`) and the region's cells it
     does not pass, for a tour from the walk's last cell (module docstring).
 
     Every cell the walk drives through is passed under the head, its joins' cells too, so
     none of them needs the tour; a cell the walk passes with no wall beside it is one the
-    tour would only have driven through again.
+    tour would only have driven through again.  Except the cells of ``again``: where the
+    walk drives a cell off its centre, hugging the wall, part of the cell's floor stays out
+    of the inlet's reach (controller/mapping/sweep.py), and those cells stay in the tour.
     """
     walk = edge_walk(grid, region, start)
     rest = np.asarray(region, dtype=bool) & grid.free
+    keep = rest & np.asarray(again, dtype=bool) if again is not None else None
     for c in walk:
         rest[c] = False
+    if keep is not None:
+        rest |= keep
     return walk, rest

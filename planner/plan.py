@@ -238,6 +238,7 @@ def plan(
     seed: int = 0,
     turn_s: float = 0.0,
     edges: bool = False,
+    again: npt.ArrayLike | None = None,
 ) -> Plan:
     """Plan the cleaning of every reachable free cell by the robots at ``starts``."""
     return plan_remaining(
@@ -252,6 +253,7 @@ def plan(
         seed=seed,
         turn_s=turn_s,
         edges=edges,
+        again=again,
     )
 
 
@@ -268,6 +270,7 @@ def plan_remaining(
     seed: int = 0,
     turn_s: float = 0.0,
     edges: bool = False,
+    again: npt.ArrayLike | None = None,
 ) -> Plan:
     """Plan only the cells of ``remaining_mask`` (e.g. what is left when a robot faults).
 
@@ -280,7 +283,8 @@ def plan_remaining(
     and turns count in the robot's time, and so in the overhead fed back to the partition
     (module docstring), which balances the regions with it.  (Weighing the wall cells more in
     the partition's cost instead starved robots on random floors: the partition's block pass
-    does not take uneven cells well.)
+    does not take uneven cells well.)  ``again`` (a mask of the grid's shape) are the cells the
+    edge pass leaves partly unswept: their tours drive them a second time.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -296,6 +300,11 @@ def plan_remaining(
     if must.shape != shape:
         raise ValueError(f"remaining_mask must have the grid's shape {shape}, got {must.shape}")
     must = must & grid.free
+    twice = None
+    if again is not None:
+        twice = np.asarray(again, dtype=bool)
+        if twice.shape != shape:
+            raise ValueError(f"again must have the grid's shape {shape}, got {twice.shape}")
     if names is None:
         names = [f"robot{i}" for i in range(len(starts))]
     names = [str(n) for n in names]
@@ -316,7 +325,19 @@ def plan_remaining(
         key = (i, np.packbits(part.labels == i).tobytes(), part.entries[i])
         if key not in toured:
             toured[key] = _robot_plan(
-                grid, part, i, names[i], starts[i], must, dwell, step_s, turn_s, method, seed, edges
+                grid,
+                part,
+                i,
+                names[i],
+                starts[i],
+                must,
+                dwell,
+                step_s,
+                turn_s,
+                method,
+                seed,
+                edges,
+                twice,
             )
         return toured[key]
 
@@ -396,6 +417,7 @@ def _robot_plan(
     method: str,
     seed: int,
     edges: bool = False,
+    again: npt.NDArray[np.bool_] | None = None,
 ) -> RobotPlan:
     start = (int(start[0]), int(start[1]))
     mine = (part.labels == i) & must
@@ -403,7 +425,7 @@ def _robot_plan(
     how: TourMethod = "paper" if method == "paper" else "default"
     if edges and len(region_cells):
         # The walls first, then the rest (planner.edges.walk_first).
-        walk, rest = walk_first(grid, mine, start)
+        walk, rest = walk_first(grid, mine, start, again)
         path = (
             [*walk, *tour(grid, rest, walk[-1], method=how, seed=seed)[1:]] if rest.any() else walk
         )

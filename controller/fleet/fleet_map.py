@@ -13,7 +13,7 @@ import numpy.typing as npt
 
 from controller.fleet.fleet import Fleet
 from controller.mapping.explore import cleaning_grid
-from controller.mapping.sweep import sweep_points
+from controller.mapping.sweep import strip_cells, sweep_points
 from planner.grid import Grid
 
 F64 = npt.NDArray[np.float64]
@@ -64,6 +64,31 @@ def map_cells(
         reach=opts.hug_reach_m,
     )
     return grid, points
+
+
+def strips_again(fleet: Fleet, grid: Grid) -> npt.NDArray[np.bool_] | None:
+    """The cells of ``grid``, the fleet's current one, whose wall-hugging point leaves a strip of their
+    floor unswept (``FleetOptions.strip_again_m``): an edge pass's tour drives them again.
+    None when there are none to find (no map, another grid, no moved points, or the option
+    is 0).  Reads
+    the fleet's map and grid only, so a worker thread may run it."""
+    opts = fleet.options
+    state = fleet.grid.state()
+    if opts.strip_again_m <= 0 or fleet.occupancy is None or state.grid is None:
+        return None
+    if state.points is None or state.grid is not grid:
+        return None
+    occ, res, origin = fleet.occupancy
+    return strip_cells(
+        state.grid,
+        state.points,
+        occ,
+        res,
+        origin,
+        robot_radius=opts.robot_radius_m,
+        margin=opts.hug_margin_m,
+        min_strip=opts.strip_again_m,
+    )
 
 
 def adopt_map(

@@ -77,6 +77,11 @@ class FleetOptions:
     #: of the factory and run 0 of the workshop (docs/results.md §3): 0.7-1.5 points less
     #: dirt left, -66..+37 s and -28..+37 mAh.
     edge_passes: bool = True
+    #: With the edge passes: a cell the pass drives off its centre, hugging a wall, so that a
+    #: strip at least this wide of its own floor stays out of the inlet's reach
+    #: (controller.mapping.sweep.strip_cells), is driven once more, through its centre, in the
+    #: tour after the pass; 0 never.  Measured in docs/results.md §3.5.
+    strip_again_m: float = 0.05
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.
@@ -139,6 +144,7 @@ class FleetOptions:
             ("dirt_session_gap_s", self.dirt_session_gap_s, 0.0, 86_400.0),
             ("hug_margin_m", self.hug_margin_m, 0.0, 1.0),
             ("hug_reach_m", self.hug_reach_m, 0.0, 1.0),
+            ("strip_again_m", self.strip_again_m, 0.0, 1.0),
             ("match_every_m", self.match_every_m, 0.0, 10.0),
             ("match_every_rad", self.match_every_rad, 0.0, math.pi),
             ("fail_after_s", self.fail_after_s, 0.1, 3600.0),

@@ -96,28 +96,8 @@ def sweep_points(
     occ = np.asarray(occupancy)
     if occ.ndim != 2:
         raise ValueError(f"occupancy must be a 2-D map, got shape {occ.shape}")
-    ox, oy = float(origin[0]), float(origin[1])
-    # The nearest non-free pixel to every pixel; a point's clearance is its distance to that
-    # pixel's square (the transform's own figure, centre to centre, is up to a pixel more:
-    # placed by it, 72 of the factory's 609 points had under 3 cm of play, one lay inside a
-    # machine).
-    _, nearest = ndimage.distance_transform_edt(occ == 0, return_indices=True)
-    near_r, near_c = nearest[0], nearest[1]
+    clearance = _clearance(occ, resolution, origin)
     need = robot_radius + margin
-
-    def clearance(x: F64, y: F64) -> F64:
-        """From each point (x, y) to the nearest obstacle pixel's edge; -1 off the map."""
-        px = np.floor((x - ox) / resolution).astype(np.int64)
-        py = np.floor((y - oy) / resolution).astype(np.int64)
-        inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
-        out = np.full(x.shape, -1.0)
-        qx = ox + (near_c[py[inside], px[inside]] + 0.5) * resolution
-        qy = oy + (near_r[py[inside], px[inside]] + 0.5) * resolution
-        h = 0.5 * resolution
-        out[inside] = np.hypot(
-            np.maximum(np.abs(x[inside] - qx) - h, 0.0), np.maximum(np.abs(y[inside] - qy) - h, 0.0)
-        )
-        return out
 
     cs = grid.cell_size
     out = np.zeros((grid.rows, grid.cols, 2))
@@ -203,6 +183,49 @@ def sweep_points(
     return out
 
 
+def strip_cells(
+    grid: Grid,
+    points: F64,
+    occupancy: npt.NDArray[np.int8],
+    resolution: float,
+    origin: tuple[float, float] | tuple[float, float, float],
+    *,
+    robot_radius: float,
+    margin: float,
+    min_strip: float,
+    inlet_width: float = INLET_WIDTH_M,
+) -> npt.NDArray[np.bool_]:
+    """The cells whose moved point leaves a strip of their own floor at least ``min_strip``
+    wide out of the inlet's reach, and whose centre the robot fits at with ``margin``.
+
+    Driven through a point moved ``s`` towards a wall along an axis, the inlet spans
+    ``s - (inlet_width - cell) / 2`` less of the cell's far side than from the centre; the
+    lane beside it covers its own cell, not that strip (module docstring).  A second pass
+    through the centre sweeps it.  A point moved *away* from an obstacle (the centre too
+    close to it) has no strip worth a pass: its far side is where the robot does not fit.
+    """
+    if not (np.isfinite(min_strip) and min_strip > 0):
+        raise ValueError(f"min_strip must be in (0, inf) m, got {min_strip!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.shape != (grid.rows, grid.cols, 2):
+        raise ValueError(f"points must have shape {(grid.rows, grid.cols, 2)}, got {pts.shape}")
+    clearance = _clearance(np.asarray(occupancy), resolution, origin)
+    need = robot_radius + margin
+    cs = grid.cell_size
+    out = np.zeros((grid.rows, grid.cols), dtype=bool)
+    cells = np.argwhere(grid.free)
+    if not len(cells):
+        return out
+    centres = np.array([grid.center_of(int(r), int(c)) for r, c in cells])
+    moved = pts[cells[:, 0], cells[:, 1]]
+    strip = np.abs(moved - centres).max(axis=1) - 0.5 * (inlet_width - cs)
+    at_centre = clearance(centres[:, 0], centres[:, 1])
+    at_point = clearance(moved[:, 0], moved[:, 1])
+    keep = (strip >= min_strip - 1e-9) & (at_centre >= need) & (at_point < at_centre)
+    out[cells[keep, 0], cells[keep, 1]] = True
+    return out
+
+
 def _follow(
     grid: Grid,
     out: F64,
@@ -248,3 +271,33 @@ def _follow(
                 out[nr, nc] = p
                 need = t - overlap
                 nr, nc = nr + dr, nc + dc
+
+
+def _clearance(
+    occ: npt.NDArray[np.int8],
+    resolution: float,
+    origin: tuple[float, float] | tuple[float, float, float],
+) -> Callable[[F64, F64], F64]:
+    """From points (x, y) to the nearest obstacle pixel's edge (m); -1 off the map."""
+    ox, oy = float(origin[0]), float(origin[1])
+    # The nearest non-free pixel to every pixel; a point's clearance is its distance to that
+    # pixel's square (the transform's own figure, centre to centre, is up to a pixel more:
+    # placed by it, 72 of the factory's 609 points had under 3 cm of play, one lay inside a
+    # machine).
+    _, nearest = ndimage.distance_transform_edt(occ == 0, return_indices=True)
+    near_r, near_c = nearest[0], nearest[1]
+
+    def clearance(x: F64, y: F64) -> F64:
+        px = np.floor((x - ox) / resolution).astype(np.int64)
+        py = np.floor((y - oy) / resolution).astype(np.int64)
+        inside = (px >= 0) & (px < occ.shape[1]) & (py >= 0) & (py < occ.shape[0])
+        out = np.full(x.shape, -1.0)
+        qx = ox + (near_c[py[inside], px[inside]] + 0.5) * resolution
+        qy = oy + (near_r[py[inside], px[inside]] + 0.5) * resolution
+        h = 0.5 * resolution
+        out[inside] = np.hypot(
+            np.maximum(np.abs(x[inside] - qx) - h, 0.0), np.maximum(np.abs(y[inside] - qy) - h, 0.0)
+        )
+        return out
+
+    return clearance

@@ -15,7 +15,7 @@ from controller.mission.context import DriveOutcome, MissionContext, Phase, cell
 from controller.mission.dirtdetect import CleanLoop
 from controller.mission.dock import home_early, home_on_low_battery
 from controller.mission.plan import expected_dirt, make_plan, plan_cells
-from controller.motion.cells import steps_from
+from controller.motion.cells import plain_passes, steps_from
 from controller.robot.state import Event
 from planner.grid import Grid
 from planner.plan import Plan, RobotPlan
@@ -50,7 +50,11 @@ async def clean(m: MissionContext) -> None:
         m.skip_base = {u.name: len(u.agent.cells_skipped) for u in units}
 
         async def one(unit: RobotUnit, r: RobotPlan) -> str:
-            outcome = await m.drive(unit, steps_from(r.path, r.dwell_s), Event.CLEAN)
+            strips = m.strips
+            plain = None
+            if strips is not None and strips.shape == (grid.rows, grid.cols):
+                plain = plain_passes(r.path, {c for c in r.path if strips[c]})
+            outcome = await m.drive(unit, steps_from(r.path, r.dwell_s, plain), Event.CLEAN)
             if outcome is DriveOutcome.DONE and f.options.home_when_done:
                 await home_early(m, unit)
             elif outcome is DriveOutcome.DOCKED:

@@ -160,6 +160,9 @@ class MissionContext:
         self.stats = MissionStats()
         self.plan: Plan | None = None
         self.survey_plan: Plan | None = None
+        # The cells the clean's plans drive twice, the edge pass hugging their wall and the
+        # tour through their centre (controller.fleet.fleet_map.strips_again); None: none.
+        self.strips: npt.NDArray[np.bool_] | None = None
         self.expected: F64 | None = None
         self.model: DirtModel | None = None
         self.target: set[Cell] = set()  # the cells this mission must clean

@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.fleet.events import FleetEvent
+from controller.fleet.fleet_map import strips_again
 from controller.fleet.unit import RobotUnit
 from controller.mission.context import F64, MissionContext, Phase, cell_mask, log
 from controller.mission.history import model_of_history
@@ -63,6 +64,11 @@ async def plan_cells(
     starts = [m.current_cell(u) for u in units]
     names = [u.name for u in units]
     await m.restore_turn_cost(grid.cell_size)
+    # Edge passes clean; a survey pass only reads the dirt.
+    edges = f.options.edge_passes and tag != "survey"
+    again = await asyncio.to_thread(strips_again, f, grid) if edges else None
+    if edges:
+        m.strips = again
     probe = LagProbe(interval=0.002)
     probe.start()
     loop = asyncio.get_running_loop()
@@ -81,8 +87,8 @@ async def plan_cells(
             speed_m_s=f.options.clean_speed_m_s,
             seed=f.options.seed,
             turn_s=m.turn_cost.seconds,
-            # Edge passes clean; a survey pass only reads the dirt.
-            edges=f.options.edge_passes and tag != "survey",
+            edges=edges,
+            again=again,
         )
     finally:
         await probe.stop()

@@ -26,6 +26,9 @@ controller/mapping/sweep.py) and ``centres`` gives the plain centres, the moved 
 straight retry and the cell is then tried at its centre, where the cleaning grid says the
 robot fits, before it is given up: a point squeezed against a machine that the map or the
 pose is a few centimetres off about is not worth losing the cell for, nor worth ramming.
+A step marked ``plain`` is driven through its cell's plain centre: the tour's second pass of
+a cell whose edge pass hugged its wall and left its far side out of the inlet's reach
+(controller.motion.cells.plain_passes).
 
 With :class:`~controller.motion.reservations.CellReservations` (shared by the fleet) the
 robot heads only for a cell it has reserved; it waits while another robot holds it, and after
@@ -307,7 +310,7 @@ class CellPathFollower:
 
     def _centre(self, i: int) -> tuple[float, float]:
         r, c = self._steps[i].cell
-        if self.centres is not None and (r, c) in self._plain:
+        if self.centres is not None and ((r, c) in self._plain or self._steps[i].plain):
             return self.centres.center_of(r, c)
         return self.geometry.center_of(r, c)
 
@@ -315,7 +318,7 @@ class CellPathFollower:
         """Step ``i`` is headed for a point moved off its cell's plain centre (wall hugging),
         with the centre still to fall back on."""
         cell = self._steps[i].cell
-        if self.centres is None or cell in self._plain:
+        if self.centres is None or cell in self._plain or self._steps[i].plain:
             return False
         return math.dist(self.geometry.center_of(*cell), self.centres.center_of(*cell)) >= 0.01
 
@@ -339,7 +342,7 @@ class CellPathFollower:
         up, and every sweep round after sent it there the same way (coverage 273 of 274).
         """
         cell = self._steps[i].cell
-        if self.centres is None or cell in self._plain:
+        if self.centres is None or cell in self._plain or self._steps[i].plain:
             return False
         moved = self.geometry.center_of(*cell)
         plain = self.centres.center_of(*cell)
