@@ -64,6 +64,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="arm (c) with closed-loop Dirt Detect ([dirt_detect] in the fleet config)",
     )
     parser.add_argument(
+        "--strips",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="arm (c) drives again, through its centre, every wall cell whose edge pass leaves "
+        "a strip at least M metres wide (strip_again_m; default 0: never)",
+    )
+    parser.add_argument(
         "--live-dirt",
         action="store_true",
         help="keep dirt falling while an arm cleans (default: the deposit only)",
@@ -116,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             spec = ArmSpec(args.arm, args.replay, args.robots, world, args.live_dirt,
                            survey_dir=str(survey_dir_of(out, args.arm)),
                            explore=args.explore, edges=args.edges,
-                           closed_loop=args.closed_loop)  # fmt: skip
+                           closed_loop=args.closed_loop, strips_m=args.strips)  # fmt: skip
         except ValueError as exc:
             return _fail(str(exc))
         if args.survey_only:
@@ -145,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
             explore=args.explore,
             edges=args.edges,
             closed_loop=args.closed_loop,
+            strips_m=args.strips,
         )
     except ValueError as exc:
         return _fail(str(exc))

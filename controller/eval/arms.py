@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,8 +30,11 @@ class ArmSpec:
     # The levers of arm (c) (docs/results.md): edge passes, closed-loop Dirt Detect.
     edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False
+    strips_m: float = 0.0  # arm (c)'s strip cells driven again (FleetOptions.strip_again_m)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.strips_m) and 0.0 <= self.strips_m <= 1.0):
+            raise ValueError(f"strips_m must be in [0, 1] m, got {self.strips_m!r}")
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {sorted(ARMS)}, got {self.arm!r}")
         if not 0 <= self.seed <= MAX_SEED:

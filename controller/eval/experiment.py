@@ -116,6 +116,7 @@ class ExperimentConfig:
     explore: bool = False
     edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False  # arm (c)'s closed-loop Dirt Detect
+    strips_m: float = 0.0  # arm (c)'s strip cells driven again (FleetOptions.strip_again_m)
 
     def __post_init__(self) -> None:
         if not 1 <= self.runs <= 1000:
@@ -155,6 +156,8 @@ def replay_argv(spec: ArmSpec, out_dir: Path, survey_only: bool = False) -> list
         argv += (["--edges"] if spec.edges else ["--no-edges"]) + (
             ["--closed-loop"] if spec.closed_loop else []
         )
+        if spec.strips_m > 0:
+            argv += ["--strips", str(spec.strips_m)]
     return argv
 
 
@@ -217,7 +220,8 @@ def run_experiment(
             d = out_dir / f"run-{i:02d}"
             for a in fleet_arms:
                 spec = ArmSpec(a, s, cfg.robots, cfg.world, cfg.live_dirt, explore=cfg.explore,
-                               edges=cfg.edges, closed_loop=cfg.closed_loop)  # fmt: skip
+                               edges=cfg.edges, closed_loop=cfg.closed_loop,
+                               strips_m=cfg.strips_m)  # fmt: skip
                 done.append((i, spec, pool.submit(survey_then_arm, spec, d)))
         singles = [
             (i, ArmSpec("a", s, 1, cfg.world, cfg.live_dirt), out_dir / f"run-{i:02d}")
@@ -252,6 +256,7 @@ def run_experiment(
             "explore": cfg.explore,
             "edges": cfg.edges,
             "closed_loop": cfg.closed_loop,
+            "strips_m": cfg.strips_m,
         },
         "runs": by_run,
         "summary": summary,

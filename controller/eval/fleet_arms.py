@@ -72,7 +72,13 @@ def survey_seed(seed: int) -> int:
 
 
 def fleet_options(
-    world: str, seed: int, method: str, *, edges: bool = True, closed_loop: bool = False
+    world: str,
+    seed: int,
+    method: str,
+    *,
+    edges: bool = True,
+    closed_loop: bool = False,
+    strips_m: float = 0.0,
 ) -> Any:
     """The fleet's options for an arm: the paper's (b) or cleanfleet's (c), whose levers
     ``edges`` (edge passes) and ``closed_loop`` (closed-loop Dirt Detect) the experiment can
@@ -105,6 +111,7 @@ def fleet_options(
         # edge pass; (c) runs the fleet's rule with the levers asked for.
         dirt_detect=replace(FleetOptions.dirt_detect, enabled=closed_loop and not paper),
         edge_passes=edges and not paper,
+        strip_again_m=0.0 if paper else strips_m,
     )
 
 
@@ -336,7 +343,12 @@ def _timed_clean(
     bound = DirtBound.start(sim, tracker.cleanable, settings.pickup_tau_s)
     dirt0 = sim.dirt_grid()
     options = fleet_options(
-        spec.world, spec.seed, method, edges=spec.edges, closed_loop=spec.closed_loop
+        spec.world,
+        spec.seed,
+        method,
+        edges=spec.edges,
+        closed_loop=spec.closed_loop,
+        strips_m=spec.strips_m,
     )
     # The deposit is what gathers over the world's initial cycles: the fleet cleans that long
     # after its survey, so its dirt model predicts the dirt that is really there.
@@ -394,7 +406,11 @@ def _timed_clean(
         "seed": spec.seed,
         "n_robots": spec.robots,
         "method": method,
-        "levers": {"edges": options.edge_passes, "closed_loop": options.dirt_detect.enabled},
+        "levers": {
+            "edges": options.edge_passes,
+            "closed_loop": options.dirt_detect.enabled,
+            "strips_m": options.strip_again_m,
+        },
         "duration_s": out["duration_s"],
         **_battery_totals(out["robots"]),
         "dirt": ledger.report(sim, tracker.unpassed),

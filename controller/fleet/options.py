@@ -80,8 +80,10 @@ class FleetOptions:
     #: With the edge passes: a cell the pass drives off its centre, hugging a wall, so that a
     #: strip at least this wide of its own floor stays out of the inlet's reach
     #: (controller.mapping.sweep.strip_cells), is driven once more, through its centre, in the
-    #: tour after the pass; 0 never.  Measured in docs/results.md §3.5.
-    strip_again_m: float = 0.05
+    #: tour after the pass; 0 never.  Off by default: on the factory (docs/results.md §3.5) it
+    #: left 10.3-10.4 % of the dirt against 14.6-16.1 % but took 390-407 mAh, over the paper's
+    #: arm (b), and 440 s on one of three runs, over (c)'s duration target.
+    strip_again_m: float = 0.0
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.

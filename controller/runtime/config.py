@@ -169,6 +169,8 @@ class FleetConfig:
     cell_size_m: float = DEFAULT_CELL_SIZE_M
     #: The dirt survey's cells; None: the cleaning grid's (controller.mission.surveygrid).
     survey_cell_size_m: float | None = DEFAULT_SURVEY_CELL_SIZE_M
+    #: Strip cells driven again through their centre after the edge pass; 0: never.
+    strip_again_m: float = 0.0
     localization_processes: int = DEFAULT_LOCALIZATION_PROCESSES
     tcp_control: tuple[str, int] | None = None
     log_level: str = "info"
@@ -190,6 +192,7 @@ _FLEET_KEYS = {
     "map",
     "cell_size_m",
     "survey_cell_size_m",
+    "strip_again_m",
     "localization_processes",
     "tcp_control",
     "log_level",
@@ -462,6 +465,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         if 0 < size < 0.1:
             raise c.fail("fleet.survey_cell_size_m", f"must be 0 or in 0.1..2.0, got {size!r}")
         survey_cell = size or None
+    strip = c.number(fleet, "strip_again_m", "fleet.strip_again_m", 0.0, 0.0, 1.0)
     procs = fleet.get("localization_processes", DEFAULT_LOCALIZATION_PROCESSES)
     if isinstance(procs, bool) or not isinstance(procs, int) or not 0 <= procs <= 64:
         raise c.fail("fleet.localization_processes", f"must be an integer 0..64, got {procs!r}")
@@ -580,6 +584,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         map=map_path,
         cell_size_m=cell,
         survey_cell_size_m=survey_cell,
+        strip_again_m=strip,
         localization_processes=procs,
         tcp_control=tcp,
         log_level=level,

@@ -1,9 +1,12 @@
-"""Tests the experiment's levers for arm (c) -- edge passes and closed-loop Dirt Detect -- from
-the command line to the fleet's options, and that the paper's arm never gets them."""
+"""Tests the experiment's levers for arm (c) -- edge passes, closed-loop Dirt Detect and strip
+cells driven again -- from the command line to the fleet's options, and that the paper's arm
+never gets them."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import pytest
 
 from controller.eval.arms import ArmSpec
 from controller.eval.experiment import replay_argv
@@ -22,6 +25,9 @@ def test_fleet_options_follow_the_levers() -> None:
     assert c.edge_passes and c.dirt_detect.enabled
     b = fleet_options(WORLD, 1, "paper", edges=True, closed_loop=True)
     assert not b.edge_passes and not b.dirt_detect.enabled
+    assert fleet_options(WORLD, 1, "default").strip_again_m == 0.0
+    assert fleet_options(WORLD, 1, "default", strips_m=0.05).strip_again_m == 0.05
+    assert fleet_options(WORLD, 1, "paper", strips_m=0.05).strip_again_m == 0.0
 
 
 def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
@@ -35,3 +41,8 @@ def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
     assert "--no-edges" in bare
     b = ArmSpec("b", 5, world=WORLD, edges=True, closed_loop=True)
     assert "--edges" not in replay_argv(b, tmp_path)
+    strips = replay_argv(ArmSpec("c", 5, world=WORLD, strips_m=0.05), tmp_path)
+    assert strips[strips.index("--strips") + 1] == "0.05"
+    assert "--strips" not in plain
+    with pytest.raises(ValueError, match="strips_m"):
+        ArmSpec("c", 5, world=WORLD, strips_m=-0.1)

@@ -30,6 +30,8 @@ BREAKS: list[tuple[tuple[Any, ...], Any, str]] = [
     (("fleet", "cell_size_m"), "big", "fleet.cell_size_m"),
     (("fleet", "survey_cell_size_m"), 0.05, "fleet.survey_cell_size_m"),
     (("fleet", "survey_cell_size_m"), 3.0, "fleet.survey_cell_size_m"),
+    (("fleet", "strip_again_m"), -0.1, "fleet.strip_again_m"),
+    (("fleet", "strip_again_m"), "wide", "fleet.strip_again_m"),
     (("fleet", "tcp_control"), "0.0.0.0:80", "fleet.tcp_control"),
     (("fleet", "tcp_control"), "127.0.0.1:99999", "fleet.tcp_control"),
     (("fleet", "log_level"), "loud", "fleet.log_level"),
@@ -95,6 +97,7 @@ def test_example_config_is_valid_and_complete() -> None:
         "map",
         "cell_size_m",
         "survey_cell_size_m",
+        "strip_again_m",
         "tcp_control",
         "log_level",
         "cleaning_speed_m_s",
@@ -190,12 +193,14 @@ def test_every_tuning_key_reaches_the_fleet() -> None:
     doc = copy.deepcopy(GOOD)
     doc["fleet"]["cell_size_m"] = 0.35
     doc["fleet"]["survey_cell_size_m"] = 0.45
+    doc["fleet"]["strip_again_m"] = 0.05
     doc["motion"] = {"cleaning_speed_m_s": 0.3, "max_speed_m_s": 0.45, "max_accel_m_s2": 0.8}
     doc["battery"] = {"dock_below_pct": 25, "resume_above_pct": 80}
     doc["dwell"] = {"edges": [5, 10], "seconds": [0, 2, 4]}
     opts = options_of(parse_config(doc, "x.toml"))
     assert (opts.cell_size_m, opts.clean_speed_m_s, opts.max_accel_m_s2) == (0.35, 0.3, 0.8)
     assert opts.survey_cell_size_m == 0.45
+    assert opts.strip_again_m == 0.05
     assert opts.dock_below_frac == pytest.approx(0.25)
     assert opts.charged_frac == pytest.approx(0.8)
     assert opts.dwell_table.edges == (5, 10) and opts.dwell_table.seconds == (0, 2, 4)
@@ -205,6 +210,7 @@ def test_every_tuning_key_reaches_the_fleet() -> None:
     fleet_default = FleetOptions()
     assert base.cell_size_m == fleet_default.cell_size_m
     assert base.survey_cell_size_m == fleet_default.survey_cell_size_m == 0.4
+    assert base.strip_again_m == fleet_default.strip_again_m == 0.0
     assert base.clean_speed_m_s == fleet_default.clean_speed_m_s
     assert base.max_accel_m_s2 == fleet_default.max_accel_m_s2
     assert base.charged_frac == fleet_default.charged_frac
