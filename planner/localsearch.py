@@ -279,6 +279,7 @@ def _dense_polish(d: IntArray, order: list[int]) -> list[int]:
     for _ in range(DENSE_PASSES):
         changed = _two_opt_sweep(d, o)
         changed = _or_opt_sweep(d, o) or changed
+        changed = _tail_sweep(d, o) or changed
         if not changed:
             break
     out: list[int] = o.tolist()
@@ -348,5 +349,40 @@ def _or_opt_sweep(d: IntArray, o: IntArray) -> bool:
             moved = changed = True
             break
         if not moved:
+            s += 1
+    return changed
+
+
+def _tail_sweep(d: IntArray, o: IntArray) -> bool:
+    """One sweep, in place: cut the path after the start into A X Y (X = o[s..e] of any
+    length, Y the rest, never empty) and rejoin it as A Y X, A Y X', A Y' X or A Y' X' (' :
+    reversed) when that shortens it — the 3-opt moves at the open end, which Or-opt's short
+    runs cannot make: a walk that went out along a long dead end and back early ends there,
+    and the part it then walked back over is turned round."""
+    changed = False
+    s = 1
+    while s < len(o) - 1:
+        k = len(o)
+        p, h = o[s - 1], o[s]
+        es = np.arange(s, k - 1)
+        t, q = o[es], o[es + 1]
+        last = o[-1]
+        keep_y = d[p, q] + np.minimum(d[last, h], d[last, t])  # A Y X or A Y X'
+        turn_y = d[p, last] + np.minimum(d[q, h], d[q, t])  # A Y' X or A Y' X'
+        gain = d[p, h] + d[t, q] - np.minimum(keep_y, turn_y)
+        best = int(np.argmax(gain))
+        if gain[best] > 0:
+            e = int(es[best])
+            x, y = o[s : e + 1].copy(), o[e + 1 :].copy()
+            tb, qb = int(t[best]), int(q[best])
+            if turn_y[best] < keep_y[best]:
+                y = y[::-1]
+                if d[qb, tb] < d[qb, h]:
+                    x = x[::-1]
+            elif d[last, tb] < d[last, h]:
+                x = x[::-1]
+            o[:] = np.concatenate([o[:s], y, x])
+            changed = True
+        else:
             s += 1
     return changed

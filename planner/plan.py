@@ -409,21 +409,20 @@ def _robot_plan(
         )
     else:
         path = tour(grid, region_cells, start, method=how, seed=seed)
-    seen: set[Cell] = set()
-    dwells = []
-    for c in path:
-        if mine[c] and c not in seen:
-            seen.add(c)
-            dwells.append(float(dwell[c]))
-        else:
-            dwells.append(0.0)
+    # Each region cell dwells at its first visit only (vectorised: a region of 10k cells
+    # costs this loop 30 ms in Python).
+    at = np.asarray(path, dtype=np.int64).reshape(-1, 2)
+    first = np.zeros(len(at), dtype=bool)
+    first[np.unique(at[:, 0] * grid.cols + at[:, 1], return_index=True)[1]] = True
+    take = first & mine[at[:, 0], at[:, 1]]
+    dwells: list[float] = np.where(take, dwell[at[:, 0], at[:, 1]], 0.0).tolist()
     moves = max(len(path) - 1, 0)
     turns = path_turns(path)
     return RobotPlan(
         name=name,
         start=start,
         entry=part.entries[i],
-        region=tuple((int(r), int(c)) for r, c in region_cells),
+        region=tuple((r, c) for r, c in region_cells.tolist()),
         path=tuple(path),
         dwell_s=tuple(dwells),
         time_s=moves * step_s + turns * turn_s + float(sum(dwells)),
@@ -501,7 +500,7 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
     nbr = neighbour_table(grid)
     n = grid.n_free
     comp = grid.components()[grid.free].tolist()
-    nb_list = [[int(v) for v in row if v >= 0] for row in nbr.tolist()]
+    nb_list = [[v for v in row if v >= 0] for row in nbr.tolist()]
     tin = [-1] * n
     low = [0] * n
     par = [-1] * n
@@ -510,6 +509,7 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
     for s in start_nodes.tolist():
         sub_start[int(s)] += 1
     preorder: list[int] = []
+    next_nb = [0] * n  # per node, the next neighbour the depth-first search looks at
     timer = 0
     # Depth-first from one start per component, so the side of a tree edge away from the
     # root is the subtree below it: start-free iff the subtree holds no start.
@@ -519,20 +519,22 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
         tin[root] = low[root] = timer
         timer += 1
         preorder.append(root)
-        stack = [(root, 0)]
+        stack = [root]
         while stack:
-            u, i = stack[-1]
-            if i < len(nb_list[u]):
-                stack[-1] = (u, i + 1)
-                v = nb_list[u][i]
+            u = stack[-1]
+            nbs = nb_list[u]
+            i = next_nb[u]
+            if i < len(nbs):
+                next_nb[u] = i + 1
+                v = nbs[i]
                 if tin[v] < 0:
                     par[v] = u
                     tin[v] = low[v] = timer
                     timer += 1
                     preorder.append(v)
-                    stack.append((v, 0))
-                elif v != par[u]:
-                    low[u] = min(low[u], tin[v])
+                    stack.append(v)
+                elif v != par[u] and tin[v] < low[u]:
+                    low[u] = tin[v]
                 continue
             stack.pop()
             p = par[u]

@@ -13,7 +13,12 @@ Two methods:
   Warnsdorff walk (the unvisited neighbour with the fewest unvisited neighbours first, straight
   ahead on ties, geodesic jumps when stuck) in two orientations, improved by 2-opt with
   neighbour lists on geodesic distances, then Or-opt (runs of up to three visits next to a
-  jump moved to where they fit, either way round; both in :mod:`planner.localsearch`). Turns
+  jump moved to where they fit, either way round; both in :mod:`planner.localsearch`); on
+  regions of at most ``DENSE_MAX_CELLS`` still above N−1, a polish on the dense geodesic
+  matrix (full 2-opt, Or-opt, and the 3-opt moves at the open end that hand a long run to the
+  end, either part turned round) of that walk and of a walk from the region's farthest cell
+  turned round — a greedy walk that went out along a dead end early walks back over it; from
+  the far end it runs out near the start instead. Turns
   are the secondary objective (``moves + turn_weight × turns``). Regions that are not
   4-connected in themselves are also solved as a TSP over their cells with fast-tsp on a
   geodesic distance matrix (:func:`planner.tsp.tsp_order`) when small (exact up to 20 cells)
@@ -144,9 +149,25 @@ def tour(
         # N-1 moves from a start inside the region (or the walk in plus N-1) cannot be beaten
         floor_moves = k - 1 + (0 if mask[start] else _steps_to(grid, mask, start))
         if k <= DENSE_MAX_CELLS and len(walk) - 1 > floor_moves:
-            candidates.append(_dense(grid, lat, walk, region, s))
+            # Polished on the dense geodesic matrix, and so is a walk from the region's
+            # farthest cell turned round: a walk ends where it runs out of cells, one that went
+            # out along a long dead end early walks back over it, and from the far end it
+            # tends to run out near the start instead (one matrix serves both).
+            far = _farthest(grid, mask, start)
+            back = _walk(lat, region, lat.idx(*far), orders[0], warnsdorff=True, straight=True)
+            rev = [s, *[v for v in _first_visits(back, region, back[0])[::-1] if v != s]]
+            first = [_first_visits(p, region, s) for p in (walk, _expand(lat, rev))]
+            candidates.extend(_dense(grid, lat, first, floor_moves))
     best = min(candidates, key=score)
     return [lat.cell(i) for i in best]
+
+
+def _farthest(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> Cell:
+    """The cell of ``mask`` farthest from ``start`` in geodesic steps (the first in row order
+    on ties)."""
+    d = np.where(mask, grid.bfs(start), -1)
+    r, c = np.unravel_index(int(np.argmax(d)), d.shape)
+    return (int(r), int(c))
 
 
 def _steps_to(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> int:
@@ -155,13 +176,21 @@ def _steps_to(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> int:
     return int(d[mask & (d >= 0)].min())
 
 
-def _dense(grid: Grid, lat: _Lattice, path: list[int], region: list[bool], s: int) -> list[int]:
-    """``path`` polished by full 2-opt and Or-opt on the geodesic matrix of its first visits."""
-    order = _first_visits(path, region, s)
-    cells = np.array([lat.cell(i) for i in order], dtype=np.int64)
+def _dense(grid: Grid, lat: _Lattice, orders: list[list[int]], floor_moves: int) -> list[list[int]]:
+    """The orders (the start, then every region cell once; all over the same cells) polished
+    in turn by full 2-opt, Or-opt and the end moves on one geodesic matrix of the cells, as
+    paths; stops after the first that reaches ``floor_moves`` (no path is shorter)."""
+    base = orders[0]
+    cells = np.array([lat.cell(i) for i in base], dtype=np.int64)
     d = grid.distance_matrix(cells)
-    polished = _dense_polish(d, list(range(len(order))))
-    return _expand(lat, [order[i] for i in polished])
+    index = {v: j for j, v in enumerate(base)}
+    out = []
+    for order in orders:
+        polished = _dense_polish(d, [index[v] for v in order])
+        out.append(_expand(lat, [base[i] for i in polished]))
+        if len(out[-1]) - 1 <= floor_moves:
+            break
+    return out
 
 
 # -- greedy walks --------------------------------------------------------------------------

@@ -139,3 +139,43 @@ def test_or_opt_repairs_a_shuffled_order() -> None:
     order = [lat.idx(0, 0), *np.random.default_rng(3).permutation(rest).tolist()]
     before = path_length(_expand(lat, order))
     assert path_length(_expand(lat, _or_opt(lat, order))) < 0.8 * before
+
+
+@given(instances(), st.integers(0, 2**31 - 1))
+def test_end_moves_keep_the_cells_and_never_lengthen(inst: tuple, seed: int) -> None:
+    from planner.localsearch import _tail_sweep
+
+    g, mask, start = inst
+    cells = [(int(r), int(c)) for r, c in np.argwhere(mask) if (r, c) != start]
+    pts = np.array([start, *cells], dtype=np.int64).reshape(-1, 2)
+    d = g.distance_matrix(pts)
+    o = np.array([0, *(1 + np.random.default_rng(seed).permutation(len(cells)))], dtype=np.int64)
+    before = int(d[o[:-1], o[1:]].sum())
+    moved = _tail_sweep(d, o)
+    after = int(d[o[:-1], o[1:]].sum())
+    assert o[0] == 0 and sorted(o.tolist()) == list(range(len(pts)))
+    assert after <= before and (after < before or not moved)
+
+
+def _comb(stubs: int, length: int) -> Grid:
+    """A one-cell rail up the west wall, two-cell stubs off it with a shelf row between, and
+    a one-cell dead end along the north wall: one path of N-1 moves covers it from the rail's
+    foot (each stub out and back, the dead end last)."""
+    rows = 3 * stubs + 3
+    free = np.zeros((rows, length + 3), dtype=bool)
+    free[1 : rows - 1, 1] = True
+    free[1, 1 : length + 2] = True
+    for i in range(stubs):
+        free[3 + 3 * i : 5 + 3 * i, 2 : length + 2] = True
+    return Grid(free, cell_size=0.3)
+
+
+@pytest.mark.parametrize("stubs,length", [(5, 12), (3, 20), (6, 7)])
+def test_a_walk_out_along_a_dead_end_early_is_turned_round(stubs: int, length: int) -> None:
+    # The greedy walk went up the rail and out along the dead end first, then walked back
+    # over both to the stubs (170 moves for 148 cells at (5, 12)); the walk from the far end
+    # turned round and the 3-opt end moves of the dense polish end it in the dead end.
+    g = _comb(stubs, length)
+    path = tour(g, g.free, (g.rows - 2, 1))
+    assert_valid(g, g.free, (g.rows - 2, 1), path)
+    assert path_length(path) == g.n_free - 1
