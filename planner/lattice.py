@@ -75,7 +75,8 @@ class _Lattice:
             for o in offs:
                 v = u + o
                 if free[v] and gv < g.get(v, 1 << 60):
-                    fv = gv + h(v)
+                    vr, vc = divmod(v, w)  # h(v), inlined: the search's hot loop
+                    fv = gv + abs(vr - br) + abs(vc - bc)
                     if limit is not None and fv > limit:
                         continue
                     g[v] = gv

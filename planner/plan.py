@@ -70,6 +70,10 @@ _OVERHEAD_PASSES = 3
 # Where some robot's tour overhead exceeds this share of the makespan, the first pass also
 # partitions afresh (with the overheads as extra load) and keeps the better of the two.
 _OVERHEAD_FRESH = 0.05
+# No further pass once the makespan is within this factor of the lower bound: a pass could
+# gain at most that much, and each costs a partition and tours (on 10k cells, a third of the
+# plan's CPU).
+_CLOSE = 1.02
 
 
 @dataclass(frozen=True)
@@ -337,6 +341,9 @@ def plan_remaining(
         return part, tuple(robot_plan(part, i) for i in range(len(starts)))
 
     part, robots = attempt(None)
+    bound_s = release_lower_bound(
+        grid, starts, must, dwell, step_s, plan_lower_bound(grid, starts, must, dwell, step_s)
+    )
     if method == "default" and len(starts) > 1:
         # Tours can need more moves than the estimate's N-1 (dead ends, odd corners), and
         # the turns cost time the estimate does not count: feed each robot's measured
@@ -351,7 +358,7 @@ def plan_remaining(
             overhead = np.array(
                 [max(0.0, r.time_s - (r.estimate_s - step_s)) if r.region else 0.0 for r in tried]
             )
-            if overhead.max() <= _OVERHEAD_REPLAN * makespan:
+            if overhead.max() <= _OVERHEAD_REPLAN * makespan or makespan <= _CLOSE * bound_s:
                 break
             warm_part, warm_robots = attempt(overhead, warm=tried_part)
             tried_part, tried = warm_part, warm_robots
@@ -372,9 +379,7 @@ def plan_remaining(
         grid=grid,
         speed_m_s=float(speed_m_s),
         robots=robots,
-        lower_bound_s=release_lower_bound(
-            grid, starts, must, dwell, step_s, plan_lower_bound(grid, starts, must, dwell, step_s)
-        ),
+        lower_bound_s=bound_s,
         method=method,
         seed=seed,
         dwell_table=table,

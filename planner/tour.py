@@ -53,6 +53,11 @@ DENSE_MAX_CELLS = 800
 """Largest region whose walk is also polished on its dense geodesic matrix (k^2 memory and
 O(k^2) numpy per sweep; bigger regions keep the neighbour-list search)."""
 
+FAR_WALK_OVER = 1.03
+"""Above DENSE_MAX_CELLS, the walk from the far end (in :func:`tour`) is tried only on walks
+this much over the N-1 floor: below that it can gain at most 3 %, for a walk and a local search
+more (a tenth of a second on a region of 3,000 cells)."""
+
 DEFAULT_TURN_WEIGHT = 0.1
 """A 90° turn counts as a tenth of a cell move: enough to break ties, never to add moves."""
 
@@ -148,16 +153,22 @@ def tour(
         walk = min(candidates, key=score)
         # N-1 moves from a start inside the region (or the walk in plus N-1) cannot be beaten
         floor_moves = k - 1 + (0 if mask[start] else _steps_to(grid, mask, start))
-        if k <= DENSE_MAX_CELLS and len(walk) - 1 > floor_moves:
-            # Polished on the dense geodesic matrix, and so is a walk from the region's
-            # farthest cell turned round: a walk ends where it runs out of cells, one that went
-            # out along a long dead end early walks back over it, and from the far end it
-            # tends to run out near the start instead (one matrix serves both).
+        if len(walk) - 1 > floor_moves and (
+            k <= DENSE_MAX_CELLS or len(walk) - 1 > FAR_WALK_OVER * floor_moves
+        ):
+            # A walk from the region's farthest cell, turned round: a greedy walk ends where
+            # it runs out of cells, one that went out along a long dead end early walks back
+            # over it, and from the far end it tends to run out near the start instead.
             far = _farthest(grid, mask, start)
             back = _walk(lat, region, lat.idx(*far), orders[0], warnsdorff=True, straight=True)
             rev = [s, *[v for v in _first_visits(back, region, back[0])[::-1] if v != s]]
-            first = [_first_visits(p, region, s) for p in (walk, _expand(lat, rev))]
-            candidates.extend(_dense(grid, lat, first, floor_moves))
+            back = _expand(lat, rev)
+            if k <= DENSE_MAX_CELLS:  # both polished on one dense geodesic matrix
+                first = [_first_visits(p, region, s) for p in (walk, back)]
+                candidates.extend(_dense(grid, lat, first, floor_moves))
+            else:
+                improved = _two_opt(lat, back, region, s)
+                candidates.append(_expand(lat, _or_opt(lat, _first_visits(improved, region, s))))
     best = min(candidates, key=score)
     return [lat.cell(i) for i in best]
 
@@ -245,7 +256,11 @@ def _walk(
         if best >= 0:
             heading = best - cur
             path.append(best)
-            visit(best)
+            # visit(best), inlined: the walk's hot loop (best is unvisited)
+            unvisited[best] = False
+            remaining -= 1
+            for o in offs:
+                deg[best + o] -= 1
             cur = best
             continue
         # Stuck: breadth-first to the nearest layer holding unvisited cells.
