@@ -108,9 +108,11 @@ def test_plan_corpus_is_present() -> None:
 
 
 # Floors the random property found whose whole plan is still above 1.10 x the bound (shelf
-# rows of one- and two-cell aisles whose regions cut the aisles; robots crowded in a room or an
-# alcove behind a door, see docs/benchmarks.md §2). Every robot still gets its share there;
-# the bound is the known miss, held strictly so a fix shows (then the floor moves to plan/).
+# rows of one- and two-cell aisles with every robot starting in an alcove, a strip or a room
+# below them; robots crowded in a room behind a door). Balanced, tours near LKH-3's on the same
+# regions: what they spend over the bound is the commute out over the others' cells and the
+# walk-backs, see docs/benchmarks.md §2. Every robot still gets its share there; the bound is
+# the known miss, held strictly so a fix shows (then the floor moves to plan/).
 PLAN_MISSES = sorted((Path(__file__).parent / "corpus" / "plan_misses").glob("*.json"))
 
 
