@@ -8,7 +8,8 @@ straight on, is the controller's to measure; 0 by default), and each region cell
 once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
 robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times, while
-each pass lowers the makespan) and the best plan kept. A pass refines the previous pass's
+each pass lowers the makespan and the makespan is more than ``_CLOSE`` times the lower bound)
+and the best plan kept. A pass refines the previous pass's
 partition with the new loads (cheap: a few moves, and only regions that changed are toured
 again); where an overhead exceeds ``_OVERHEAD_FRESH`` of the makespan the first pass also
 partitions afresh, since a refinement keeps the shapes the tours pay for.
