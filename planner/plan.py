@@ -8,7 +8,8 @@ straight on, is the controller's to measure; 0 by default), and each region cell
 once, at its first visit. The makespan is the largest robot time. The partition balances an estimate
 that assumes a tour of N-1 moves; where a tour needs more (dead ends, odd corners), each
 robot's measured overhead is fed back as extra load (up to ``_OVERHEAD_PASSES`` times, while
-each pass lowers the makespan) and the best plan kept. A pass refines the previous pass's
+each pass lowers the makespan and the makespan is more than ``_CLOSE`` times the lower bound)
+and the best plan kept. A pass refines the previous pass's
 partition with the new loads (cheap: a few moves, and only regions that changed are toured
 again); where an overhead exceeds ``_OVERHEAD_FRESH`` of the makespan the first pass also
 partitions afresh, since a refinement keeps the shapes the tours pay for.
@@ -70,6 +71,10 @@ _OVERHEAD_PASSES = 3
 # Where some robot's tour overhead exceeds this share of the makespan, the first pass also
 # partitions afresh (with the overheads as extra load) and keeps the better of the two.
 _OVERHEAD_FRESH = 0.05
+# No further pass once the makespan is within this factor of the lower bound: a pass could
+# gain at most that much, and each costs a partition and tours (on 10k cells, a third of the
+# plan's CPU).
+_CLOSE = 1.02
 
 
 @dataclass(frozen=True)
@@ -358,6 +363,9 @@ def plan_remaining(
         return part, tuple(robot_plan(part, i) for i in range(len(starts)))
 
     part, robots = attempt(None)
+    bound_s = release_lower_bound(
+        grid, starts, must, dwell, step_s, plan_lower_bound(grid, starts, must, dwell, step_s)
+    )
     if method == "default" and len(starts) > 1:
         # Tours can need more moves than the estimate's N-1 (dead ends, odd corners), and
         # the turns cost time the estimate does not count: feed each robot's measured
@@ -372,7 +380,7 @@ def plan_remaining(
             overhead = np.array(
                 [max(0.0, r.time_s - (r.estimate_s - step_s)) if r.region else 0.0 for r in tried]
             )
-            if overhead.max() <= _OVERHEAD_REPLAN * makespan:
+            if overhead.max() <= _OVERHEAD_REPLAN * makespan or makespan <= _CLOSE * bound_s:
                 break
             warm_part, warm_robots = attempt(overhead, warm=tried_part)
             tried_part, tried = warm_part, warm_robots
@@ -393,9 +401,7 @@ def plan_remaining(
         grid=grid,
         speed_m_s=float(speed_m_s),
         robots=robots,
-        lower_bound_s=release_lower_bound(
-            grid, starts, must, dwell, step_s, plan_lower_bound(grid, starts, must, dwell, step_s)
-        ),
+        lower_bound_s=bound_s,
         method=method,
         seed=seed,
         dwell_table=table,
@@ -431,21 +437,20 @@ def _robot_plan(
         )
     else:
         path = tour(grid, region_cells, start, method=how, seed=seed)
-    seen: set[Cell] = set()
-    dwells = []
-    for c in path:
-        if mine[c] and c not in seen:
-            seen.add(c)
-            dwells.append(float(dwell[c]))
-        else:
-            dwells.append(0.0)
+    # Each region cell dwells at its first visit only (vectorised: a region of 10k cells
+    # costs this loop 30 ms in Python).
+    at = np.asarray(path, dtype=np.int64).reshape(-1, 2)
+    first = np.zeros(len(at), dtype=bool)
+    first[np.unique(at[:, 0] * grid.cols + at[:, 1], return_index=True)[1]] = True
+    take = first & mine[at[:, 0], at[:, 1]]
+    dwells: list[float] = np.where(take, dwell[at[:, 0], at[:, 1]], 0.0).tolist()
     moves = max(len(path) - 1, 0)
     turns = path_turns(path)
     return RobotPlan(
         name=name,
         start=start,
         entry=part.entries[i],
-        region=tuple((int(r), int(c)) for r, c in region_cells),
+        region=tuple((r, c) for r, c in region_cells.tolist()),
         path=tuple(path),
         dwell_s=tuple(dwells),
         time_s=moves * step_s + turns * turn_s + float(sum(dwells)),
@@ -523,7 +528,7 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
     nbr = neighbour_table(grid)
     n = grid.n_free
     comp = grid.components()[grid.free].tolist()
-    nb_list = [[int(v) for v in row if v >= 0] for row in nbr.tolist()]
+    nb_list = [[v for v in row if v >= 0] for row in nbr.tolist()]
     tin = [-1] * n
     low = [0] * n
     par = [-1] * n
@@ -532,6 +537,7 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
     for s in start_nodes.tolist():
         sub_start[int(s)] += 1
     preorder: list[int] = []
+    next_nb = [0] * n  # per node, the next neighbour the depth-first search looks at
     timer = 0
     # Depth-first from one start per component, so the side of a tree edge away from the
     # root is the subtree below it: start-free iff the subtree holds no start.
@@ -541,20 +547,22 @@ def _dead_end_bridges(grid: Grid, must_n: npt.NDArray[np.bool_], start_nodes: In
         tin[root] = low[root] = timer
         timer += 1
         preorder.append(root)
-        stack = [(root, 0)]
+        stack = [root]
         while stack:
-            u, i = stack[-1]
-            if i < len(nb_list[u]):
-                stack[-1] = (u, i + 1)
-                v = nb_list[u][i]
+            u = stack[-1]
+            nbs = nb_list[u]
+            i = next_nb[u]
+            if i < len(nbs):
+                next_nb[u] = i + 1
+                v = nbs[i]
                 if tin[v] < 0:
                     par[v] = u
                     tin[v] = low[v] = timer
                     timer += 1
                     preorder.append(v)
-                    stack.append((v, 0))
-                elif v != par[u]:
-                    low[u] = min(low[u], tin[v])
+                    stack.append(v)
+                elif v != par[u] and tin[v] < low[u]:
+                    low[u] = tin[v]
                 continue
             stack.pop()
             p = par[u]

@@ -13,7 +13,12 @@ Two methods:
   Warnsdorff walk (the unvisited neighbour with the fewest unvisited neighbours first, straight
   ahead on ties, geodesic jumps when stuck) in two orientations, improved by 2-opt with
   neighbour lists on geodesic distances, then Or-opt (runs of up to three visits next to a
-  jump moved to where they fit, either way round; both in :mod:`planner.localsearch`). Turns
+  jump moved to where they fit, either way round; both in :mod:`planner.localsearch`); on
+  regions of at most ``DENSE_MAX_CELLS`` still above N−1, a polish on the dense geodesic
+  matrix (full 2-opt, Or-opt, and the 3-opt moves at the open end that hand a long run to the
+  end, either part turned round) of that walk and of a walk from the region's farthest cell
+  turned round — a greedy walk that went out along a dead end early walks back over it; from
+  the far end it runs out near the start instead. Turns
   are the secondary objective (``moves + turn_weight × turns``). Regions that are not
   4-connected in themselves are also solved as a TSP over their cells with fast-tsp on a
   geodesic distance matrix (:func:`planner.tsp.tsp_order`) when small (exact up to 20 cells)
@@ -47,6 +52,11 @@ SUBSET_TSP_MAX_CELLS = 1500
 DENSE_MAX_CELLS = 800
 """Largest region whose walk is also polished on its dense geodesic matrix (k^2 memory and
 O(k^2) numpy per sweep; bigger regions keep the neighbour-list search)."""
+
+FAR_WALK_OVER = 1.03
+"""Above DENSE_MAX_CELLS, the walk from the far end (in :func:`tour`) is tried only on walks
+this much over the N-1 floor: below that it can gain at most 3 %, for a walk and a local search
+more (a tenth of a second on a region of 3,000 cells)."""
 
 DEFAULT_TURN_WEIGHT = 0.1
 """A 90° turn counts as a tenth of a cell move: enough to break ties, never to add moves."""
@@ -143,10 +153,32 @@ def tour(
         walk = min(candidates, key=score)
         # N-1 moves from a start inside the region (or the walk in plus N-1) cannot be beaten
         floor_moves = k - 1 + (0 if mask[start] else _steps_to(grid, mask, start))
-        if k <= DENSE_MAX_CELLS and len(walk) - 1 > floor_moves:
-            candidates.append(_dense(grid, lat, walk, region, s))
+        if len(walk) - 1 > floor_moves and (
+            k <= DENSE_MAX_CELLS or len(walk) - 1 > FAR_WALK_OVER * floor_moves
+        ):
+            # A walk from the region's farthest cell, turned round: a greedy walk ends where
+            # it runs out of cells, one that went out along a long dead end early walks back
+            # over it, and from the far end it tends to run out near the start instead.
+            far = _farthest(grid, mask, start)
+            back = _walk(lat, region, lat.idx(*far), orders[0], warnsdorff=True, straight=True)
+            rev = [s, *[v for v in _first_visits(back, region, back[0])[::-1] if v != s]]
+            back = _expand(lat, rev)
+            if k <= DENSE_MAX_CELLS:  # both polished on one dense geodesic matrix
+                first = [_first_visits(p, region, s) for p in (walk, back)]
+                candidates.extend(_dense(grid, lat, first, floor_moves))
+            else:
+                improved = _two_opt(lat, back, region, s)
+                candidates.append(_expand(lat, _or_opt(lat, _first_visits(improved, region, s))))
     best = min(candidates, key=score)
     return [lat.cell(i) for i in best]
+
+
+def _farthest(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> Cell:
+    """The cell of ``mask`` farthest from ``start`` in geodesic steps (the first in row order
+    on ties)."""
+    d = np.where(mask, grid.bfs(start), -1)
+    r, c = np.unravel_index(int(np.argmax(d)), d.shape)
+    return (int(r), int(c))
 
 
 def _steps_to(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> int:
@@ -155,13 +187,21 @@ def _steps_to(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> int:
     return int(d[mask & (d >= 0)].min())
 
 
-def _dense(grid: Grid, lat: _Lattice, path: list[int], region: list[bool], s: int) -> list[int]:
-    """``path`` polished by full 2-opt and Or-opt on the geodesic matrix of its first visits."""
-    order = _first_visits(path, region, s)
-    cells = np.array([lat.cell(i) for i in order], dtype=np.int64)
+def _dense(grid: Grid, lat: _Lattice, orders: list[list[int]], floor_moves: int) -> list[list[int]]:
+    """The orders (the start, then every region cell once; all over the same cells) polished
+    in turn by full 2-opt, Or-opt and the end moves on one geodesic matrix of the cells, as
+    paths; stops after the first that reaches ``floor_moves`` (no path is shorter)."""
+    base = orders[0]
+    cells = np.array([lat.cell(i) for i in base], dtype=np.int64)
     d = grid.distance_matrix(cells)
-    polished = _dense_polish(d, list(range(len(order))))
-    return _expand(lat, [order[i] for i in polished])
+    index = {v: j for j, v in enumerate(base)}
+    out = []
+    for order in orders:
+        polished = _dense_polish(d, [index[v] for v in order])
+        out.append(_expand(lat, [base[i] for i in polished]))
+        if len(out[-1]) - 1 <= floor_moves:
+            break
+    return out
 
 
 # -- greedy walks --------------------------------------------------------------------------
@@ -216,7 +256,11 @@ def _walk(
         if best >= 0:
             heading = best - cur
             path.append(best)
-            visit(best)
+            # visit(best), inlined: the walk's hot loop (best is unvisited)
+            unvisited[best] = False
+            remaining -= 1
+            for o in offs:
+                deg[best + o] -= 1
             cur = best
             continue
         # Stuck: breadth-first to the nearest layer holding unvisited cells.
