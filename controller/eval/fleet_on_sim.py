@@ -18,6 +18,7 @@ from oi.link import Link
 
 if TYPE_CHECKING:
     from controller.fleet.fleet import Fleet
+    from controller.fleet.latency import LatencyInjection
     from controller.fleet.options import FleetOptions
 
 
@@ -41,6 +42,7 @@ async def fleet_on_sim(
     on_tick: Callable[[SimWorld], None] | None = None,
     nights: np.random.Generator | None = None,
     wrap_oi: Callable[[str, Link], Link] | None = None,
+    latency: LatencyInjection | None = None,
 ) -> AsyncIterator[Harness]:
     """A Fleet on ``sim``'s in-memory links, running, on the loop's (virtual) clock.
 
@@ -50,7 +52,9 @@ async def fleet_on_sim(
     restart does.  With ``nights`` the fleet's waits for dirt are skipped: the world's dirt
     falls for that long (drawn from ``nights``) and calendar time jumps, as ``cleanfleet sim``
     does.  ``on_tick`` runs after every world tick; ``wrap_oi`` wraps each robot's host-side
-    OI link (a test's faulty link).  On the way out the fleet is shut down, the world stopped
+    OI link (a test's faulty link).  ``latency`` delays what each robot's OI and laser links
+    deliver and each tracking match's answer, as a real-time run's scheduling does
+    (:mod:`controller.fleet.latency`; off by default, so a seed replays as before).  On the way out the fleet is shut down, the world stopped
     and the store closed; the caller closes ``sim``."""
     from controller.fleet.fleet import Fleet
     from controller.fleet.links import memory_openers
@@ -61,7 +65,12 @@ async def fleet_on_sim(
     oi = {f"memory://{r.name}/oi": r.oi for r in sim.robots}
     if wrap_oi is not None:
         oi = {k: wrap_oi(k, v) for k, v in oi.items()}
-    laser = {f"memory://{r.name}/laser": r.laser for r in sim.robots}
+    laser: dict[str, Link] = {f"memory://{r.name}/laser": r.laser for r in sim.robots}
+    if latency is not None and latency.active:
+        from controller.fleet.latency import DelayedLink
+
+        oi = {k: DelayedLink(v, clock, latency.draws("odom", k)) for k, v in oi.items()}
+        laser = {k: DelayedLink(v, clock, latency.draws("scan", k)) for k, v in laser.items()}
     open_oi, open_laser = memory_openers(oi, laser)
     specs = [
         RobotSpec(r.name, f"memory://{r.name}/oi", f"memory://{r.name}/laser",
@@ -72,6 +81,9 @@ async def fleet_on_sim(
     fleet = Fleet(
         specs, store, clock=clock, options=options, oi_opener=open_oi, laser_opener=open_laser
     )
+    if latency is not None and latency.active:
+        for u in fleet.units.values():
+            u.tracker.answer_delay = latency.answer_delay(clock, u.name)
     if nights is not None:
         rng = nights  # bound here: mypy keeps the Optional on ``nights`` inside the closure
 

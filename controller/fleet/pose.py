@@ -63,6 +63,7 @@ class TrackerStats:
     low_confidence: int = 0
     relocalized: int = 0  # global searches of a localizer that reported itself lost
     start_relocalized: int = 0  # global searches on start (a map set, or one requested)
+    waited_odometry: int = 0  # scans that waited for the odometry of their moment to arrive
 
     def as_dict(self) -> dict[str, float]:
         return dict(self.__dict__)
@@ -100,6 +101,9 @@ class PoseTracker:
         self._last_odom: F64 | None = None
         self._matched = False  # a match was adopted since the last reset
         self._settle = 0  # scans still to match though the robot stands still
+        #: Awaited before a match's answer is taken: the latency a real-time run has,
+        #: injected on virtual time (controller.fleet.latency); None in a real fleet.
+        self.answer_delay: Callable[[], Awaitable[None]] | None = None
 
     @property
     def quality(self) -> PoseQuality:
@@ -171,9 +175,10 @@ class PoseTracker:
         t: float,
         executor: ThreadPoolExecutor | None,
         offload: Offload | None = None,
-    ) -> None:
+    ) -> F64 | None:
         """Match ``scan`` (taken at ``odom``) and take its pose: by ``offload`` (a worker
-        process) if it takes this matcher, else on ``executor`` (a thread)."""
+        process) if it takes this matcher, else on ``executor`` (a thread).  Returns the pose
+        taken, or None when the matcher was swapped meanwhile and the answer dropped."""
         matcher = self.matcher
         od = pose_array(odom)
         self._busy = True
@@ -189,11 +194,13 @@ class PoseTracker:
 
                 loop = asyncio.get_running_loop()
                 found = await loop.run_in_executor(executor, work)
+            if self.answer_delay is not None:
+                await self.answer_delay()
             pose, conf, spent = found
         finally:
             self._busy = False
         if matcher is not self.matcher:
-            return  # the matcher was swapped while this ran (survey → localization)
+            return None  # the matcher was swapped while this ran (survey → localization)
         self.stats.matched += 1
         self.stats.match_seconds += spent
         self.anchor_map = pose
@@ -205,3 +212,4 @@ class PoseTracker:
         self.trace.append((t, float(pose[0]), float(pose[1]), float(pose[2]), dev))
         if len(self.trace) > 200_000:
             del self.trace[:100_000]
+        return pose

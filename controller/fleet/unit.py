@@ -32,17 +32,19 @@ from controller.fleet.relocalize import (
     relocalize_near,
     relocalize_on_docks,
 )
+from controller.fleet.scanlag import ScanLag
 from controller.lidar.link import LaserClient, LaserError
 from controller.lidar.scan import Scan
 from controller.motion.cells import CellCenters
 from controller.motion.pursuit import MotionLimits
 from controller.motion.reservations import CellReservations
 from controller.robot.agent import AgentConfig, RobotAgent
-from controller.robot.linkconfig import SupervisorConfig
+from controller.robot.linkconfig import STREAM_PERIOD_S, SupervisorConfig
 from controller.robot.linkfaults import Backoff
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import State
 from controller.robot.supervisor import Opener
+from controller.robot.timesync import PoseHistory
 from controller.runtime.clock import Clock, on_virtual_time
 from controller.runtime.store import Store
 from oi.link import Link, LinkError
@@ -59,6 +61,10 @@ RELOCALIZE_RETRY_S = 3.0
 #: Tries before a robot's best answer is taken anyway (quality LOW, tracked from there; a
 #: lost localizer searches again by itself): a cluttered floor must not leave it unlocalized.
 RELOCALIZE_TRIES = 3
+#: Longest a scan waits for the odometry of its moment (then it takes the newest there is).
+ODOM_WAIT_S = 0.5
+#: Half the span over which the turn rate at a scan's moment is read off the odometry.
+RATE_HALF_SPAN_S = 0.045
 
 Occupancy = tuple[npt.NDArray[np.int8], float, tuple[float, float, float]]
 
@@ -154,6 +160,10 @@ class RobotUnit:
         self._reloc_tries = 0
         self._reloc_last_t = -math.inf
         self._stored_pose_read = False  # the store's pose seeds the first relocalization only
+        #: How far this robot's scan stamps run behind its odometry's (learnt from matches).
+        self.scan_lag = ScanLag()
+        self._lag_matcher: object = None  # the matcher the last lag observation came from
+        self._scan_waiting = False  # a scan waits for its odometry (one at a time)
 
     # -- pose -----------------------------------------------------------------------------
     def odom(self) -> Pose2D | None:
@@ -371,10 +381,41 @@ class RobotUnit:
 
     def _on_scan(self, scan: Scan) -> None:
         # The odometry of the moment the scan was taken (its front beam), not of its arrival:
-        # at 1.5 rad/s every 10 ms of delay would be almost a degree of error.
-        od = self.agent.supervisor.odom_history.at(scan.t)
-        if od is None:
+        # at 1.5 rad/s every 10 ms of delay would be almost a degree of error.  The moment is
+        # the scan's stamp less the lag its link runs behind the odometry's (ScanLag).
+        history = self.agent.supervisor.odom_history
+        at = scan.t - self.scan_lag.lag_s
+        newest = history.newest
+        if newest is None:
             return
+        if at > newest:
+            # The frames of that moment are still on their way (the OI link is the slower
+            # one now): the scan waits for them rather than take an older pose for its own.
+            if self._scan_waiting:
+                self.tracker.stats.skipped_busy += 1
+                return
+            self._scan_waiting = True
+            self.fleet.spawn(self._await_odometry(scan, at), f"{self.name}:await-odom")
+            return
+        od = history.at(at)
+        if od is not None:
+            self._take_scan(scan, od, at)
+
+    async def _await_odometry(self, scan: Scan, at: float) -> None:
+        history = self.agent.supervisor.odom_history
+        try:
+            waited = 0.0
+            while (history.newest or -math.inf) < at and waited < ODOM_WAIT_S:
+                await self.fleet.clock.sleep(STREAM_PERIOD_S)
+                waited += STREAM_PERIOD_S
+        finally:
+            self._scan_waiting = False
+        self.tracker.stats.waited_odometry += 1
+        od = history.at(at)
+        if od is not None:
+            self._take_scan(scan, od, at)
+
+    def _take_scan(self, scan: Scan, od: Pose2D, at: float) -> None:
         self.tracker.stats.scans += 1
         for listener in list(self.scan_listeners):
             try:
@@ -393,10 +434,19 @@ class RobotUnit:
                 self.fleet.spawn(self._relocalize(scan, od), f"{self.name}:relocalize")
             return
         if self.tracker.wants(od):
-            self.fleet.spawn(
-                self.tracker.match(scan, od, scan.t, self.fleet.executor, self._offload()),
-                f"{self.name}:match",
-            )
+            self.fleet.spawn(self._match(scan, od, at), f"{self.name}:match")
+
+    async def _match(self, scan: Scan, od: Pose2D, at: float) -> None:
+        matcher = self.tracker.matcher
+        pose = await self.tracker.match(scan, od, scan.t, self.fleet.executor, self._offload())
+        if pose is None:
+            return
+        if matcher is not self._lag_matcher:
+            self.scan_lag.forget()  # another map frame: no pair across it
+            self._lag_matcher = matcher
+        rate = _turn_rate(self.agent.supervisor.odom_history, at)
+        if rate is not None:
+            self.scan_lag.observe(scan.t, float(pose[2]), od.theta, rate)
 
     def _offload(self) -> Offload | None:
         pool = self._match_pool()
@@ -410,3 +460,19 @@ class RobotUnit:
         if n == 0 or on_virtual_time():
             return None
         return shared_pool(n)
+
+
+def _turn_rate(history: PoseHistory, t: float) -> float | None:
+    """The odometry's turn rate (rad/s) around ``t``: over the span centred on it, or the
+    span ending at the newest frame when the frames after ``t`` are not all in yet (None
+    when the history does not reach back that far or ``t`` is past it)."""
+    newest = history.newest
+    if newest is None or t > newest:
+        return None
+    hi = min(t + RATE_HALF_SPAN_S, newest)
+    a = history.at(hi - 2.0 * RATE_HALF_SPAN_S)
+    b = history.at(hi)
+    if a is None or b is None:
+        return None
+    turn = (b.theta - a.theta + math.pi) % (2.0 * math.pi) - math.pi
+    return turn / (2.0 * RATE_HALF_SPAN_S)

@@ -83,6 +83,11 @@ class PoseHistory:
             self._t.popleft()
             self._p.popleft()
 
+    @property
+    def newest(self) -> float | None:
+        """The time of the latest pose (None while empty): :meth:`at` holds still past it."""
+        return self._t[-1] if self._t else None
+
     def clear(self) -> None:
         self._t.clear()
         self._p.clear()
