@@ -49,7 +49,7 @@ class ScanLag:
         self,
         *,
         window: int = 31,
-        min_pairs: int = 9,
+        min_pairs: int = 5,
         min_rate_change: float = 0.5,
         max_gap_s: float = 2.0,
         deadband_s: float = DEADBAND_S,
@@ -75,10 +75,15 @@ class ScanLag:
         new pair; the votes, a property of the links, stay."""
         self._prev = None
 
-    def observe(self, t: float, matched_theta: float, odom_theta: float, rate: float) -> None:
+    def observe(
+        self, t: float, matched_theta: float, odom_theta: float, rate: float, confident: bool
+    ) -> None:
         """A match at stamp ``t`` put the robot at heading ``matched_theta`` where the
-        odometry looked up at ``t - lag_s`` said ``odom_theta``, turning at ``rate`` rad/s."""
-        if not all(math.isfinite(v) for v in (t, matched_theta, odom_theta, rate)):
+        odometry looked up at ``t - lag_s`` said ``odom_theta``, turning at ``rate`` rad/s.
+        A match that is not ``confident`` (no fit, or a poor one: its pose may be the
+        prediction itself) starts no pair and ends none."""
+        if not confident or not all(math.isfinite(v) for v in (t, matched_theta, odom_theta, rate)):
+            self._prev = None
             return
         c = matched_theta - odom_theta
         prev, self._prev = self._prev, (t, c, rate)

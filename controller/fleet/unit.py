@@ -446,7 +446,7 @@ class RobotUnit:
             self._lag_matcher = matcher
         rate = _turn_rate(self.agent.supervisor.odom_history, at)
         if rate is not None:
-            self.scan_lag.observe(scan.t, float(pose[2]), od.theta, rate)
+            self.scan_lag.observe(scan.t, float(pose[2]), od.theta, rate, self.tracker.vouched)
 
     def _offload(self) -> Offload | None:
         pool = self._match_pool()
