@@ -65,6 +65,8 @@ RELOCALIZE_TRIES = 3
 ODOM_WAIT_S = 0.5
 #: Half the span over which the turn rate at a scan's moment is read off the odometry.
 RATE_HALF_SPAN_S = 0.045
+#: A change of the learnt scan lag this large is logged (a link that got slower shows).
+LAG_LOG_STEP_S = 0.005
 
 Occupancy = tuple[npt.NDArray[np.int8], float, tuple[float, float, float]]
 
@@ -446,7 +448,14 @@ class RobotUnit:
             self._lag_matcher = matcher
         rate = _turn_rate(self.agent.supervisor.odom_history, at)
         if rate is not None:
+            before = self.scan_lag.lag_s
             self.scan_lag.observe(scan.t, float(pose[2]), od.theta, rate, self.tracker.vouched)
+            if abs(self.scan_lag.lag_s - before) >= LAG_LOG_STEP_S:
+                self.log.info(
+                    "scan_lag",
+                    lag_ms=round(1000.0 * self.scan_lag.lag_s, 1),
+                    pairs=self.scan_lag.stats.pairs,
+                )
 
     def _offload(self) -> Offload | None:
         pool = self._match_pool()
