@@ -12,7 +12,7 @@ import importlib.util
 import json
 import sys
 
-BENCHES = ["oi", "planner", "sim", "slam", "fleet", "chaos"]
+BENCHES = ["oi", "planner", "sim", "slam", "fleet", "chaos", "latency"]
 
 
 def _available() -> list[str]:
