@@ -48,6 +48,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--passes", type=int, default=1, help="survey passes per mission")
     parser.add_argument(
+        "--explore", action="store_true", help="the first robot maps the floor (no floor plan)"
+    )
+    parser.add_argument(
         "--only",
         default="",
         help=f"comma-separated setting names (default all: {', '.join(SETTINGS)})",
@@ -75,7 +78,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     def mission(injection: LatencyInjection | None) -> dict[str, Any]:
         out = run_latency_mission(
-            args.world, injection, robots=args.robots, seed=args.seed, passes=args.passes
+            args.world,
+            injection,
+            robots=args.robots,
+            seed=args.seed,
+            passes=args.passes,
+            explore=args.explore,
         )
         return _row(out)
 
@@ -83,6 +91,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "world": str(args.world),
         "robots": args.robots,
         "seed": args.seed,
+        "explore": args.explore,
         "baseline": mission(None),
         "settings": {n: mission(SETTINGS[n]) for n in names},
     }

@@ -107,9 +107,11 @@ def run_latency_mission(
     seed: int = 1,
     passes: int = 1,
     max_s: float = 1800.0,
+    explore: bool = False,
 ) -> dict[str, Any]:
-    """One survey mission on ``world``'s floor plan with ``injection``; the pose errors, the
-    mission's end and the wall time.  ``max_s`` bounds the simulated time."""
+    """One survey mission on ``world``'s floor plan with ``injection`` (with ``explore`` the
+    first robot maps the floor by SLAM first, as ``cleanfleet sim`` does); the pose errors,
+    the mission's end and the wall time.  ``max_s`` bounds the simulated time."""
     w, settings = load_world(world)
     sim = SimWorld(w, robots, seed=seed, dirt=settings)
     # The experiment's options for cleanfleet's arm; survey passes back to back (the dirt a
@@ -125,8 +127,9 @@ def run_latency_mission(
         with tempfile.TemporaryDirectory(prefix="cleanfleet-latency-") as tmp:
             async with fleet_on_sim(sim, Path(tmp) / "state", options, latency=injection) as h:
                 fleet = h.fleet
-                set_map(fleet, *floor_plan(sim))
-                await save_map(fleet, None)
+                if not explore:
+                    set_map(fleet, *floor_plan(sim))
+                    await save_map(fleet, None)
                 audit = PoseErrors(sim, list(fleet.units.values()))
                 auditor = asyncio.create_task(audit.run(fleet.clock))
                 start_mission(fleet, ("survey", "dock"))
