@@ -75,6 +75,7 @@ class PoseErrors:
                 "heading_rmse_deg": float(np.degrees(np.sqrt(np.mean(h**2)))) if h.size else None,
                 "matched": int(u.tracker.stats.matched),
                 "skipped_busy": int(u.tracker.stats.skipped_busy),
+                "waited_odometry": int(getattr(u.tracker.stats, "waited_odometry", 0)),
                 # What the unit learnt its scans' stamps lag the odometry by, and from how
                 # many pairs of matches (absent in a fleet that does not learn it).
                 "scan_lag_s": _lag(u),
