@@ -222,6 +222,17 @@ class RobotUnit:
             relocalize_pending=self.relocalize_pending,
             relocalization=self.relocalization,
             laser_restarts=self.laser_restarts,
+            # How late this robot's scan stamps run against its odometry (learnt; see
+            # controller.fleet.scanlag): a link that got slower shows here first.
+            scan_lag={
+                "lag_ms": round(1000.0 * self.scan_lag.lag_s, 1),
+                "estimate_ms": (
+                    None
+                    if self.scan_lag.estimate_s is None
+                    else round(1000.0 * self.scan_lag.estimate_s, 1)
+                ),
+                "pairs": self.scan_lag.stats.pairs,
+            },
         )
         return snap
 
