@@ -179,15 +179,7 @@ class RobotUnit:
 
     def pose(self) -> Pose2D | None:
         od = self.odom()
-        if od is None:
-            return None
-        ahead = -self.scan_lag.lag_s
-        if ahead > 0.0:
-            # The odometry's stamps run behind the laser's, so its latest frame is at least
-            # that old (neither stream's delay is below zero): carry it forward by the motion
-            # of that long before it, the pose the robot has now at the same pace.
-            od = _ahead(self.agent.supervisor.odom_history, od, ahead)
-        return self.tracker.pose(od)
+        return None if od is None else self.tracker.pose(od)
 
     @property
     def state(self) -> State:
@@ -504,18 +496,3 @@ def _turn_rate(history: PoseHistory, t: float) -> float | None:
         return None
     turn = (b.theta - a.theta + math.pi) % (2.0 * math.pi) - math.pi
     return turn / (2.0 * RATE_HALF_SPAN_S)
-
-
-def _ahead(history: PoseHistory, od: Pose2D, seconds: float) -> Pose2D:
-    """``od`` (the newest odometry) carried ``seconds`` forward by the motion of the
-    ``seconds`` before it, in the robot's frame (scalars: this runs on every motion step)."""
-    newest = history.newest
-    past = None if newest is None else history.at(newest - seconds)
-    if past is None:
-        return od
-    c, s = math.cos(past.theta), math.sin(past.theta)
-    dx, dy = od.x - past.x, od.y - past.y
-    fx, fy = c * dx + s * dy, -s * dx + c * dy  # the motion in the robot's frame then
-    turn = (od.theta - past.theta + math.pi) % (2.0 * math.pi) - math.pi
-    c, s = math.cos(od.theta), math.sin(od.theta)
-    return Pose2D(od.x + c * fx - s * fy, od.y + s * fx + c * fy, od.theta + turn)
