@@ -55,7 +55,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("fake-robot", "fake_robot", "serve one virtual Create 2 on TCP (like a ser2net raw bridge)"),
     ("slam", "slam", "offline SLAM on a CARMEN log"),
     ("slam-eval", "slam_eval", "Freiburg benchmark metric of poses against relations"),
-    ("bench", "bench", "benchmarks printing JSON (oi, planner, sim, slam, fleet, chaos)"),
+    ("bench", "bench", "benchmarks printing JSON (oi, planner, sim, slam, fleet, chaos, latency)"),
 ]
 
 
