@@ -28,9 +28,12 @@ from controller.localization.field import LikelihoodField
 from controller.localization.matcher import match, surface_directions
 from controller.localization.occupancy import OccupancyGrid
 from controller.localization.place import (
+    PlaceCandidate,
     PlaceMatch,
     coarse_field,
-    place_hypotheses,
+    distinct_places,
+    search_submaps,
+    thin_points,
     unique_best,
 )
 from controller.localization.posegraph import PoseGraph
@@ -100,7 +103,6 @@ class Slam:
         self._frozen_store: dict[int, tuple[npt.NDArray[np.uint8], tuple[float, float]]] = {}
         self._coarse: dict[int, LikelihoodField] = {}  # frozen submaps, max-pooled
         self._submap_path: dict[int, F64] = {}  # frozen submaps: node positions in their frame
-        self._place_cursor = 0
         self._drift = DriftGraph(self.config.closure_sigma[1] ** 2)
         self._anchor_submap: dict[int, int] = {}  # anchor node -> submap
         self._scan_node: list[int] = []
@@ -386,15 +388,19 @@ class Slam:
     def _check_place(self, c: Closure) -> list[Closure] | None:
         """Geometric verification of a place match: the correction it implies must also hold
         for the nodes ``place_check_m`` metres of path before it.  Each is matched, in a small
-        window, at the pose the correction predicts, in the old submap nearest that pose; each
-        match must agree with ``c`` (the verifier's pairwise gate).  A place that aliased (the
-        wrong one of two alike corners) puts the nodes before it into walls or another
-        corridor.  Returns the agreeing closures, or ``None``."""
+        window, at the pose the correction predicts, in the (up to three) old submaps nearest
+        that pose, and the best match must agree with ``c`` (the verifier's pairwise gate) and
+        score ``place_check_ratio`` of ``c``'s score.  A place that aliased (the wrong one of
+        two alike corners) puts the nodes before it into walls or another corridor.  A node
+        whose predicted pose no old submap covers (the robot came into the mapped area from
+        new ground) can neither confirm nor refute; at least ``place_check_min`` must confirm
+        and none may refute.  Returns the agreeing closures, or ``None``."""
         cfg = self.config
         poses = self.graph.poses
         chain = np.asarray(self._chain_var)
         correction = compose(compose(poses[c.anchor], c.z), inverse(poses[c.node]))
         path = np.asarray(self._path_m)
+        need = cfg.place_check_ratio * c.score
         out = []
         for back in cfg.place_check_m:
             m = int(np.searchsorted(path, path[c.node] - back, side="right")) - 1
@@ -403,24 +409,27 @@ class Slam:
             predicted = compose(correction, poses[m])
             near = self._candidates(predicted[:2], cfg.closure_radius)
             if not near:
+                continue
+            best: Closure | None = None
+            for _, k in near[:3]:
+                sm = self._submaps[k]
+                guess = between(poses[sm.anchor_node], predicted)
+                got = match(
+                    self._frozen_field(k),
+                    self._node_points[m],
+                    guess,
+                    cfg.place.refine_window,
+                    0.0,
+                )
+                if got is None or (best is not None and got.score <= best.score):
+                    continue
+                check = Closure(sm.anchor_node, m, got.pose, got.score)
+                if self._verifier.consistent(c, check, poses, chain):
+                    best = check
+            if best is None or best.score < need:
                 return None
-            k = near[0][1]
-            sm = self._submaps[k]
-            guess = between(poses[sm.anchor_node], predicted)
-            got = match(
-                self._frozen_field(k),
-                self._node_points[m],
-                guess,
-                cfg.place.refine_window,
-                cfg.closure_min_score,
-            )
-            if got is None or got.score < cfg.closure_min_score:
-                return None
-            check = Closure(sm.anchor_node, m, got.pose, got.score)
-            if not self._verifier.consistent(c, check, poses, chain):
-                return None
-            out.append(check)
-        return out
+            out.append(best)
+        return out if len(out) >= cfg.place_check_min else None
 
     def _search_places(self, node: int) -> None:
         """Whole-submap place search against the old submaps the recency search may no longer
@@ -461,47 +470,70 @@ class Slam:
         if not cands:
             return
         cands.sort()
-        take = min(cfg.place_max_candidates, len(cands))
-        start = self._place_cursor % len(cands)
-        self._place_cursor += take
-        # Every distinct place in every candidate, in the world frame: the best must be
-        # unique among all of them, not only within its own submap.
+        cands = cands[: cfg.place_max_candidates]
+        # One coarse search over every submap within reach at once, then the best distinct
+        # places (in the world frame: the same place seen in two overlapping submaps is one)
+        # refined on their submaps' full fields.  The best must be unique among all of them.
         found: list[tuple[F64, PlaceMatch]] = []
         meta: list[tuple[int, float]] = []  # per place: its submap's anchor node and reach
+        searched: set[int] = set()
 
-        def search(k: int, reach: float, turn: float) -> None:
-            sm = self._submaps[k]
-            guess = between(poses[sm.anchor_node], me)
+        def search(group: list[tuple[float, int, float, float]]) -> None:
+            group = [c for c in group if c[1] not in searched]
+            if not group:
+                return
             self.stats.place_attempts += 1
-            for h in place_hypotheses(
-                self._frozen_field(k),
-                self._coarse[k],
-                pts,
-                guess,
-                self._submap_path[k],
-                turn,
+            hits = search_submaps(
+                [
+                    PlaceCandidate(
+                        self._coarse[k],
+                        between(poses[self._submaps[k].anchor_node], me),
+                        self._submap_path[k],
+                        turn,
+                    )
+                    for _, k, _, turn in group
+                ],
+                thin_points(pts, cfg.place.coarse_points),
                 cfg.closure_min_score,
-                cfg.place,
-            ):
-                found.append((compose(poses[sm.anchor_node], h.pose), h))
-                meta.append((sm.anchor_node, reach))
+                count=16 * cfg.place.hypotheses,
+                margin=cfg.place.margin,
+            )
+            searched.update(c[1] for c in group)
+            seeds: list[tuple[F64, int, F64]] = []  # world pose, submap, pose in its frame
+            for hit in hits:
+                k = group[hit.index][1]
+                world = compose(poses[self._submaps[k].anchor_node], hit.pose)
+                if all(distinct_places(world, q, cfg.place.min_separation) for q, _, _ in seeds):
+                    seeds.append((world, hit.index, hit.pose))
+                if len(seeds) >= cfg.place.hypotheses:
+                    break
+            for _, i, pose in seeds:
+                _, k, reach, _ = group[i]
+                m = match(self._frozen_field(k), pts, pose, cfg.place.refine_window, 0.0)
+                if m is None:
+                    continue
+                cov = m.covariance[:2, :2]
+                std = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov + cov.T)).max(), 0.0)))
+                anchor = self._submaps[k].anchor_node
+                found.append((compose(poses[anchor], m.pose), PlaceMatch(m.pose, m.score, std)))
+                meta.append((anchor, reach))
 
-        searched = set()
-        for j in range(take):
-            _, k, reach, turn = cands[(start + j) % len(cands)]
-            search(k, reach, turn)
-            searched.add(k)
+        search(cands)
         best = unique_best(found, cfg.closure_min_score, cfg.place)
         if best is None:
             return
-        # The likeliest alias of a place is the same corridor a few submaps along it: before
-        # a place is believed, the submaps next to its own in the chain are searched too, and
-        # it must still be the unique best.
+        # The likeliest alias of a place is the same corridor a few submaps along it: the
+        # submaps next to its own in the chain must have been searched too (they may lie
+        # beyond the reach), and it must still be the unique best.
         k_best = self._anchor_submap[meta[best][0]]
         _, _, reach, turn = next(c for c in cands if c[1] == k_best)
-        for k in range(k_best - cfg.place_neighbours, k_best + cfg.place_neighbours + 1):
-            if k in self._frozen_store and k not in searched and current - k >= cfg.closure_min_gap:
-                search(k, reach, turn)
+        search(
+            [
+                (0.0, k, reach, turn)
+                for k in range(k_best - cfg.place_neighbours, k_best + cfg.place_neighbours + 1)
+                if k in self._frozen_store and current - k >= cfg.closure_min_gap
+            ]
+        )
         again = unique_best(found, cfg.closure_min_score, cfg.place)
         if again != best:
             return

@@ -91,18 +91,28 @@ class SlamConfig:
     # along their path and any rotation the chain's heading uncertainty allows (see
     # ``Slam._search_places``).  Candidates: submaps within ``closure_radius`` +
     # ``place_drift_per_m`` × the graph's chain to them (:mod:`controller.localization.drift`;
-    # up to ``place_radius_max``), nearest (relative to that reach) first,
-    # ``place_max_candidates`` per attempt, the next ones at the next attempt.  A drift bound wider than the recency search's: an unmatched return is
-    # what this search is for, so it must not assume the estimate is good.  8 %: on the long
-    # synthetic loop of `tests/controller/localization/test_slam_longloop.py` the return is
-    # 21-27 m off after 260-280 m of chain (seeds 1-3); 5 % missed two of the three.
+    # up to ``place_radius_max``), all of them searched in one coarse branch and bound
+    # (:func:`~controller.localization.place.search_submaps`; the nearest
+    # ``place_max_candidates`` when there are more).  A drift bound wider than the recency
+    # search's: an unmatched return is what this search is for, so it must not assume the
+    # estimate is good.  8 %: on the long synthetic loop of
+    # `tests/controller/localization/test_slam_longloop.py` the return is 21-27 m off after
+    # 260-280 m of chain (seeds 1-3); 5 % missed two of the three.
     place_every: int = 16
-    place_max_candidates: int = 3
+    place_max_candidates: int = 400
     place_drift_per_m: float = 0.08
     place_radius_max: float = 60.0
     # A unique place match enters the graph only when the nodes this far back along the path
     # (m) match where its correction puts them (``Slam._check_place``).
     place_check_m: tuple[float, ...] = (1.5, 3.5, 6.0)
+    # Each of them confirms when its best match there agrees and scores this share of the
+    # place's own score (scans of a place seen again weeks later, or through people and
+    # opened doors, fit an old map less than the live one; a wrong place puts them in walls
+    # or free space, where a small-window match scores like no match at all), and at least
+    # ``place_check_min`` must confirm (a node whose predicted pose no old submap covers
+    # neither confirms nor refutes).
+    place_check_ratio: float = 0.6
+    place_check_min: int = 2
     # A unique place is believed only if it stays unique when the submaps this many before and
     # after its own in the chain (the rest of the corridor it is in) are searched too.
     place_neighbours: int = 4
@@ -145,6 +155,8 @@ class SlamConfig:
             ("place_drift_per_m", self.place_drift_per_m, 0.0, 1.0),
             ("place_radius_max", self.place_radius_max, 0.0, 1e6),
             ("place_neighbours", self.place_neighbours, 0, 1000),
+            ("place_check_ratio", self.place_check_ratio, 0.0, 1.0),
+            ("place_check_min", self.place_check_min, 0, 100),
             ("closure_min_score", self.closure_min_score, 0.0, 1.0),
             ("optimize_every", self.optimize_every, 1, 100_000),
             ("max_points", self.max_points, 3, 100_000),

@@ -50,8 +50,9 @@ def test_loop_closure_corrects_drift(full: tuple[np.ndarray, np.ndarray, Slam]) 
     # closures against them disagree with their neighbours; the verifier keeps those out.
     assert err.mean() < odo_err.mean() * 0.6
     assert err[-1] < odo_err[-1] / 3
-    # With matching on, closures still help at the end of the loop.
-    no_close, _, _ = _run(SlamConfig(closure_max_candidates=0))
+    # With matching on, closures still help at the end of the loop (against no closure of
+    # either kind: the place search alone closes this loop too).
+    no_close, _, _ = _run(SlamConfig(closure_max_candidates=0, place_every=0))
     assert full[0][-1] < no_close[-1]
 
 
