@@ -40,7 +40,10 @@ I64 = npt.NDArray[np.int64]
 class PlaceConfig:
     """How a place search runs; see the module docstring."""
 
-    coarse_factor: int = 4  # coarse cell = factor × the field's cell
+    # Coarse cell = factor × the field's cell.  The joint search reads level 1 of it (see
+    # :func:`search_submaps`), so a leaf scores over twice that: with 4 (40 cm) the best
+    # places of a pillared corridor all saturate near 1 and the places refined are a lottery.
+    coarse_factor: int = 2
     coarse_points: int = 120  # scan points kept for the coarse stage
     hypotheses: int = 4  # coarse hypotheses refined
     margin: float = 1.0  # m around the submap's path where the scan's origin may be

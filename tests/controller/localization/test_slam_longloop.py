@@ -68,14 +68,14 @@ def test_the_return_tens_of_metres_off_closes_on_the_start() -> None:
 
 
 def test_a_place_aliased_along_the_corridor_is_not_believed() -> None:
-    # Seed 1: the return scans fit the start corridor 16 m further along it as well as where
-    # they are (the true place's submap is not among the ones searched then).  The submaps
-    # next to the aliased one are searched too and the place is no longer unique: the loop
-    # may stay open, but no wrong place may close it.
+    # Seed 1: the return scans fit the start corridor 16 m further along it almost as well as
+    # where they are (0.958 against 0.970 at one attempt).  Every submap within reach is
+    # searched at once, so the rival is seen and that attempt closes nothing; a later one,
+    # where the true place is unique, closes the loop on the right place.
     truth, online, est, slam, ret = _long_loop(1)
     assert np.hypot(*(online[ret, :2] - truth[ret, :2])) > 15.0
     err = _meet_error(truth, est, ret)
-    assert err < 0.1 or slam.stats.place_verified == 0, (err, slam.stats)
+    assert slam.stats.place_verified >= 1 and err < 0.1, (err, slam.stats)
 
 
 def test_drift_graph_takes_closures_as_shortcuts() -> None:
