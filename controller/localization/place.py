@@ -8,10 +8,13 @@ Cartographer's global constraint builder (Hess et al. 2016) then matches the sca
 each candidate submap over the submap's whole extent.  The same is done here in two stages:
 
 1. *Coarse*: the submap's likelihood field max-pooled to ``coarse_factor`` × its cells, the
-   scan thinned, and the exact branch-and-bound search of
-   :func:`~controller.localization.matcher.correlative_top` over every translation that puts
-   the scan's origin within the submap's own path (widened by ``margin``) and every rotation
+   scan thinned, and an exact branch-and-bound search over every translation that puts the
+   scan's origin within the submap's own path (widened by ``margin``) and every rotation
    within ``angular`` of the guess — keeping the best few distinct hypotheses.
+   :func:`search_submaps` (what :class:`~controller.localization.slam.Slam` uses) does this
+   for every candidate submap in one search, so one submap's best score prunes the others';
+   :func:`place_hypotheses` does it for one submap with
+   :func:`~controller.localization.matcher.correlative_top`.
 2. *Fine*: each hypothesis refined by the ordinary matcher in a small window on the full field.
 
 A corridor or a row of identical doors matches equally well at several places; such a match
