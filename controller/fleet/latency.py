@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.fleet.links import ThroughLink
 from controller.runtime.clock import Clock
 from oi.link import Link
 
@@ -101,7 +102,7 @@ class LatencyInjection:
         return wait
 
 
-class DelayedLink:
+class DelayedLink(ThroughLink):
     """``inner`` with what it reads handed over ``draw()`` seconds later, in order (a later
     chunk never overtakes an earlier one, as in a pipe); writes pass straight through."""
 
@@ -114,22 +115,6 @@ class DelayedLink:
         self._last_due = -math.inf
         self._rest = b""
         self._eof = False
-
-    @property
-    def url(self) -> str:
-        return str(getattr(self.inner, "url", ""))
-
-    @url.setter
-    def url(self, value: str) -> None:
-        self.inner.url = value
-
-    @property
-    def dropped_bytes(self) -> int:
-        return int(getattr(self.inner, "dropped_bytes", 0))
-
-    @dropped_bytes.setter
-    def dropped_bytes(self, n: int) -> None:
-        self.inner.dropped_bytes = n
 
     async def _run(self) -> None:
         while True:

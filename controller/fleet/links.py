@@ -11,18 +11,15 @@ from oi.link import Link, LinkError, open_link
 LaserOpener = Callable[[str], Awaitable[Link]]
 
 
-class KeepOpenLink:
-    """A link that a supervisor may 'close' and 'reopen': an in-memory cable stays plugged in.
+class ThroughLink:
+    """The wrapped link's URL and dropped-byte count, read and written through.
 
-    The in-process simulator hands out one host link per device for the whole run; the
-    supervisor's reopen-after-failure must not end it, so closing only detaches.
+    Read through, not copied: a laser's byte link need not carry them, and then they read as
+    blank; and a wrapper's own life (a detach, a delay) resets neither.
     """
 
-    def __init__(self, inner: Link) -> None:
-        self.inner = inner
+    inner: Link
 
-    # The cable's own URL and count (a detach and re-attach resets neither).  Read through,
-    # not copied: a laser's byte link need not carry them, and then they read as blank.
     @property
     def url(self) -> str:
         return str(getattr(self.inner, "url", ""))
@@ -38,6 +35,17 @@ class KeepOpenLink:
     @dropped_bytes.setter
     def dropped_bytes(self, n: int) -> None:
         self.inner.dropped_bytes = n
+
+
+class KeepOpenLink(ThroughLink):
+    """A link that a supervisor may 'close' and 'reopen': an in-memory cable stays plugged in.
+
+    The in-process simulator hands out one host link per device for the whole run; the
+    supervisor's reopen-after-failure must not end it, so closing only detaches.
+    """
+
+    def __init__(self, inner: Link) -> None:
+        self.inner = inner
 
     async def read(self, max_bytes: int = 4096) -> bytes:
         return await self.inner.read(max_bytes)
