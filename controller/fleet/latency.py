@@ -144,15 +144,6 @@ class DelayedLink(ThroughLink):
         out, self._rest = self._rest[:max_bytes], self._rest[max_bytes:]
         return out
 
-    async def write(self, data: bytes) -> None:
-        await self.inner.write(data)
-
-    async def drain(self) -> None:
-        await self.inner.drain()
-
-    def pending(self) -> int:
-        return self.inner.pending()
-
     def close(self) -> None:
         if self._pump is not None:
             self._pump.cancel()

@@ -12,7 +12,7 @@ LaserOpener = Callable[[str], Awaitable[Link]]
 
 
 class ThroughLink:
-    """The wrapped link's URL and dropped-byte count, read and written through.
+    """The wrapped link's URL and dropped-byte count, read and written through, and its writes.
 
     Read through, not copied: a laser's byte link need not carry them, and then they read as
     blank; and a wrapper's own life (a detach, a delay) resets neither.
@@ -36,6 +36,15 @@ class ThroughLink:
     def dropped_bytes(self, n: int) -> None:
         self.inner.dropped_bytes = n
 
+    async def write(self, data: bytes) -> None:
+        await self.inner.write(data)
+
+    async def drain(self) -> None:
+        await self.inner.drain()
+
+    def pending(self) -> int:
+        return self.inner.pending()
+
 
 class KeepOpenLink(ThroughLink):
     """A link that a supervisor may 'close' and 'reopen': an in-memory cable stays plugged in.
@@ -49,15 +58,6 @@ class KeepOpenLink(ThroughLink):
 
     async def read(self, max_bytes: int = 4096) -> bytes:
         return await self.inner.read(max_bytes)
-
-    async def write(self, data: bytes) -> None:
-        await self.inner.write(data)
-
-    async def drain(self) -> None:
-        await self.inner.drain()
-
-    def pending(self) -> int:
-        return self.inner.pending()
 
     def close(self) -> None:
         return None
