@@ -7,8 +7,9 @@ root; the subtree is connected and touches its receiver). A tree is its nodes, e
 subtree weight and preorder interval (the subtree of x is the nodes whose preorder index lies
 in [tin[x], tout[x]]), built from the neighbour table in a few vectorised passes; the donor's
 tree is updated in place when a subtree leaves (what is left is still the BFS tree of the
-smaller region), and only the receiver's is rebuilt. Moves, the
-heaviest region first:
+smaller region), and only the receiver's is rebuilt, when it is next needed (:class:`_Trees`:
+a region that receives several times in a row is rebuilt once). Moves, the heaviest region
+first:
 
 * transfer: a boundary subtree to a lighter neighbour, the one that best halves the gap;
 * peel: one boundary cell that is not the entry and whose removal keeps the region
@@ -59,6 +60,28 @@ _CHAIN_SCALES = (1.0, 0.5, 0.25)
 _CHAIN_TARGETS = 4
 
 
+_IN_NODE_ORDER = [1, 3, 2, 0]
+"""The columns of the neighbour table (planner.partition.OFFSETS: down, up, right, left) in
+node-number order: up, left, right, down."""
+
+
+class _Trees(dict[int, "_Tree"]):
+    """The regions' trees by label, each built when first asked for: a region that receives
+    cells drops its tree, and a region that receives several times before it gives anything
+    (or is looked at) is built once. Built from the ownership of that moment, which is the
+    ownership it would have been rebuilt from at its last receipt: a region's cells change
+    only when it receives (its tree dropped) or gives (its tree read first)."""
+
+    def __init__(self, build: Callable[[int], _Tree]) -> None:
+        super().__init__()
+        self._build = build
+
+    def __missing__(self, label: int) -> _Tree:
+        t = self._build(label)
+        self[label] = t
+        return t
+
+
 class _Tree:
     """A region as a BFS spanning tree from its entry cell: the nodes, their parents and
     subtree weights (all vectorised through scipy's csgraph)."""
@@ -74,13 +97,18 @@ class _Tree:
         m = len(nodes)
         pos = np.full(len(owner), -1, dtype=np.int64)
         pos[nodes] = np.arange(m)
-        nb = nbr[nodes]
         # Each row's neighbours in node order (up, left, right, down), as a sliced adjacency
-        # matrix would list them: the BFS breaks its ties the same way.
-        loc = np.sort(np.where(nb >= 0, pos[np.maximum(nb, 0)], -1), axis=1)
+        # matrix would list them: the BFS breaks its ties the same way. Nodes are numbered in
+        # row-major order, so that is a fixed reordering of the table's columns, no sort.
+        nb = nbr[nodes][:, _IN_NODE_ORDER]
+        loc = np.where(nb >= 0, pos[np.maximum(nb, 0)], -1)
         inside = loc >= 0
-        indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
-        sub_adj = sp.csr_matrix((np.ones(int(indptr[-1])), loc[inside], indptr), shape=(m, m))
+        # int32 indices: scipy would otherwise copy int64 ones down to int32 on every build
+        indptr = np.zeros(m + 1, dtype=np.int32)
+        np.cumsum(inside.sum(axis=1), out=indptr[1:])
+        sub_adj = sp.csr_matrix(
+            (np.ones(int(indptr[-1])), loc[inside].astype(np.int32), indptr), shape=(m, m)
+        )
         root_local = int(pos[root])
         order, pred = csgraph.breadth_first_order(
             sub_adj, root_local, directed=True, return_predecessors=True
@@ -91,8 +119,11 @@ class _Tree:
         parents = parent[children]
         # The BFS tree's child lists as CSR (children grouped by parent), then its preorder.
         by_parent = children[np.argsort(parents, kind="stable")]
-        child_ptr = np.concatenate([[0], np.cumsum(np.bincount(parents, minlength=m))])
-        child_graph = sp.csr_matrix((np.ones(len(children)), by_parent, child_ptr), shape=(m, m))
+        child_ptr = np.zeros(m + 1, dtype=np.int32)
+        np.cumsum(np.bincount(parents, minlength=m), out=child_ptr[1:])
+        child_graph = sp.csr_matrix(
+            (np.ones(len(children)), by_parent.astype(np.int32), child_ptr), shape=(m, m)
+        )
         pre = np.asarray(
             csgraph.depth_first_order(
                 child_graph, root_local, directed=True, return_predecessors=False
@@ -182,7 +213,7 @@ def _refine(
     def tree(i: int) -> _Tree:
         return _Tree(nbr, owner, i, int(entry_nodes[i]), w)
 
-    trees = {int(i): tree(int(i)) for i in ids}
+    trees = _Trees(tree)
     ring = _ring_table(grid) if peel else None
     budget = _MAX_MOVES_PER_ROBOT * len(ids)
     relocations = _RELOCATIONS_PER_ROBOT * len(ids)
@@ -190,11 +221,6 @@ def _refine(
     # Regions known to have no move; a region's moves depend only on its own tree and its
     # neighbours' loads, so a move un-sticks just the two regions and their neighbours.
     stuck: set[int] = set()
-
-    def touched(*regions: int) -> None:
-        for x in regions:
-            stuck.discard(x)
-            stuck.difference_update(_neighbours(trees[x], x, owner, nbr))
 
     while budget > 0 and float(load[ids].max()) > target:
         moved = False
@@ -232,13 +258,23 @@ def _refine(
                 entry_nodes[a] = int(t.nodes[local])
                 load[a] = new_load
                 kept = None  # a new root: rebuilt below
-            old_neighbours = _neighbours(trees[a], a, owner, nbr) | _neighbours(
-                trees[b], b, owner, nbr
-            )
-            trees[a] = tree(a) if kept is None else kept
-            trees[b] = tree(b)
-            touched(a, b)
-            stuck.difference_update(old_neighbours)
+            # A move un-sticks the two regions and every region next to either, before or
+            # after it: the two hold the same cells together before and after, so one look
+            # at the neighbours of their union (in the new ownership) finds them all. With
+            # three regions or fewer that is every region but at most one, which is cheaper
+            # to look at again than to look for (a stuck region only ever stays stuck).
+            if len(ids) <= 3:
+                stuck.clear()
+            else:
+                union = np.flatnonzero((owner == a) | (owner == b))
+                stuck.difference_update(_labels_around(union, owner, nbr))
+                stuck.discard(a)
+                stuck.discard(b)
+            if kept is None:
+                del trees[a]
+            else:
+                trees[a] = kept
+            trees.pop(b, None)
             moved = True
             budget -= 1
             break  # loads changed: re-rank before the next move
@@ -256,14 +292,15 @@ def _refine(
         if not changed:
             return
         for i in changed:
-            trees[i] = tree(i)
+            trees.pop(i, None)
 
 
-def _neighbours(t: _Tree, x: int, owner: IntArray, nbr: IntArray) -> set[int]:
-    nb = nbr[t.nodes].ravel()
+def _labels_around(nodes: IntArray, owner: IntArray, nbr: IntArray) -> set[int]:
+    """The owners of the cells next to any of the nodes (their own labels included)."""
+    nb = nbr[nodes].ravel()
     o = owner[nb[nb >= 0]]
     o = o[o >= 0]
-    return {int(v) for v in np.flatnonzero(np.bincount(o))} - {x} if len(o) else set()
+    return {int(v) for v in np.flatnonzero(np.bincount(o))} if len(o) else set()
 
 
 def _chain(
@@ -280,7 +317,7 @@ def _chain(
     heavy neighbours. Kept only if every region on the path ends below the old maximum;
     otherwise undone. Returns whether anything changed."""
     hi = max((int(i) for i in ids), key=lambda i: load[i])
-    roots = np.array([t.nodes[t.root_local] for t in trees.values()], dtype=np.int64)
+    roots = np.array([trees[int(i)].nodes[trees[int(i)].root_local] for i in ids], dtype=np.int64)
     mean = float(load[ids].mean())
     for path in _region_paths(ids, hi, load, owner, nbr, roots):
         if _chain_along(path, trees, load, owner, nbr, tree, mean):
@@ -325,7 +362,7 @@ def _chain_along(
             load[a] -= moved_w
             load[b] += moved_w
             trees[a] = trees[a].without(local)
-            trees[b] = tree(b)
+            trees.pop(b, None)
             delta = moved_w  # the next region passes on what it just received
         if max(float(load[i]) for i in path) < saved_load[hi] - 1e-9:
             return True

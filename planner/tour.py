@@ -240,18 +240,18 @@ def _walk(
     visit(start)
     cur = start
     heading = 0
+    # The key (unvisited degree, not straight on, rank) packed in one int, lowest first: the
+    # rank and the straight bit fit below 8, the degree above (the walk's hot loop).
+    ranked = tuple((o, rank) for rank, o in enumerate(offs))
+    deg_weight = 8 if warnsdorff else 0
     while remaining:
         best = -1
-        best_key: tuple[int, int, int] | None = None
-        for rank, o in enumerate(offs):
+        best_key = 1 << 30
+        for o, rank in ranked:
             n = cur + o
             if unvisited[n]:
-                key = (
-                    deg[n] if warnsdorff else 0,
-                    0 if (straight and o == heading) else 1,
-                    rank,
-                )
-                if best_key is None or key < best_key:
+                key = deg[n] * deg_weight + rank + (0 if (straight and o == heading) else 4)
+                if key < best_key:
                     best_key, best = key, n
         if best >= 0:
             heading = best - cur
