@@ -28,6 +28,8 @@ class _Lattice:
         self.free: list[bool] = padded.ravel().tolist()
         w = self.w
         self.up, self.down, self.left, self.right = -w, w, -1, 1
+        # (a, b) with a < b -> (steps, exact) or (a limit the distance exceeds, False)
+        self._dist: dict[tuple[int, int], tuple[int, bool]] = {}
 
     def idx(self, r: int, c: int) -> int:
         return (r + 1) * self.w + (c + 1)
@@ -85,8 +87,24 @@ class _Lattice:
         return None
 
     def dist(self, a: int, b: int, limit: int) -> int | None:
+        """Geodesic steps a..b, or None if more than ``limit`` (or unreachable). Remembered:
+        the local searches ask for the same pairs again on every sweep (on a 3,000-cell region
+        about three times each), and a route is a search. A None is remembered as a floor on
+        the distance: a later, larger limit searches again."""
+        key = (a, b) if a < b else (b, a)
+        known = self._dist.get(key)
+        if known is not None:
+            d, exact = known
+            if exact:
+                return d if d <= limit else None
+            if limit <= d:
+                return None
         r = self.route(a, b, limit)
-        return None if r is None else len(r) - 1
+        if r is None:
+            self._dist[key] = (limit, False)
+            return None
+        self._dist[key] = (len(r) - 1, True)
+        return len(r) - 1
 
 
 # -- argument handling ---------------------------------------------------------------------

@@ -8,6 +8,7 @@ see: a walk that left a one-cell strip or a ragged edge behind and comes back fo
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -48,16 +49,22 @@ def _two_opt(lat: _Lattice, path: list[int], region: list[bool], start: int) -> 
             first_at[v] = k
     # Between successive first visits the walk follows shortest routes, so these are geodesic.
     cost = [first_at[order[i + 1]] - first_at[order[i]] for i in range(len(order) - 1)]
+
+    def jump_positions() -> list[int]:
+        # The sweep looks only at jumps (a unit step cannot improve): found in one numpy pass
+        # instead of stepping over every unit step in Python.
+        out: list[int] = np.flatnonzero(np.asarray(cost, dtype=np.int64) > 1).tolist()
+        return out
+
     improved = True
     passes = 0
     while improved and passes < 20:
         improved = False
         passes += 1
-        i = 0
-        while i < len(cost):
-            if cost[i] <= 1:
-                i += 1
-                continue
+        jumps = jump_positions()
+        k = 0
+        while k < len(jumps):
+            i = jumps[k]
             a, b = order[i], order[i + 1]
             done = False
             for o in offs:
@@ -103,9 +110,12 @@ def _two_opt(lat: _Lattice, path: list[int], region: list[bool], start: int) -> 
                     cost[i] = d_xb
                     done = True
                     break
-            if done:
+            if done:  # the costs after i moved: on from the jumps after i now
                 improved = True
-            i += 1
+                jumps = jump_positions()
+                k = bisect.bisect_right(jumps, i)
+            else:
+                k += 1
     return _expand(lat, order)
 
 
@@ -147,11 +157,23 @@ def _or_opt(lat: _Lattice, order: list[int]) -> list[int]:
         return lat.dist(a, b, limit)
 
     cost = [dist(order[i], order[i + 1], 1 << 30) or 0 for i in range(n - 1)]
+
+    def near_jumps() -> list[int]:
+        # The positions i a run can start at to touch a jump: cost[i - 1] (before it) or one
+        # of cost[i .. i + 2] (after a run of 1-3) above 1. The sweep visits only these, in
+        # order: everywhere else every run length is skipped (most of a sweep, in Python).
+        jumps = np.flatnonzero(np.asarray(cost, dtype=np.int64) > 1)
+        near = np.unique(np.concatenate([jumps - 2, jumps - 1, jumps, jumps + 1]))
+        out: list[int] = near[(near >= 1) & (near < len(order))].tolist()
+        return out
+
     for _ in range(OR_OPT_PASSES):
         pos = {v: i for i, v in enumerate(order)}
         changed = False
-        i = 1
-        while i < len(order):
+        near = near_jumps()
+        k = 0
+        while k < len(near):
+            i = near[k]
             moved = False
             for length in range(1, OR_OPT_SEGMENT + 1):
                 s_, e_ = i, i + length - 1
@@ -196,8 +218,11 @@ def _or_opt(lat: _Lattice, order: list[int]) -> list[int]:
                 pos = {v: k for k, v in enumerate(order)}
                 moved = changed = True
                 break
-            if not moved:
-                i += 1
+            if moved:  # the same position again, among the positions near jumps now
+                near = near_jumps()
+                k = bisect.bisect_left(near, i)
+            else:
+                k += 1
         if not changed:
             break
     return order
