@@ -240,6 +240,9 @@ def _walk(
     visit(start)
     cur = start
     heading = 0
+    seen = [0] * len(free)
+    parent = [0] * len(free)
+    stamp = 0
     # The key (unvisited degree, not straight on, rank) packed in one int, lowest first: the
     # rank and the straight bit fit below 8, the degree above (the walk's hot loop).
     ranked = tuple((o, rank) for rank, o in enumerate(offs))
@@ -263,8 +266,11 @@ def _walk(
                 deg[best + o] -= 1
             cur = best
             continue
-        # Stuck: breadth-first to the nearest layer holding unvisited cells.
-        parent = {cur: cur}
+        # Stuck: breadth-first to the nearest layer holding unvisited cells. A cell is seen in
+        # this search when its stamp is this search's (one list for every search of the walk,
+        # no set or dict built per search).
+        stamp += 1
+        seen[cur] = stamp
         frontier = [cur]
         target = -1
         while frontier and target < 0:
@@ -273,7 +279,8 @@ def _walk(
             for u in frontier:
                 for o in offs:
                     v = u + o
-                    if free[v] and v not in parent:
+                    if free[v] and seen[v] != stamp:
+                        seen[v] = stamp
                         parent[v] = u
                         nxt.append(v)
                         if unvisited[v]:
