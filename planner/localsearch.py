@@ -311,24 +311,67 @@ def _dense_polish(d: IntArray, order: list[int]) -> list[int]:
     return out
 
 
+SWEEP_BLOCK = 256
+"""Most positions a dense sweep looks at together: one (block x k) numpy pass finds the first
+of them with an improving move, and only that one is searched as before. Blocks start at two
+positions after each move and double while they find none: a polished walk has long stretches
+without a move, a raw order a move nearly everywhere."""
+
+_NONE = 1 << 40  # a gain no move has (masked cells), or a cost no move reaches
+
+
 def _two_opt_sweep(d: IntArray, o: IntArray) -> bool:
-    """One sweep of 2-opt, in place: reverse o[i+1..j] when it shortens the path."""
+    """One sweep of 2-opt, in place: reverse o[i+1..j] when it shortens the path, position by
+    position, the best j at each."""
     k = len(o)
     changed = False
-    for i in range(k - 2):
-        a, b = o[i], o[i + 1]
-        js = np.arange(i + 2, k)
-        x = o[js]
-        y_next = np.append(o[i + 3 :], -1)  # o[j + 1], -1 past the end
-        old = d[a, b] + np.where(y_next >= 0, d[x, np.maximum(y_next, 0)], 0)
-        new = d[a, x] + np.where(y_next >= 0, d[b, np.maximum(y_next, 0)], 0)
-        gain = old - new
-        best = int(np.argmax(gain))
-        if gain[best] > 0:
-            j = int(js[best])
-            o[i + 1 : j + 1] = o[i + 1 : j + 1][::-1].copy()
-            changed = True
+    i = 0
+    while i < k - 2:
+        i = _next_two_opt(d, o, i)
+        if i >= k - 2:
+            break
+        changed = _two_opt_at(d, o, i) or changed
+        i += 1
     return changed
+
+
+def _two_opt_at(d: IntArray, o: IntArray, i: int) -> bool:
+    k = len(o)
+    a, b = o[i], o[i + 1]
+    js = np.arange(i + 2, k)
+    x = o[js]
+    y_next = np.append(o[i + 3 :], -1)  # o[j + 1], -1 past the end
+    old = d[a, b] + np.where(y_next >= 0, d[x, np.maximum(y_next, 0)], 0)
+    new = d[a, x] + np.where(y_next >= 0, d[b, np.maximum(y_next, 0)], 0)
+    gain = old - new
+    best = int(np.argmax(gain))
+    if gain[best] > 0:
+        j = int(js[best])
+        o[i + 1 : j + 1] = o[i + 1 : j + 1][::-1].copy()
+        return True
+    return False
+
+
+def _next_two_opt(d: IntArray, o: IntArray, i: int) -> int:
+    """The first position >= i where :func:`_two_opt_at` has a move (k - 2 if none): the
+    same gains, a block of positions at once."""
+    k = len(o)
+    x = o
+    y = np.append(o[1:], o[-1])
+    has_y = np.arange(k) < k - 1
+    d_xy = np.where(has_y, d[x, y], 0)
+    block = 2
+    while i < k - 2:
+        rows = np.arange(i, min(i + block, k - 2))
+        a, b = o[rows][:, None], o[rows + 1][:, None]
+        gain = d[a, b] + d_xy[None, :] - d[a, x[None, :]] - np.where(has_y, d[b, y[None, :]], 0)
+        gain[np.arange(k)[None, :] < rows[:, None] + 2] = -_NONE
+        hit = np.flatnonzero(gain.max(axis=1) > 0)
+        if len(hit):
+            return int(rows[hit[0]])
+        i = int(rows[-1]) + 1
+        block = min(2 * block, SWEEP_BLOCK)
+    return k - 2
 
 
 def _or_opt_sweep(d: IntArray, o: IntArray) -> bool:
@@ -337,45 +380,92 @@ def _or_opt_sweep(d: IntArray, o: IntArray) -> bool:
     changed = False
     s = 1
     while s < len(o):
-        k = len(o)
-        moved = False
-        for length in range(1, OR_OPT_SEGMENT + 1):
-            e = s + length - 1
-            if e >= k:
-                break
-            p, h, t = o[s - 1], o[s], o[e]
-            inner = o[s : e + 1]
-            rest = np.concatenate([o[:s], o[e + 1 :]])
-            if e + 1 < k:
-                q = o[e + 1]
-                removal = d[p, h] + d[t, q] - d[p, q]
-            else:
-                removal = d[p, h]
-            u, v = rest[:-1], rest[1:]
-            base = d[u, v]
-            fwd = d[u, h] + d[t, v] - base
-            rev = d[u, t] + d[h, v] - base
-            cand = np.minimum(fwd, rev)
-            end_f = d[rest[-1], h]
-            end_r = d[rest[-1], t]
-            j = int(np.argmin(cand)) if len(cand) else 0
-            best = int(cand[j]) if len(cand) else 1 << 30
-            at_end = min(end_f, end_r) < best
-            if at_end:
-                best = int(min(end_f, end_r))
-            if best >= removal:
-                continue
-            if at_end:
-                seg = inner if end_f <= end_r else inner[::-1]
-                o[:] = np.concatenate([rest, seg])
-            else:
-                seg = inner if fwd[j] <= rev[j] else inner[::-1]
-                o[:] = np.concatenate([rest[: j + 1], seg, rest[j + 1 :]])
-            moved = changed = True
+        s = _next_or_opt(d, o, s)
+        if s >= len(o):
             break
-        if not moved:
+        if _or_opt_at(d, o, s):
+            changed = True  # and the same position again
+        else:
             s += 1
     return changed
+
+
+def _or_opt_at(d: IntArray, o: IntArray, s: int) -> bool:
+    k = len(o)
+    for length in range(1, OR_OPT_SEGMENT + 1):
+        e = s + length - 1
+        if e >= k:
+            break
+        p, h, t = o[s - 1], o[s], o[e]
+        inner = o[s : e + 1]
+        rest = np.concatenate([o[:s], o[e + 1 :]])
+        if e + 1 < k:
+            q = o[e + 1]
+            removal = d[p, h] + d[t, q] - d[p, q]
+        else:
+            removal = d[p, h]
+        u, v = rest[:-1], rest[1:]
+        base = d[u, v]
+        fwd = d[u, h] + d[t, v] - base
+        rev = d[u, t] + d[h, v] - base
+        cand = np.minimum(fwd, rev)
+        end_f = d[rest[-1], h]
+        end_r = d[rest[-1], t]
+        j = int(np.argmin(cand)) if len(cand) else 0
+        best = int(cand[j]) if len(cand) else 1 << 30
+        at_end = min(end_f, end_r) < best
+        if at_end:
+            best = int(min(end_f, end_r))
+        if best >= removal:
+            continue
+        if at_end:
+            seg = inner if end_f <= end_r else inner[::-1]
+            o[:] = np.concatenate([rest, seg])
+        else:
+            seg = inner if fwd[j] <= rev[j] else inner[::-1]
+            o[:] = np.concatenate([rest[: j + 1], seg, rest[j + 1 :]])
+        return True
+    return False
+
+
+def _next_or_opt(d: IntArray, o: IntArray, s: int) -> int:
+    """The first position >= s where :func:`_or_opt_at` has a move (len(o) if none). A run
+    has one iff some place costs less than its removal frees: the edges of the rest (those
+    of the path away from the run, and p-q where it was cut out, the run turned round there)
+    or the end, either way round; computed for a block of positions at once."""
+    k = len(o)
+    m = np.arange(k - 1)
+    u, v = o[:-1], o[1:]
+    base = d[u, v]
+    block = 2
+    while s < k:
+        rows = np.arange(s, min(s + block, k))
+        found = np.zeros(len(rows), dtype=bool)
+        for length in range(1, OR_OPT_SEGMENT + 1):
+            e = rows + length - 1
+            ok = e < k
+            e = np.minimum(e, k - 1)
+            p, h, t = o[rows - 1], o[rows], o[e]
+            has_q = e + 1 < k
+            q = o[np.minimum(e + 1, k - 1)]
+            removal = d[p, h] + np.where(has_q, d[t, q] - d[p, q], 0)
+            hh, tt = h[:, None], t[:, None]
+            fwd = d[u[None, :], hh] + d[tt, v[None, :]] - base[None, :]
+            rev = d[u[None, :], tt] + d[hh, v[None, :]] - base[None, :]
+            cand = np.minimum(fwd, rev)
+            away = (m[None, :] < rows[:, None] - 1) | (m[None, :] > e[:, None])
+            best = np.where(away, cand, _NONE).min(axis=1) if k > 1 else np.full(len(rows), _NONE)
+            in_place = np.where(has_q, d[p, t] + d[h, q] - d[p, q], _NONE)
+            last = np.where(e < k - 1, o[-1], p)
+            at_end = np.minimum(d[last, h], d[last, t])
+            best = np.minimum(np.minimum(best, in_place), at_end)
+            found |= ok & (best < removal)
+        hit = np.flatnonzero(found)
+        if len(hit):
+            return int(rows[hit[0]])
+        s = int(rows[-1]) + 1
+        block = min(2 * block, SWEEP_BLOCK)
+    return k
 
 
 def _tail_sweep(d: IntArray, o: IntArray) -> bool:
@@ -387,27 +477,60 @@ def _tail_sweep(d: IntArray, o: IntArray) -> bool:
     changed = False
     s = 1
     while s < len(o) - 1:
-        k = len(o)
-        p, h = o[s - 1], o[s]
-        es = np.arange(s, k - 1)
-        t, q = o[es], o[es + 1]
-        last = o[-1]
-        keep_y = d[p, q] + np.minimum(d[last, h], d[last, t])  # A Y X or A Y X'
-        turn_y = d[p, last] + np.minimum(d[q, h], d[q, t])  # A Y' X or A Y' X'
-        gain = d[p, h] + d[t, q] - np.minimum(keep_y, turn_y)
-        best = int(np.argmax(gain))
-        if gain[best] > 0:
-            e = int(es[best])
-            x, y = o[s : e + 1].copy(), o[e + 1 :].copy()
-            tb, qb = int(t[best]), int(q[best])
-            if turn_y[best] < keep_y[best]:
-                y = y[::-1]
-                if d[qb, tb] < d[qb, h]:
-                    x = x[::-1]
-            elif d[last, tb] < d[last, h]:
-                x = x[::-1]
-            o[:] = np.concatenate([o[:s], y, x])
-            changed = True
+        s = _next_tail(d, o, s)
+        if s >= len(o) - 1:
+            break
+        if _tail_at(d, o, s):
+            changed = True  # and the same position again
         else:
             s += 1
     return changed
+
+
+def _tail_at(d: IntArray, o: IntArray, s: int) -> bool:
+    k = len(o)
+    p, h = o[s - 1], o[s]
+    es = np.arange(s, k - 1)
+    t, q = o[es], o[es + 1]
+    last = o[-1]
+    keep_y = d[p, q] + np.minimum(d[last, h], d[last, t])  # A Y X or A Y X'
+    turn_y = d[p, last] + np.minimum(d[q, h], d[q, t])  # A Y' X or A Y' X'
+    gain = d[p, h] + d[t, q] - np.minimum(keep_y, turn_y)
+    best = int(np.argmax(gain))
+    if gain[best] > 0:
+        e = int(es[best])
+        x, y = o[s : e + 1].copy(), o[e + 1 :].copy()
+        tb, qb = int(t[best]), int(q[best])
+        if turn_y[best] < keep_y[best]:
+            y = y[::-1]
+            if d[qb, tb] < d[qb, h]:
+                x = x[::-1]
+        elif d[last, tb] < d[last, h]:
+            x = x[::-1]
+        o[:] = np.concatenate([o[:s], y, x])
+        return True
+    return False
+
+
+def _next_tail(d: IntArray, o: IntArray, s: int) -> int:
+    """The first position >= s where :func:`_tail_at` has a move (len(o) - 1 if none): the
+    same gains, a block of positions at once."""
+    k = len(o)
+    t, q = o[:-1], o[1:]  # by e: o[e], o[e + 1]
+    last = o[-1]
+    d_tq = d[t, q]
+    d_last_t = d[last, t]
+    block = 2
+    while s < k - 1:
+        rows = np.arange(s, min(s + block, k - 1))
+        p, h = o[rows - 1][:, None], o[rows][:, None]
+        keep_y = d[p, q[None, :]] + np.minimum(d[last, h], d_last_t[None, :])
+        turn_y = d[p, last] + np.minimum(d[q[None, :], h], d[q[None, :], t[None, :]])
+        gain = d[p, h] + d_tq[None, :] - np.minimum(keep_y, turn_y)
+        gain[np.arange(k - 1)[None, :] < rows[:, None]] = -_NONE
+        hit = np.flatnonzero(gain.max(axis=1) > 0)
+        if len(hit):
+            return int(rows[hit[0]])
+        s = int(rows[-1]) + 1
+        block = min(2 * block, SWEEP_BLOCK)
+    return k - 1

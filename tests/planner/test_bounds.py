@@ -1,5 +1,6 @@
-"""Tests the commute bound of planner.bounds against exhaustive optima on tiny floors, against
-the per-component bound it tightens, and against plans on random floors."""
+"""Tests the commute bound of planner.bounds against exhaustive optima on tiny floors and against
+the per-component bound it tightens (against plans on random floors: tests/planner/test_floors.py,
+on the floors its property plans anyway)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.bounds import release_lower_bound
-from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.grid import Grid
-from planner.plan import plan, plan_lower_bound
+from planner.plan import plan_lower_bound
 from tests.planner.exact import exact_makespan, tiny_floor
-from tests.planner.floors import Floor, floors
 
 Cell = tuple[int, int]
 
@@ -67,14 +66,3 @@ def test_commute_bound_keeps_the_callers_bound_on_a_network_too_big() -> None:
     dwell = np.zeros(grid.free.shape)
     assert release_lower_bound(grid, [(0, 0)] * 3, must, dwell, 1.0, 2.5, max_arcs=10) == 2.5
     assert release_lower_bound(grid, [(0, 0)] * 3, must, dwell, 1.0, 2.5) > 2.5
-
-
-@settings(max_examples=15, deadline=None)
-@given(floors())
-def test_plans_on_random_floors_never_beat_the_commute_bound(f: Floor) -> None:
-    grid, dirt = f.grid, f.dirt()
-    p = plan(grid, dirt, list(f.starts), turn_s=0.0)
-    step_s = grid.cell_size / DEFAULT_SPEED_M_S
-    dwell = np.where(grid.free, PAPER_DWELL.dwell_seconds(dirt), 0.0)
-    old = plan_lower_bound(grid, list(f.starts), grid.free, dwell, step_s)
-    assert old <= p.lower_bound_s <= p.makespan_s + 1e-6

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL
 from planner.partition import lower_bound, partition
-from planner.plan import plan
+from planner.plan import plan, plan_lower_bound
 from tests.planner.floors import Floor, floors, office, warehouse
 
 CORPUS = sorted((Path(__file__).parent / "corpus").glob("*.json"))
@@ -26,7 +26,8 @@ STARVED = 0.5
 def check_floor(f: Floor) -> None:
     grid, dirt = f.grid, f.dirt()
     step_s = grid.cell_size / DEFAULT_SPEED_M_S
-    cost = np.where(grid.free, step_s + PAPER_DWELL.dwell_seconds(dirt), 0.0)
+    dwell = np.where(grid.free, PAPER_DWELL.dwell_seconds(dirt), 0.0)
+    cost = np.where(grid.free, step_s + dwell, 0.0)
     part = partition(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
     bound = lower_bound(grid, list(f.starts), cost, speed_m_s=DEFAULT_SPEED_M_S)
     assert part.makespan_s <= PARTITION_OVER_BOUND * bound, (f.name, part.times_s, bound)
@@ -34,10 +35,16 @@ def check_floor(f: Floor) -> None:
     times = np.array([r.time_s for r in p.robots])
     if grid.n_free >= 4 * len(f.starts):  # every robot could reach more than a few cells
         assert times.min() >= STARVED * times.mean(), (f.name, times)
+    # The plan's bound (the commute bound of planner.bounds over the per-component one) is
+    # never below the per-component bound, and no plan beats it.
+    old = plan_lower_bound(grid, list(f.starts), grid.free, dwell, step_s)
+    assert old <= p.lower_bound_s + 1e-9, (f.name, old, p.lower_bound_s)
     assert p.makespan_s >= p.lower_bound_s - 1e-6
 
 
-@settings(max_examples=25)
+# Each example partitions and plans a floor of up to ~1,400 cells (about a second): ten
+# distinct floors of every kind, the rest is the corpus's job (a failure found here goes there).
+@settings(max_examples=10)
 @given(floors())
 def test_random_floors_give_every_robot_its_share(f: Floor) -> None:
     check_floor(f)

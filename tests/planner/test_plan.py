@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.dwell import PAPER_DWELL, DwellTable
@@ -77,6 +77,7 @@ def test_paper_plan_covers_every_cell_with_valid_paths(inst) -> None:  # type: i
     check_plan(grid, starts, dirt, plan(grid, dirt, starts, method="paper"))
 
 
+@settings(max_examples=30)  # every turn cost on ten floors at least; the checks of check_plan
 @given(instances(), st.sampled_from([0.0, 0.4, 1.5]))
 def test_plan_with_a_turn_cost_covers_every_cell(inst, turn_s: float) -> None:  # type: ignore[no-untyped-def]
     grid, starts, dirt = inst
@@ -103,6 +104,7 @@ def test_a_turn_cost_is_in_every_time_and_never_worsens_the_turn_blind_split() -
     assert all(r.time_s > r.moves * costly.step_s for r in costly.robots if r.turns)
 
 
+@settings(max_examples=30)
 @given(instances(), st.sampled_from([0.0, 0.7]))
 def test_plan_json_round_trips(inst, turn_s: float) -> None:  # type: ignore[no-untyped-def]
     grid, starts, dirt = inst
@@ -114,6 +116,9 @@ def test_plan_json_round_trips(inst, turn_s: float) -> None:  # type: ignore[no-
     assert d["makespan_s"] == p.makespan_s
 
 
+# Two plans per example: fewer examples than the cover properties, whose plans differ in more
+# ways (a nondeterminism shows on most floors: set or dict order, unseeded ties).
+@settings(max_examples=15)
 @given(instances())
 def test_plan_is_deterministic_for_a_seed(inst) -> None:  # type: ignore[no-untyped-def]
     grid, starts, dirt = inst
