@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from planner.dwell import PAPER_DWELL, DwellTable
 from planner.grid import Grid
-from planner.plan import Plan, plan, plan_remaining, replan
+from planner.plan import Plan, RobotPlan, plan, plan_remaining, replan
 from planner.tour import path_turns
 from tests.planner.exact import exact_makespan, tiny_floor
 
@@ -225,3 +225,66 @@ def test_lower_bound_counts_the_way_back_from_dead_ends() -> None:
     dwell = np.zeros(grid.free.shape)
     bound = plan_lower_bound(grid, [(0, 0)], must, dwell, 1.0)
     assert bound == exact_makespan(grid, [(0, 0)], must, dwell, 1.0) == 10.0
+
+
+def _hand_plan(grid: Grid, shares: list[tuple[tuple[int, int], list[tuple[int, int]]]]) -> Plan:
+    """A plan of the given (start, path) shares, every path cell after the start its region,
+    no dwell, the default speed (times are moves x step)."""
+    step = Plan(grid=grid, speed_m_s=0.4, robots=(), lower_bound_s=0.0).step_s
+    robots = []
+    for i, (start, path) in enumerate(shares):
+        full = [start, *path]
+        robots.append(
+            RobotPlan(
+                name=f"r{i}",
+                start=start,
+                entry=path[0] if path else None,
+                region=tuple(path),
+                path=tuple(full),
+                dwell_s=tuple(0.0 for _ in full),
+                time_s=step * (len(full) - 1),
+                estimate_s=step * (len(full) - 1),
+                distance_m=grid.cell_size * (len(full) - 1),
+                turns=0,
+            )
+        )
+    return Plan(grid=grid, speed_m_s=0.4, robots=tuple(robots), lower_bound_s=0.0)
+
+
+def test_the_balance_counts_the_robots_that_could_usefully_take_work() -> None:
+    # A corridor of 12 cells: r0 at its west end, r1 at its east end.
+    grid = Grid(np.ones((1, 12), dtype=bool))
+    west = [(0, c) for c in range(1, 5)]
+    # r1 idles 7 steps from the nearest of r0's 4 cells: it cannot finish one before r0
+    # finishes all, so it does not count, and the plan reads balanced.
+    p = _hand_plan(grid, [((0, 0), west), ((0, 11), [])])
+    assert p.working() == (0,)
+    assert p.balance()["robots"] == 1 and p.balance()["max_over_mean"] == 1.0
+    # Ten cells for r0: r1 could reach the far ones in 2 steps, so it counts and the plan reads
+    # as the imbalance it is.
+    west10 = [(0, c) for c in range(1, 11)]
+    p = _hand_plan(grid, [((0, 0), west10), ((0, 11), [])])
+    assert p.working() == (0, 1)
+    assert p.balance()["max_over_mean"] == pytest.approx(2.0)
+    assert p.balance()["min_over_mean"] == 0.0
+    # One cell left, three robots next to it: one of them cleans it, no cell to spare.
+    p = _hand_plan(grid, [((0, 4), [(0, 5)]), ((0, 6), []), ((0, 3), [])])
+    assert p.working() == (0,)
+    # Three cells held by one robot, two idle ones beside them: the two cells to spare go to
+    # the idle robots able to start soonest, both count.
+    p = _hand_plan(grid, [((0, 2), [(0, 3), (0, 4), (0, 5)]), ((0, 6), []), ((0, 9), [])])
+    assert p.working() == (0, 1)  # r2 is 4 steps from (0, 5): not before r0's 3
+
+
+def test_a_replan_of_the_last_cells_reads_balanced() -> None:
+    grid = Grid(np.ones((6, 8), dtype=bool))
+    dirt = np.random.default_rng(1).gamma(0.6, 25.0, size=(6, 8))
+    left = np.zeros((6, 8), dtype=bool)
+    left[2, 3] = True
+    p = plan_remaining(grid, dirt, left, [(0, 0), (5, 7), (2, 4)])
+    assert sum(bool(r.region) for r in p.robots) == 1
+    b = p.balance()
+    assert b["robots"] == 1 and b["max_over_mean"] == b["min_over_mean"] == 1.0
+    # A full plan: every robot holds work and counts.
+    full = plan(grid, dirt, [(0, 0), (5, 7), (2, 4)])
+    assert full.balance()["robots"] == 3
