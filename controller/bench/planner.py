@@ -35,7 +35,10 @@ Per instance, measured side by side in this run:
 And ``cli`` (not with ``--quick``): ``cleanfleet plan`` as a user runs it, in a fresh
 interpreter (start-up and imports included: wall and CPU of the child process) on the factory
 with clustered starts beside the same with spread starts, at the command's own speed and
-dwell, turns free; each run ``--cli-runs`` times, the median kept.
+dwell, turns free; each run ``--cli-runs`` times after one untimed run, the median kept. The
+children may write bytecode whatever PYTHONDONTWRITEBYTECODE says (an installed package has
+its .pyc files; without them every run compiles the modules edited since the last, about a
+tenth of a second), and the untimed run writes it.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+import os
 import re
 import resource
 import statistics
@@ -381,11 +385,13 @@ def _cli_runs(runs: int, seed: int) -> list[dict[str, Any]]:
                 "--starts",
                 *[f"{r},{c}" for r, c in starts],
             ]
+            env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+            subprocess.run(argv, check=True, capture_output=True, env=env)  # writes the .pyc
             walls, cpus = [], []
             for _ in range(runs):
                 before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t = time.perf_counter()
-                subprocess.run(argv, check=True, capture_output=True)
+                subprocess.run(argv, check=True, capture_output=True, env=env)
                 walls.append(time.perf_counter() - t)
                 after = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
