@@ -122,7 +122,7 @@ def tour(
     if method == "paper":
         candidates = _paper_walks(lat, region, mask, s)
         best = min(candidates, key=score)
-        return [lat.cell(i) for i in best]
+        return lat.cells(best)
 
     candidates = []
     cycle = _stc_cycle(grid, mask)
@@ -170,7 +170,7 @@ def tour(
                 improved = _two_opt(lat, back, region, s)
                 candidates.append(_expand(lat, _or_opt(lat, _first_visits(improved, region, s))))
     best = min(candidates, key=score)
-    return [lat.cell(i) for i in best]
+    return lat.cells(best)
 
 
 def _farthest(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> Cell:
