@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from planner.balance import balance, working
 from planner.bounds import release_lower_bound
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL, DwellTable
 from planner.edges import walk_first
@@ -121,60 +122,12 @@ class Plan:
 
     def balance(self) -> dict[str, float]:
         """How even the robots' times are, over the robots that can usefully take work
-        (:meth:`working`): max/mean and min/mean of their times, their min, mean and max, and
-        how many they are."""
-        counted = self.working()
-        times = np.array([self.robots[i].time_s for i in counted], dtype=np.float64)
-        mean = float(times.mean()) if len(times) else 0.0
-        return {
-            "max_over_mean": float(times.max()) / mean if mean > 0 else 1.0,
-            "min_over_mean": float(times.min()) / mean if mean > 0 else 1.0,
-            "min_s": float(times.min()) if len(times) else 0.0,
-            "mean_s": mean,
-            "max_s": float(times.max()) if len(times) else 0.0,
-            "robots": len(counted),
-        }
+        (:func:`planner.balance.working`; the keys are in docs/plan-schema.md)."""
+        return balance(self.grid, self.robots, self.step_s)
 
     def working(self) -> tuple[int, ...]:
-        """The robots (indices) the balance counts: every robot with a region, and an idle one
-        only where it could usefully take work, which needs both
-
-        * a cell to spare: at most as many robots can work as there are cells, so with c cells
-          and h robots holding them, at most c - h idle ones count; and
-        * time: it could reach and clean the plan's nearest cell (its walk there plus that
-          cell's dwell) before the makespan. One that cannot would only lengthen the plan by
-          taking any work, however light its load looks.
-
-        Among idle robots that qualify, those that could start soonest count first. (A replan
-        of the one or two cells left over gives them to the nearest robot: the others idle,
-        rightly, and the balance over every robot would read 1.5-6.)"""
-        holders = [i for i, r in enumerate(self.robots) if r.region]
-        idle = [i for i, r in enumerate(self.robots) if not r.region]
-        spare = sum(len(r.region) for r in self.robots) - len(holders)
-        if not holders:
-            return tuple(range(len(self.robots)))
-        if not idle or spare <= 0:
-            return tuple(holders)
-        mask = np.zeros((self.grid.rows, self.grid.cols), dtype=bool)
-        dwell = np.zeros((self.grid.rows, self.grid.cols))
-        for r in self.robots:
-            if r.region:
-                cells = np.asarray(r.region, dtype=np.int64)
-                mask[cells[:, 0], cells[:, 1]] = True
-            for c, d in zip(r.path, r.dwell_s, strict=True):
-                if d:
-                    dwell[c] = d
-        makespan = self.makespan_s
-        ready = []
-        for i in idle:
-            steps = self.grid.bfs(self.robots[i].start)
-            reach = mask & (steps >= 0)
-            if reach.any():
-                first = float((self.step_s * steps[reach] + dwell[reach]).min())
-                if first < makespan:
-                    ready.append((first, i))
-        ready.sort()
-        return tuple(sorted(holders + [i for _, i in ready[:spare]]))
+        """The robots (indices) the balance counts (:func:`planner.balance.working`)."""
+        return working(self.grid, self.robots, self.step_s)
 
     def labels(self) -> npt.NDArray[np.int64]:
         """(rows, cols) robot index per region cell, -1 elsewhere."""
