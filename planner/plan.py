@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from planner.balance import balance, working
 from planner.bounds import release_lower_bound
 from planner.dwell import DEFAULT_SPEED_M_S, PAPER_DWELL, DwellTable
 from planner.edges import walk_first
@@ -120,15 +121,13 @@ class Plan:
         return self.grid.cell_size / self.speed_m_s
 
     def balance(self) -> dict[str, float]:
-        """max/mean, min, mean and max of the robots' times."""
-        times = np.array([r.time_s for r in self.robots], dtype=np.float64)
-        mean = float(times.mean()) if len(times) else 0.0
-        return {
-            "max_over_mean": float(times.max()) / mean if mean > 0 else 1.0,
-            "min_s": float(times.min()) if len(times) else 0.0,
-            "mean_s": mean,
-            "max_s": float(times.max()) if len(times) else 0.0,
-        }
+        """How even the robots' times are, over the robots that can usefully take work
+        (:func:`planner.balance.working`; the keys are in docs/plan-schema.md)."""
+        return balance(self.grid, self.robots, self.step_s)
+
+    def working(self) -> tuple[int, ...]:
+        """The robots (indices) the balance counts (:func:`planner.balance.working`)."""
+        return working(self.grid, self.robots, self.step_s)
 
     def labels(self) -> npt.NDArray[np.int64]:
         """(rows, cols) robot index per region cell, -1 elsewhere."""

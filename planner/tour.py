@@ -122,7 +122,7 @@ def tour(
     if method == "paper":
         candidates = _paper_walks(lat, region, mask, s)
         best = min(candidates, key=score)
-        return [lat.cell(i) for i in best]
+        return lat.cells(best)
 
     candidates = []
     cycle = _stc_cycle(grid, mask)
@@ -170,7 +170,7 @@ def tour(
                 improved = _two_opt(lat, back, region, s)
                 candidates.append(_expand(lat, _or_opt(lat, _first_visits(improved, region, s))))
     best = min(candidates, key=score)
-    return [lat.cell(i) for i in best]
+    return lat.cells(best)
 
 
 def _farthest(grid: Grid, mask: npt.NDArray[np.bool_], start: Cell) -> Cell:
@@ -240,18 +240,21 @@ def _walk(
     visit(start)
     cur = start
     heading = 0
+    seen = [0] * len(free)
+    parent = [0] * len(free)
+    stamp = 0
+    # The key (unvisited degree, not straight on, rank) packed in one int, lowest first: the
+    # rank and the straight bit fit below 8, the degree above (the walk's hot loop).
+    ranked = tuple((o, rank) for rank, o in enumerate(offs))
+    deg_weight = 8 if warnsdorff else 0
     while remaining:
         best = -1
-        best_key: tuple[int, int, int] | None = None
-        for rank, o in enumerate(offs):
+        best_key = 1 << 30
+        for o, rank in ranked:
             n = cur + o
             if unvisited[n]:
-                key = (
-                    deg[n] if warnsdorff else 0,
-                    0 if (straight and o == heading) else 1,
-                    rank,
-                )
-                if best_key is None or key < best_key:
+                key = deg[n] * deg_weight + rank + (0 if (straight and o == heading) else 4)
+                if key < best_key:
                     best_key, best = key, n
         if best >= 0:
             heading = best - cur
@@ -263,8 +266,11 @@ def _walk(
                 deg[best + o] -= 1
             cur = best
             continue
-        # Stuck: breadth-first to the nearest layer holding unvisited cells.
-        parent = {cur: cur}
+        # Stuck: breadth-first to the nearest layer holding unvisited cells. A cell is seen in
+        # this search when its stamp is this search's (one list for every search of the walk,
+        # no set or dict built per search).
+        stamp += 1
+        seen[cur] = stamp
         frontier = [cur]
         target = -1
         while frontier and target < 0:
@@ -273,7 +279,8 @@ def _walk(
             for u in frontier:
                 for o in offs:
                     v = u + o
-                    if free[v] and v not in parent:
+                    if free[v] and seen[v] != stamp:
+                        seen[v] = stamp
                         parent[v] = u
                         nxt.append(v)
                         if unvisited[v]:
