@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.eval.simeval import SurveyConfig, simulate, summarize
-from controller.eval.slam_metric import Relations, evaluate, read_relations, relations_within
+from controller.eval.slam_metric import Bin, Relations, analyse, read_relations, relations_within
 from controller.localization.carmen import LaserRecord, laser_offset, read_log
 from controller.localization.slam import Slam, SlamConfig
 
@@ -110,8 +110,9 @@ def run_slam(
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     traj = slam.trajectory()
-    ours = evaluate({r.stamp: p for r, p in zip(records, traj, strict=True)}, rel)
-    odom = evaluate({r.stamp: r.odom for r in records}, rel)
+    ours_a = analyse({r.stamp: p for r, p in zip(records, traj, strict=True)}, rel)
+    odom_a = analyse({r.stamp: r.odom for r in records}, rel)
+    ours, odom = ours_a.metric, odom_a.metric
     span = records[-1].scan.t - records[0].scan.t
     s = slam.stats
     return {
@@ -124,6 +125,11 @@ def run_slam(
         "speed_x_real_time_cpu": round(span / cpu, 1),
         "ours": ours.as_dict(),
         "raw_odometry": odom.as_dict(),
+        # Local tracking against odometry: the relations whose scans are 1-10 s apart.
+        "short_relations": {
+            "ours_trans_mean_m": _gap_mean(ours_a.by_gap, SHORT_GAP_S),
+            "raw_odometry_trans_mean_m": _gap_mean(odom_a.by_gap, SHORT_GAP_S),
+        },
         "published_trans_mean_m": PUBLISHED.get(path.name.split(".")[0], {}),
         "laser_offset": [round(float(v), 4) for v in off],
         "nodes": s.nodes,
@@ -138,6 +144,16 @@ def run_slam(
         "rejected_local_matches": s.rejected,
         "recovered_local_matches": s.recovered,
     }
+
+
+SHORT_GAP_S = (1.0, 10.0)
+
+
+def _gap_mean(bins: list[Bin], gap: tuple[float, float]) -> float | None:
+    for b in bins:
+        if (b.lo, b.hi) == gap and b.count:
+            return round(b.trans_mean, 4)
+    return None
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

@@ -15,6 +15,7 @@ thread (the fleet controller may run it with ``asyncio.to_thread``).
 
 from __future__ import annotations
 
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -100,8 +101,11 @@ class Slam:
         self._submaps: list[Submap] = []
         self._live: list[int] = []
         self._frozen_cache: OrderedDict[int, LikelihoodField] = OrderedDict()
-        self._frozen_store: dict[int, tuple[npt.NDArray[np.uint8], tuple[float, float]]] = {}
+        # Frozen fields as bytes, deflated (~1 % of cells are walls: ~50× smaller), shape, origin.
+        self._frozen_store: dict[int, tuple[bytes, tuple[int, int], tuple[float, float]]] = {}
         self._coarse: dict[int, LikelihoodField] = {}  # frozen submaps, max-pooled
+        # Submaps whose coarse field holds its max pyramid, least recently searched first.
+        self._pyramids: OrderedDict[int, None] = OrderedDict()
         self._submap_path: dict[int, F64] = {}  # frozen submaps: node positions in their frame
         self._drift = DriftGraph(self.config.closure_sigma[1] ** 2)
         self._anchor_submap: dict[int, int] = {}  # anchor node -> submap
@@ -151,11 +155,45 @@ class Slam:
             self.stats.optimizations += 1
 
     def trajectory(self) -> F64:
-        """Global pose of the robot base at every scan added so far, in order, (n, 3)."""
+        """Global pose of the robot base at every scan added so far, in order, (n, 3).
+
+        A scan that is not a node is carried by odometry from the node before it and, with
+        ``SlamConfig.interpolate_scans``, also from the node after it; the two disagree by
+        the graph's correction of the odometry between the nodes, which is spread over the
+        scans between them in proportion to the odometry path to each (a Brownian bridge)
+        instead of landing whole on the next node."""
         if not self._scan_node:
             return np.zeros((0, 3))
-        nodes = self.graph.poses[np.asarray(self._scan_node)]
-        return compose(compose(nodes, np.asarray(self._scan_rel)), self._to_base)
+        idx = np.asarray(self._scan_node)
+        rel = np.asarray(self._scan_rel)
+        poses = self.graph.poses
+        out = compose(poses[idx], rel)
+        if self.config.interpolate_scans:
+            out = self._bridge(out, idx, rel, poses)
+        return compose(out, self._to_base)
+
+    def _bridge(self, fwd: F64, idx: npt.NDArray[np.int64], rel: F64, poses: F64) -> F64:
+        """``fwd`` (laser poses from the node before) blended with the same scans carried
+        back from the node after, by the share of the odometry path between the nodes."""
+        sel = (idx + 1 < len(self._node_odom)) & np.any(rel != 0.0, axis=1)
+        if not sel.any():
+            return fwd
+        k, r = idx[sel], rel[sel]
+        odom = np.asarray(self._node_odom)
+        to_next = between(compose(odom[k], r), odom[k + 1])  # from the scan's own odometry
+        back = compose(poses[k + 1], inverse(to_next))
+        # Path length with turning counted at the node thresholds' exchange rate, so a scan
+        # halfway through a turn on the spot is halfway too.
+        rate = self.config.node_distance / max(self.config.node_angle, 1e-9)
+        a = np.hypot(r[:, 0], r[:, 1]) + rate * np.abs(r[:, 2])
+        b = np.hypot(to_next[:, 0], to_next[:, 1]) + rate * np.abs(to_next[:, 2])
+        alpha = np.where(a + b > 0, a / np.maximum(a + b, 1e-12), 0.0)
+        d = back - fwd[sel]
+        d[:, 2] = wrap(d[:, 2])
+        out = fwd.copy()
+        out[sel] = fwd[sel] + alpha[:, None] * d
+        out[sel, 2] = wrap(out[sel, 2])
+        return out
 
     @property
     def node_poses(self) -> F64:
@@ -326,7 +364,7 @@ class Slam:
         sm = self._submaps[k]
         sm.freeze()
         q = np.round(sm.field.values * 255.0).astype(np.uint8)
-        self._frozen_store[k] = (q, sm.field.origin)
+        self._frozen_store[k] = (zlib.compress(q.tobytes(), 1), q.shape, sm.field.origin)
         self._coarse[k] = coarse_field(sm.field, self.config.place.coarse_factor)
         self._submap_path[k] = np.array(
             [between(sm.anchor, self._local[n])[:2] for n in sm.nodes], dtype=np.float64
@@ -339,12 +377,24 @@ class Slam:
         if f is not None:
             self._frozen_cache.move_to_end(k)
             return f
-        q, origin = self._frozen_store[k]
+        raw, shape, origin = self._frozen_store[k]
+        q = np.frombuffer(zlib.decompress(raw), dtype=np.uint8).reshape(shape)
         f = LikelihoodField(q.astype(np.float32) / 255.0, origin, self.config.resolution)
         self._frozen_cache[k] = f
         if len(self._frozen_cache) > self.config.cache_submaps:
             self._frozen_cache.popitem(last=False)
         return f
+
+    def _keep_pyramids(self, used: list[int]) -> None:
+        """Only the ``cache_pyramids`` most recently searched coarse fields keep their max
+        pyramids (one full-size grid per level, the bulk of a frozen submap's memory); the
+        others drop them and rebuild them, the same, when searched again."""
+        for k in used:
+            self._pyramids[k] = None
+            self._pyramids.move_to_end(k)
+        while len(self._pyramids) > self.config.cache_pyramids:
+            k, _ = self._pyramids.popitem(last=False)
+            self._coarse[k].invalidate()
 
     def _search_closures(self, node: int) -> None:
         cfg = self.config
@@ -499,6 +549,7 @@ class Slam:
                 margin=cfg.place.margin,
             )
             searched.update(c[1] for c in group)
+            self._keep_pyramids([c[1] for c in group])
             seeds: list[tuple[F64, int, F64]] = []  # world pose, submap, pose in its frame
             for hit in hits:
                 k = group[hit.index][1]

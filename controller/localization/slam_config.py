@@ -127,10 +127,17 @@ class SlamConfig:
     range_margin: float = 0.5  # m below the sensor's range: such returns are not matched
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
     cache_submaps: int = 12  # decoded frozen submaps (with pyramids) kept in memory
+    # Coarse place-search fields that keep their max pyramids (the most recently searched);
+    # more than one search's worth of candidates, so a search rarely rebuilds one.
+    cache_pyramids: int = 128
     # The laser's pose in the robot base's frame (x, y, θ): scans are in the laser's frame,
     # odometry in and poses out are the base's.  A laser ahead of the base sweeps a circle
     # when the robot turns on the spot; ignoring that smears every turn into the map.
     sensor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # A scan that is not a node gets the graph's correction of the odometry between the nodes
+    # before and after it in proportion to how far along it is (``Slam.trajectory``), not all
+    # of the correction of the node before.
+    interpolate_scans: bool = True
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, float, float, float]] = [
@@ -162,6 +169,7 @@ class SlamConfig:
             ("max_points", self.max_points, 3, 100_000),
             ("range_margin", self.range_margin, 0.0, 100.0),
             ("cache_submaps", self.cache_submaps, 1, 10_000),
+            ("cache_pyramids", self.cache_pyramids, 1, 100_000),
         ]
         for name, v, lo, hi in checks:
             if not lo <= v <= hi:

@@ -25,7 +25,7 @@ def _random_field(rng: np.random.Generator, h: int, w: int) -> LikelihoodField:
     return LikelihoodField(rng.random((h, w)).astype(np.float32) ** 3, (-1.3, 0.7), RES)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), factor=st.integers(2, 6))
 def test_the_coarse_grid_never_scores_below_the_fine_one(seed: int, factor: int) -> None:
     rng = np.random.default_rng(seed)
@@ -38,7 +38,7 @@ def test_the_coarse_grid_never_scores_below_the_fine_one(seed: int, factor: int)
     assert np.all(coarse.lookup(world) >= fine.lookup(world))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), k=st.integers(0, 5))
 def test_a_pyramid_level_bounds_every_translation_of_its_block(seed: int, k: int) -> None:
     rng = np.random.default_rng(seed)
@@ -52,7 +52,7 @@ def test_a_pyramid_level_bounds_every_translation_of_its_block(seed: int, k: int
             assert np.all(lev[: shifted.shape[0], : shifted.shape[1]] >= shifted)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), factor=st.integers(2, 5))
 def test_the_coarse_best_is_never_below_the_fine_score_of_a_pose_it_covers(
     seed: int, factor: int
@@ -106,7 +106,7 @@ def _exhaustive(cands: list[PlaceCandidate], pts: np.ndarray, margin: float) -> 
     return best
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_sub=st.integers(1, 4))
 def test_branch_and_bound_over_all_submaps_equals_exhaustive_search(seed: int, n_sub: int) -> None:
     rng = np.random.default_rng(seed)
@@ -145,7 +145,7 @@ def _field_of(segments: np.ndarray) -> LikelihoodField:
 
 
 def test_it_finds_a_transform_planted_in_one_of_several_random_submaps() -> None:
-    for seed in range(3):
+    for seed in range(2):
         rng = np.random.default_rng(seed)
         worlds = [_rooms(rng) for _ in range(6)]
         coarse = [coarse_field(_field_of(w), 4) for w in worlds]

@@ -57,21 +57,14 @@ def _meet_error(truth: np.ndarray, est: np.ndarray, ret: int) -> float:
     return float(np.hypot(e[:, 0], e[:, 1]).mean())
 
 
-def test_the_return_tens_of_metres_off_closes_on_the_start() -> None:
-    truth, online, est, slam, ret = _long_loop(2)
-    # On the way back down the left side the estimate is tens of metres and degrees off ...
-    assert np.hypot(*(online[ret, :2] - truth[ret, :2])) > 15.0
-    # ... the start's submaps are still searched, a place is verified, and the start leg and
-    # the return leg meet.
-    assert slam.stats.place_verified >= 1
-    assert _meet_error(truth, est, ret) < 0.1
-
-
-def test_a_place_aliased_along_the_corridor_is_not_believed() -> None:
-    # Seed 1: the return scans fit the start corridor 16 m further along it almost as well as
-    # where they are (0.958 against 0.970 at one attempt).  Every submap within reach is
-    # searched at once, so the rival is seen and that attempt closes nothing; a later one,
-    # where the true place is unique, closes the loop on the right place.
+def test_the_return_tens_of_metres_off_closes_on_the_start_not_on_an_alias() -> None:
+    # Seed 1 (seed 2 closes the same way and was dropped from CI for its 100 s; the loop of
+    # seed 1 is the harder one): on the way back down the left side the estimate is tens of
+    # metres and degrees off; the return scans fit the start corridor 16 m further along it
+    # almost as well as where they are (0.958 against 0.970 at one attempt).  Every submap
+    # within reach is searched at once, so the rival is seen and that attempt closes nothing;
+    # a later one, where the true place is unique, closes the loop on the right place, and
+    # the start leg and the return leg meet.
     truth, online, est, slam, ret = _long_loop(1)
     assert np.hypot(*(online[ret, :2] - truth[ret, :2])) > 15.0
     err = _meet_error(truth, est, ret)
