@@ -69,14 +69,15 @@ def test_the_bridge_follows_the_truth_better_than_the_node_before() -> None:
 
 
 def test_dropped_pyramids_rebuild_the_same_place_search() -> None:
-    # Round the office with place search on every 4th node (a recency window so small that
+    # Along the office with place search on every 4th node (a recency window so small that
     # the place search starts after 5 m of chain), once with pyramids kept for one coarse
     # field only: the same searches and the same graph come out.
-    truth = polyline_path([(2.0, 2.0), (10.0, 2.0), (10.0, 6.0), (7.0, 6.0)], 0.15)
+    truth = polyline_path([(2.0, 2.0), (10.0, 2.0), (10.0, 5.0)], 0.15)
     rng = np.random.default_rng(1)
     odom = noisy_odometry(truth, 0.03, 0.02, rng)
     scans = [cast(WORLD, p, noise=0.01, rng=rng, t=0.15 * k) for k, p in enumerate(truth)]
     out = []
+    kept = 0
     for cache in (10_000, 1):
         window = SearchWindow(linear=0.2, angular=np.radians(15.0))
         cfg = SlamConfig(submap_nodes=10, place_every=4, closure_window=window)
@@ -86,6 +87,8 @@ def test_dropped_pyramids_rebuild_the_same_place_search() -> None:
         slam.finish()
         out.append((slam.trajectory(), slam.stats))
         assert len(slam._pyramids) <= cache
+        kept = len(slam._pyramids) if cache > 1 else kept
+    assert kept >= 2  # more than one coarse field was searched: with a cache of one, dropped
     assert out[0][1].place_attempts > 3, out[0][1]
     assert out[0][1] == out[1][1]
     assert np.array_equal(out[0][0], out[1][0])
