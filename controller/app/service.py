@@ -95,6 +95,7 @@ def _options_of(cfg: FleetConfig) -> FleetOptions:
         cell_size_m=cfg.cell_size_m,
         survey_cell_size_m=cfg.survey_cell_size_m,
         strip_again_m=cfg.strip_again_m,
+        wall_follow=cfg.wall_follow,
         localization_processes=cfg.localization_processes,
         clean_speed_m_s=cfg.motion.cleaning_speed_m_s,
         max_accel_m_s2=cfg.motion.max_accel_m_s2,

@@ -84,6 +84,10 @@ class FleetOptions:
     #: left 10.3-10.4 % of the dirt against 14.6-16.1 % but took 390-407 mAh, over the paper's
     #: arm (b), and 440 s on one of three runs, over (c)'s duration target.
     strip_again_m: float = 0.0
+    #: Drive the straight stretches along a wall on the robot's right on the wall signal and
+    #: the light bumpers, 2 cm off the wall, instead of the map's points
+    #: (controller.motion.wallfollow; docs/physics.md §5, docs/results.md §6).
+    wall_follow: bool = False
     #: Lay the cleaning grid's cells where the map holds the most whole free cells instead of
     #: at its lower-left corner (controller.mapping.explore.cleaning_grid).  The grid is a function of
     #: the map either way, so a stored map gives the same cells after a restart.

@@ -38,8 +38,9 @@ from controller.lidar.scan import Scan
 from controller.motion.cells import CellCenters
 from controller.motion.pursuit import MotionLimits
 from controller.motion.reservations import CellReservations
+from controller.motion.wallfollow import WALL_PACKETS
 from controller.robot.agent import AgentConfig, RobotAgent
-from controller.robot.linkconfig import STREAM_PERIOD_S, SupervisorConfig
+from controller.robot.linkconfig import DEFAULT_STREAM, STREAM_PERIOD_S, SupervisorConfig
 from controller.robot.linkfaults import Backoff
 from controller.robot.safety import SafetyConfig
 from controller.robot.state import State
@@ -117,13 +118,19 @@ class RobotUnit:
         limits = MotionLimits(max_speed=opts.clean_speed_m_s, max_accel=opts.max_accel_m_s2)
         self.agent = RobotAgent(
             spec.name,
-            SupervisorConfig(spec.oi, baudrate=spec.baud, stale_periods=opts.stale_periods),
+            SupervisorConfig(
+                spec.oi,
+                baudrate=spec.baud,
+                stale_periods=opts.stale_periods,
+                packet_ids=DEFAULT_STREAM + (WALL_PACKETS if opts.wall_follow else ()),
+            ),
             fleet.grid,
             clock=fleet.clock,
             config=AgentConfig(
                 safety=SafetyConfig(low_battery_frac=opts.dock_below_frac),
                 limits=limits,
                 charged_frac=opts.charged_frac,
+                wall_follow=opts.wall_follow,
             ),
             reservations=fleet.reservations,
             neighbors=fleet.grid.neighbors,

@@ -29,12 +29,18 @@ pose is a few centimetres off about is not worth losing the cell for, nor worth 
 A step marked ``plain`` is driven through its cell's plain centre: the tour's second pass of
 a cell whose edge pass hugged its wall and left its far side out of the inlet's reach
 (controller.motion.cells.plain_passes).
+With ``wall`` (a :class:`~controller.motion.wallfollow.WallFollower`) and the sensor readings
+handed to :meth:`CellPathFollower.update`, a straight stretch of a leg with a wall on its right
+(the map: the cell on the right of both ends is not free) is driven on the wall signal and the
+right light bumpers instead of the points: the path gives the direction and where the stretch
+ends, the sensors the distance; a recovery leg after a bump, a lost signal and the last
+lookahead before a turn are the points' pursuit again.
 
 With :class:`~controller.motion.reservations.CellReservations` (shared by the fleet) the
 robot heads only for a cell it has reserved; it waits while another robot holds it, and after
 a wait-for cycle or ``wait_timeout_s`` re-routes round it or gives it up (reported skipped).
 Pure pursuit and the speed limits are in controller/motion/pursuit.py, the cell path itself in
-controller/motion/cells.py.  This stays one module (~650 lines): :class:`CellPathFollower` is one
+controller/motion/cells.py.  This stays one module (~730 lines): :class:`CellPathFollower` is one
 state machine whose legs, slow passes, reservations and recoveries all share its state.
 """
 
@@ -60,8 +66,12 @@ from controller.motion.pursuit import (
     arc_lengths,
 )
 from controller.motion.reservations import CellReservations, detour
+from controller.motion.wallfollow import WallFollower, WallReading, heading_of, stretch_ends
 from oi.body import ROBOT_RADIUS_MM
 from oi.odometry import Pose2D
+
+#: A robot further than this off its leg's points is not following the wall they run along.
+WALL_OFF_PATH_M = 0.08
 
 
 class Phase(enum.Enum):
@@ -87,6 +97,7 @@ class FollowerStats:
     reroutes: int = 0
     skipped: int = 0
     cells_done: int = 0
+    wall_ticks: int = 0  # updates driven on the wall sensors (controller.motion.wallfollow)
 
 
 @dataclass(frozen=True)
@@ -131,6 +142,8 @@ class CellPathFollower:
     centres: CellGeometry | None = None
     # The body: a stopped robot keeps the cells it reaches into (:meth:`stand_down`).
     body_radius_m: float = ROBOT_RADIUS_MM / 1000.0
+    #: Follow walls on the right on the proximity sensors (module docstring); None: never.
+    wall: WallFollower | None = None
     stats: FollowerStats = field(default_factory=FollowerStats)
 
     def __post_init__(self) -> None:
@@ -156,6 +169,10 @@ class CellPathFollower:
         self._leg_cum: npt.NDArray[np.float64] = np.zeros(1)
         self._leg_first = 0  # step index of leg point 1 (point 0 is where the leg began)
         self._leg_end = 0  # step index of the leg's stop
+        self._leg_recovery = False  # the leg heads straight back after a safety stop
+        # Per leg segment: the last segment of its straight wall stretch (-1: none), heading.
+        self._wall_ends: list[tuple[int, float]] = []
+        self._reading: WallReading | None = None
         self._zones: list[_Zone] = []
         self._seg = 0
         self._align = False  # turning in place to face the leg before driving it
@@ -256,10 +273,13 @@ class CellPathFollower:
         self._pose = pose
         self.stand_down()
 
-    def update(self, pose: Pose2D, now: float) -> MotionOutput:
+    def update(self, pose: Pose2D, now: float, wall: WallReading | None = None) -> MotionOutput:
+        """One tick: the pose, the clock's time and (for ``wall``) the latest proximity
+        signals, None when the stream has none."""
         dt = 0.0 if self._last_t is None else max(0.0, now - self._last_t)
         self._last_t = now
         self._pose = pose
+        self._reading = wall
         if self._phase is Phase.DWELL and now >= self._dwell_until:
             self._complete_current()
         if self._phase is Phase.DONE:
@@ -397,11 +417,57 @@ class CellPathFollower:
         self._leg_cum = arc_lengths(self._leg)
         self._leg_first = self._next
         self._leg_end = end
+        self._leg_recovery = recovering
+        self._wall_ends = self._wall_stretches() if self.wall is not None else []
         self._seg = 0
         self._align = True
         self._truncated = False
         self._zones = self._zones_of(self._next, end)
         self._zone_t = {z.step: now for z in self._zones if z.start <= 0}
+
+    def _wall_stretches(self) -> list[tuple[int, float]]:
+        """Per segment of the leg just made: its wall stretch's last segment and heading."""
+        n = len(self._leg_cum) - 1
+        if self.neighbors is None or self._leg_recovery:
+            return [(-1, 0.0)] * n
+        # Leg point 0 is where the robot stands, at (or near) the previous step's point; on
+        # the path's first leg nothing says where that is, and its first segment is no stretch.
+        first = max(self._leg_first - 1, 0)
+        cells = [self._steps[k].cell for k in range(first, self._leg_end + 1)]
+        ends = stretch_ends(cells, self.neighbors)
+        out = [(e, heading_of(cells[j], cells[j + 1])) for j, e in enumerate(ends)]
+        if self._leg_first == 0:
+            out = [(-1, 0.0)] + [(e + 1 if e >= 0 else -1, h) for e, h in out]
+        return out
+
+    def _along_wall(
+        self, pose: Pose2D, s: float, remaining: float, cap: float
+    ) -> tuple[float, float] | None:
+        """(v, omega) from the wall follower on a wall stretch of the leg; None: pursuit."""
+        wf, reading, leg = self.wall, self._reading, self._leg
+        if wf is None or reading is None or leg is None or self._seg >= len(self._wall_ends):
+            return None
+        last, heading = self._wall_ends[self._seg]
+        if last < 0:
+            return None
+        # Hand back to the points where the path leaves the wall: pure pursuit starts its
+        # turn a lookahead before a corner, and arrives at the leg's stop on the points.
+        end_s = float(self._leg_cum[last + 1])
+        at_stop = last + 2 == len(self._leg_cum)
+        if s > end_s - (2.0 * self.arrive_tol_m if at_stop else self.pursuit.lookahead):
+            return None
+        ax, ay = (float(v) for v in leg[self._seg])
+        bx, by = (float(v) for v in leg[self._seg + 1])
+        seg = math.hypot(bx - ax, by - ay)
+        if seg > 1e-9 and abs((bx - ax) * (pose.y - ay) - (by - ay) * (pose.x - ax)) > (
+            WALL_OFF_PATH_M * seg
+        ):
+            return None  # further off the points than a wall along them explains
+        psi = (heading - pose.theta + math.pi) % (2.0 * math.pi) - math.pi
+        lim = self.limits
+        v_want = min(lim.max_speed, math.sqrt(2.0 * lim.max_accel * max(remaining, 0.0)), cap)
+        cmd = wf.command(reading, psi, v_want, lim.max_turn_rate)
+        return None if cmd is None else (cmd.v, cmd.omega)
 
     def _zones_of(self, first: int, end: int) -> list[_Zone]:
         """The slow-pass stretches of the leg through steps ``first..end``."""
@@ -626,7 +692,13 @@ class CellPathFollower:
                 return self._out(WheelSpeeds.from_twist(v, w, lim), self.clean_in_transit)
             self._align = False
         remaining = max(float(self._leg_cum[-1]) - s, to_stop)
-        v, w = self.pursuit.steer(pose, target, remaining, self.limits, self._speed_cap(s, now))
+        cap = self._speed_cap(s, now)
+        along = self._along_wall(pose, s, remaining, cap)
+        if along is None:
+            v, w = self.pursuit.steer(pose, target, remaining, self.limits, cap)
+        else:
+            v, w = along
+            self.stats.wall_ticks += 1
         v, w = self._twist.toward(v, w, dt)
         return self._out(WheelSpeeds.from_twist(v, w, self.limits), self.clean_in_transit)
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +27,7 @@ from controller.motion.cells import Cell, CellGeometry, PathStep
 from controller.motion.follower import CellPathFollower, Phase
 from controller.motion.pursuit import MotionLimits
 from controller.motion.reservations import CellReservations
+from controller.motion.wallfollow import WallFollower, WallReading
 from controller.robot.linkconfig import SensorFrame, SupervisorConfig
 from controller.robot.linkfaults import LinkLoss, PoseLost
 from controller.robot.safety import Hazard, SafetyConfig, assess
@@ -67,6 +68,9 @@ class AgentConfig:
     limits: MotionLimits = field(default_factory=MotionLimits)
     wait_timeout_s: float = 5.0
     drop_recovery: DropRecovery = field(default_factory=DropRecovery)
+    #: Follow walls on the wall signal and light bumpers (controller.motion.wallfollow); the
+    #: stream must carry its packets (WALL_PACKETS).
+    wall_follow: bool = False
 
     def __post_init__(self) -> None:
         if not 20.0 <= self.motion_rate_hz <= 200.0:
@@ -150,6 +154,7 @@ class RobotAgent:
         self.follower: CellPathFollower | None = None
         self._assigned: list[PathStep] = []
         self._hazards = Hazard.NONE
+        self._values: Mapping[int, int] = {}  # the last frame's packets
         self._estop = False
         self._on_dock = False
         self._maneuver_until = -1.0  # back off / undock: reverse until then
@@ -265,6 +270,7 @@ class RobotAgent:
 
     def _on_frame(self, f: SensorFrame) -> None:
         verdict = assess(f.values, self._hazards, self.config.safety, estop=self._estop)
+        self._values = f.values
         self._hazards = verdict.hazards
         rising = verdict.rising
         if rising:  # Flag arithmetic is slow, and nearly every frame raises nothing
@@ -498,6 +504,7 @@ class RobotAgent:
             neighbors=self.neighbors,
             wait_timeout_s=self.config.wait_timeout_s,
             centres=self.centres,
+            wall=WallFollower() if self.config.wall_follow else None,
         )
         self._dwell = {st.cell: st.dwell_s for st in self._assigned}
         self._assigned = []
@@ -563,7 +570,8 @@ class RobotAgent:
         pose = self.pose()
         if pose is None:
             return
-        out = self.follower.update(pose, now)
+        wall = WallReading.from_packets(self._values) if self.config.wall_follow else None
+        out = self.follower.update(pose, now, wall)
         sup.drive_direct(out.wheels.left_mm_s, out.wheels.right_mm_s)
         self._set_cleaning(out.cleaning)
         vouched = self.pose_vouched is None or self.pose_vouched()

@@ -171,6 +171,7 @@ class FleetConfig:
     survey_cell_size_m: float | None = DEFAULT_SURVEY_CELL_SIZE_M
     #: Strip cells driven again through their centre after the edge pass; 0: never.
     strip_again_m: float = 0.0
+    wall_follow: bool = False  # edge stretches on the wall signal (controller.motion.wallfollow)
     localization_processes: int = DEFAULT_LOCALIZATION_PROCESSES
     tcp_control: tuple[str, int] | None = None
     log_level: str = "info"
@@ -193,6 +194,7 @@ _FLEET_KEYS = {
     "cell_size_m",
     "survey_cell_size_m",
     "strip_again_m",
+    "wall_follow",
     "localization_processes",
     "tcp_control",
     "log_level",
@@ -466,6 +468,9 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
             raise c.fail("fleet.survey_cell_size_m", f"must be 0 or in 0.1..2.0, got {size!r}")
         survey_cell = size or None
     strip = c.number(fleet, "strip_again_m", "fleet.strip_again_m", 0.0, 0.0, 1.0)
+    wall_follow = fleet.get("wall_follow", False)
+    if not isinstance(wall_follow, bool):
+        raise c.fail("fleet.wall_follow", f"must be true or false, got {wall_follow!r}")
     procs = fleet.get("localization_processes", DEFAULT_LOCALIZATION_PROCESSES)
     if isinstance(procs, bool) or not isinstance(procs, int) or not 0 <= procs <= 64:
         raise c.fail("fleet.localization_processes", f"must be an integer 0..64, got {procs!r}")
@@ -585,6 +590,7 @@ def parse_config(data: dict[str, Any], path: str | Path = "<memory>") -> FleetCo
         cell_size_m=cell,
         survey_cell_size_m=survey_cell,
         strip_again_m=strip,
+        wall_follow=wall_follow,
         localization_processes=procs,
         tcp_control=tcp,
         log_level=level,

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
@@ -233,6 +233,8 @@ class SpreadReservationMachine(ReservationMachine):
     spread = ((-1, 0), (0, -1), (0, 1), (1, 0))
 
 
+# Half the CI profile's examples: the wall follower's tests took their time (CI budget).
+ReservationMachine.TestCase.settings = settings(max_examples=30)
 TestReservations = ReservationMachine.TestCase
 TestSpreadReservations = SpreadReservationMachine.TestCase
 

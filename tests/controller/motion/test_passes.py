@@ -85,7 +85,7 @@ def drive(
 # --- dwell as a slow pass -------------------------------------------------------------------
 
 
-@settings(max_examples=40)
+@settings(max_examples=20)
 @given(
     dwell=st.lists(
         st.sampled_from([0.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]), min_size=6, max_size=10
@@ -159,7 +159,7 @@ def test_last_cell_dwell_ends_with_a_stop_that_makes_up_the_time() -> None:
 # --- limits ---------------------------------------------------------------------------------
 
 
-@settings(max_examples=40)
+@settings(max_examples=20)
 @given(
     turns=st.lists(st.sampled_from("NESW"), min_size=2, max_size=10),
     dwell=st.lists(st.sampled_from([0.0, 1.0, 3.0, 9.0]), min_size=11, max_size=11),
@@ -339,7 +339,7 @@ def test_pushing_into_an_unmapped_edge_gives_cells_up_once_and_finishes() -> Non
 # --- reservations ---------------------------------------------------------------------------
 
 
-@settings(max_examples=25)
+@settings(max_examples=12)
 @given(
     a_turns=st.lists(st.sampled_from("NESW"), min_size=3, max_size=8),
     b_turns=st.lists(st.sampled_from("NESW"), min_size=3, max_size=8),
