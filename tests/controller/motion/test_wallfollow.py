@@ -376,3 +376,30 @@ def test_the_option_reaches_the_fleet_and_a_bad_value_names_its_key() -> None:
     doc["fleet"]["wall_follow"] = "yes"
     with pytest.raises(ConfigError, match=r"fleet\.wall_follow"):
         parse_config(doc, "x.toml")
+
+
+def test_the_fleets_stream_carries_the_wall_packets_and_they_read_the_true_distance() -> None:
+    """The stream a wall-following fleet asks for (the default and WALL_PACKETS) fits the
+    baud rate, and its frames from a simulated Create 1.5 cm from a wall decode to that."""
+    from controller.motion.wallfollow import WALL_PACKETS
+    from controller.robot.linkconfig import DEFAULT_STREAM, SupervisorConfig
+    from oi.stream import Frame, StreamParser
+
+    ids = DEFAULT_STREAM + WALL_PACKETS
+    SupervisorConfig("socket://127.0.0.1:1", packet_ids=ids)  # raises if it does not fit
+    inner = np.zeros((30, 60), dtype=bool)
+    world, _ = build_world(inner, 0.05, (0.0, 0.0))
+    body = SimBody(world, (1.0, R + 0.015, 0.0), seed=2, slip_noise=0.0, slip_bias_sigma=0.0)
+    dev = VirtualCreate2(body, seed=2)
+    dev.receive(C.start() + C.safe() + C.stream(ids))
+    parser = StreamParser(ids)
+    frames: list[Frame] = []
+    for _ in range(20):
+        dev.step(0.015)
+        frames += [f for f in parser.feed(dev.output()) if isinstance(f, Frame)]
+    assert frames
+    for f in frames[1:]:
+        reading = WallReading.from_packets(f)
+        assert reading is not None
+        d = MODEL.wall_distance(reading, 0.0)
+        assert d is not None and d == pytest.approx(0.015, abs=0.002)
