@@ -450,6 +450,7 @@ class CellPathFollower:
         last, heading = self._wall_ends[self._seg]
         if last < 0:
             return None
+        last = min(last, len(self._leg_cum) - 2)  # a leg cut short (finish_current_cell)
         # Hand back to the points where the path leaves the wall: pure pursuit starts its
         # turn a lookahead before a corner, and arrives at the leg's stop on the points.
         end_s = float(self._leg_cum[last + 1])

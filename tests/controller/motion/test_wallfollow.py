@@ -403,3 +403,49 @@ def test_the_fleets_stream_carries_the_wall_packets_and_they_read_the_true_dista
         assert reading is not None
         d = MODEL.wall_distance(reading, 0.0)
         assert d is not None and d == pytest.approx(0.015, abs=0.002)
+
+
+def test_a_leg_cut_short_on_a_wall_stretch_still_stops_there() -> None:
+    """Low battery mid-stretch: the leg is cut to the next cell the robot can stop at, and the
+    wall follower hands back to the points there instead of reading past the leg's end."""
+    grid = Grid(np.ones((3, 8), dtype=bool), CELL)
+    f = CellPathFollower(
+        "r1",
+        steps_from([(2, c) for c in range(8)]),
+        grid,
+        neighbors=grid.neighbors,
+        wall=WallFollower(),
+    )
+    body_y = grid.center_of(2, 0)[1]
+    near = WallReading(round(MODEL.signal(0.027, 1023)), round(MODEL.signal(0.04, 4095)), 0, 0, 0)
+    body = Unicycle(Pose2D(grid.center_of(2, 0)[0], body_y, 0.0))
+    t, done = 0.0, []
+    for k in range(400):
+        if k == 30:
+            f.finish_current_cell()
+        out = f.update(body.pose, t, near)
+        done += out.cells_done
+        body.step(out.wheels, DT)
+        t += DT
+        if out.phase is Phase.DONE:
+            break
+    assert f.phase is Phase.DONE and 2 <= len(done) < 8
+    assert f.stats.wall_ticks > 0
+
+
+class Unicycle:
+    """Differential drive integrated exactly from Drive Direct wheel speeds."""
+
+    def __init__(self, pose: Pose2D) -> None:
+        self.x, self.y, self.th = pose.x, pose.y, pose.theta
+
+    def step(self, w: WheelSpeeds, dt: float) -> None:
+        vl, vr = w.left_mm_s / 1000.0, w.right_mm_s / 1000.0
+        v, om = 0.5 * (vl + vr), (vr - vl) / 0.235
+        self.x += v * dt * math.cos(self.th + 0.5 * om * dt)
+        self.y += v * dt * math.sin(self.th + 0.5 * om * dt)
+        self.th = (self.th + om * dt + math.pi) % math.tau - math.pi
+
+    @property
+    def pose(self) -> Pose2D:
+        return Pose2D(self.x, self.y, self.th)
