@@ -72,6 +72,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "a strip at least M metres wide (strip_again_m; default 0: never)",
     )
     parser.add_argument(
+        "--wall-follow",
+        action="store_true",
+        help="arm (c) drives its wall stretches on the wall signal and light bumpers "
+        "(wall_follow; default: on the map's points)",
+    )
+    parser.add_argument(
         "--live-dirt",
         action="store_true",
         help="keep dirt falling while an arm cleans (default: the deposit only)",
@@ -124,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
             spec = ArmSpec(args.arm, args.replay, args.robots, world, args.live_dirt,
                            survey_dir=str(survey_dir_of(out, args.arm)),
                            explore=args.explore, edges=args.edges,
-                           closed_loop=args.closed_loop, strips_m=args.strips)  # fmt: skip
+                           closed_loop=args.closed_loop, strips_m=args.strips,
+                           wall_follow=args.wall_follow)  # fmt: skip
         except ValueError as exc:
             return _fail(str(exc))
         if args.survey_only:
@@ -154,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
             edges=args.edges,
             closed_loop=args.closed_loop,
             strips_m=args.strips,
+            wall_follow=args.wall_follow,
         )
     except ValueError as exc:
         return _fail(str(exc))

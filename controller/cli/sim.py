@@ -87,6 +87,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="do not mark the world's drop-offs as no-go zones (robots will find the pit)",
     )
+    parser.add_argument(
+        "--wall-follow",
+        action="store_true",
+        help="drive wall stretches on the wall signal and light bumpers (wall_follow in the "
+        "fleet config; docs/physics.md §5), not on the map's points",
+    )
     parser.add_argument("--timeout", type=float, default=1800.0, help="wall-clock limit (s)")
     parser.add_argument(
         "--no-dashboard",
@@ -261,21 +267,15 @@ async def _truth_time(path: Path, timeout_s: float = 10.0) -> float | None:
     return None
 
 
-async def _control(
-    args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
-) -> dict[str, Any]:
-    from controller.eval.replay import TRUTH_TOPIC, read_recording
-    from controller.eval.runreport import write_run_dir
-    from controller.eval.truthscore import read_truth
+def sim_options(args: argparse.Namespace) -> FleetOptions:
+    """The fleet's options for a simulated run of these command-line arguments."""
     from controller.sim.worldfile import keepout_of
 
-    clock = ScaledClock(args.speed)
-    specs = [RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"])) for r in world["robots"]]
     # The watchdogs count clock (simulated) seconds; at N x real time a few ms of wall-clock
     # jitter would look like a dead link, so they get JITTER_S of wall time at least.
     stale = max(3, math.ceil(JITTER_S * args.speed / STREAM_PERIOD_S))
     night = world_night(args)
-    options = FleetOptions(
+    return FleetOptions(
         stale_periods=stale,
         laser_timeout_s=max(1.0, 10 * JITTER_S * args.speed),
         laser_scan_timeout_s=max(1.6, 10 * JITTER_S * args.speed),
@@ -285,7 +285,21 @@ async def _control(
         survey_interval_s=night,
         wait_before_clean_s=night,
         keepout=() if args.no_keepout else keepout_of(args.world),
+        wall_follow=args.wall_follow,
     )
+
+
+async def _control(
+    args: argparse.Namespace, world: dict[str, Any], out: Path, proc: subprocess.Popen[bytes]
+) -> dict[str, Any]:
+    from controller.eval.replay import TRUTH_TOPIC, read_recording
+    from controller.eval.runreport import write_run_dir
+    from controller.eval.truthscore import read_truth
+
+    clock = ScaledClock(args.speed)
+    specs = [RobotSpec(r["name"], r["oi"], r["laser"], tuple(r["dock"])) for r in world["robots"]]
+    night = world_night(args)
+    options = sim_options(args)
     store = Store(out / "state")
     control: ControlServer | None = None
     dashboard: Dashboard | None = None

@@ -31,6 +31,7 @@ class ArmSpec:
     edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False
     strips_m: float = 0.0  # arm (c)'s strip cells driven again (FleetOptions.strip_again_m)
+    wall_follow: bool = False  # arm (c)'s wall stretches on the wall sensors (FleetOptions)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.strips_m) and 0.0 <= self.strips_m <= 1.0):

@@ -117,6 +117,7 @@ class ExperimentConfig:
     edges: bool = True  # arm (c)'s edge passes (the fleet's default)
     closed_loop: bool = False  # arm (c)'s closed-loop Dirt Detect
     strips_m: float = 0.0  # arm (c)'s strip cells driven again (FleetOptions.strip_again_m)
+    wall_follow: bool = False  # arm (c)'s wall stretches on the wall sensors (FleetOptions)
 
     def __post_init__(self) -> None:
         if not 1 <= self.runs <= 1000:
@@ -158,6 +159,8 @@ def replay_argv(spec: ArmSpec, out_dir: Path, survey_only: bool = False) -> list
         )
         if spec.strips_m > 0:
             argv += ["--strips", str(spec.strips_m)]
+        if spec.wall_follow:
+            argv.append("--wall-follow")
     return argv
 
 
@@ -221,7 +224,7 @@ def run_experiment(
             for a in fleet_arms:
                 spec = ArmSpec(a, s, cfg.robots, cfg.world, cfg.live_dirt, explore=cfg.explore,
                                edges=cfg.edges, closed_loop=cfg.closed_loop,
-                               strips_m=cfg.strips_m)  # fmt: skip
+                               strips_m=cfg.strips_m, wall_follow=cfg.wall_follow)  # fmt: skip
                 done.append((i, spec, pool.submit(survey_then_arm, spec, d)))
         singles = [
             (i, ArmSpec("a", s, 1, cfg.world, cfg.live_dirt), out_dir / f"run-{i:02d}")
@@ -257,6 +260,7 @@ def run_experiment(
             "edges": cfg.edges,
             "closed_loop": cfg.closed_loop,
             "strips_m": cfg.strips_m,
+            "wall_follow": cfg.wall_follow,
         },
         "runs": by_run,
         "summary": summary,

@@ -79,6 +79,7 @@ def fleet_options(
     edges: bool = True,
     closed_loop: bool = False,
     strips_m: float = 0.0,
+    wall_follow: bool = False,
 ) -> Any:
     """The fleet's options for an arm: the paper's (b) or cleanfleet's (c), whose levers
     ``edges`` (edge passes) and ``closed_loop`` (closed-loop Dirt Detect) the experiment can
@@ -112,6 +113,7 @@ def fleet_options(
         dirt_detect=replace(FleetOptions.dirt_detect, enabled=closed_loop and not paper),
         edge_passes=edges and not paper,
         strip_again_m=0.0 if paper else strips_m,
+        wall_follow=wall_follow and not paper,
     )
 
 
@@ -349,6 +351,7 @@ def _timed_clean(
         edges=spec.edges,
         closed_loop=spec.closed_loop,
         strips_m=spec.strips_m,
+        wall_follow=spec.wall_follow,
     )
     # The deposit is what gathers over the world's initial cycles: the fleet cleans that long
     # after its survey, so its dirt model predicts the dirt that is really there.

@@ -44,3 +44,17 @@ def test_sim_refuses_more_robots_than_the_world_has_docks(tmp_path: Path) -> Non
     bad.write_text("[1, 2]")
     with pytest.raises(SystemExit, match="cannot read"):
         main(["sim", "--world", str(bad), "--out", str(tmp_path / "run2")])
+
+
+def test_sim_options_follow_the_command_line() -> None:
+    import argparse
+
+    from controller.cli.sim import configure, sim_options
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    plain = sim_options(parser.parse_args([]))
+    assert not plain.wall_follow and plain.keepout  # the factory's pit is a no-go zone
+    follow = sim_options(parser.parse_args(["--wall-follow", "--no-keepout", "--night", "0"]))
+    assert follow.wall_follow and not follow.keepout
+    assert follow.survey_interval_s == follow.wait_before_clean_s == 0.0

@@ -28,6 +28,9 @@ def test_fleet_options_follow_the_levers() -> None:
     assert fleet_options(WORLD, 1, "default").strip_again_m == 0.0
     assert fleet_options(WORLD, 1, "default", strips_m=0.05).strip_again_m == 0.05
     assert fleet_options(WORLD, 1, "paper", strips_m=0.05).strip_again_m == 0.0
+    assert not fleet_options(WORLD, 1, "default").wall_follow
+    assert fleet_options(WORLD, 1, "default", wall_follow=True).wall_follow
+    assert not fleet_options(WORLD, 1, "paper", wall_follow=True).wall_follow
 
 
 def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
@@ -44,5 +47,10 @@ def test_a_replay_carries_the_levers_of_arm_c_only(tmp_path: Path) -> None:
     strips = replay_argv(ArmSpec("c", 5, world=WORLD, strips_m=0.05), tmp_path)
     assert strips[strips.index("--strips") + 1] == "0.05"
     assert "--strips" not in plain
+    follow = replay_argv(ArmSpec("c", 5, world=WORLD, wall_follow=True), tmp_path)
+    assert "--wall-follow" in follow and "--wall-follow" not in plain
+    assert "--wall-follow" not in replay_argv(
+        ArmSpec("c", 5, world=WORLD, wall_follow=True), tmp_path, survey_only=True
+    )
     with pytest.raises(ValueError, match="strips_m"):
         ArmSpec("c", 5, world=WORLD, strips_m=-0.1)
