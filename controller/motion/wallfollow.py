@@ -45,6 +45,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 from oi.packets import PacketId
+from planner.edges import right_of
 
 Cell = tuple[int, int]
 
@@ -257,10 +258,10 @@ def wall_on_right(a: Cell, b: Cell, neighbors: Callable[[int, int], Iterable[Cel
     """The step from cell ``a`` to its 4-neighbour ``b`` has a cell that is not free (a wall,
     a machine, the map's edge) on its right at both ends: a stretch to follow the wall along.
     Row ``r - 1`` is north (+y), column ``c + 1`` east (+x), as in planner.grid."""
-    dr, dc = b[0] - a[0], b[1] - a[1]
-    if abs(dr) + abs(dc) != 1:
+    d = (b[0] - a[0], b[1] - a[1])
+    if abs(d[0]) + abs(d[1]) != 1:
         return False
-    right = (dc, -dr)  # heading (dc, -dr) in x, y; its right turned back into rows, cols
+    right = right_of(d)
     for cell in (a, b):
         try:
             free = {(int(r), int(c)) for r, c in neighbors(*cell)}
